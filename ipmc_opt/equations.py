@@ -1,0 +1,211 @@
+"""The IPMC equations of ipmc-model.md as CasADi expressions.
+
+Everything here is element-level symbolic algebra (works on SX and MX alike):
+segment quantities, the ladder-network solve of the distributed circuit, the
+charge-to-curvature coupling, the arc-chain beam and the contact-force law.
+`IPMCModel` assembles these into functions; nothing here holds numbers.
+
+Vector conventions: ``p`` holds the 13 parameters in `PARAM_NAMES` order and
+``g`` the geometry ``[L, W, H, s_m, s_f]`` [m], both symbolic inputs, so one
+graph serves every strip size and derivatives w.r.t. geometry come for free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from .parameters import PARAM_NAMES
+
+#: First-mode eigenvalue of a clamped-free beam (lambda_1 L).
+LAMBDA_1 = 1.8751040687119611
+
+
+@dataclass
+class Segments:
+    """Per-segment circuit and beam constants (symbolic) for n equal segments."""
+
+    n: int
+    length: object        # L [m]
+    delta: object         # segment length [m]
+    area: object          # face area of one segment W*delta [m^2]
+    g_c: object           # ion-charging branch conductance A/(r_c H) [S]
+    cap: object           # capacitance c_A A [F]
+    g_p: object           # leakage conductance A/(r_p H) [S]
+    i_f: object           # faradaic current scale A j_0 [A]
+    V_0: object           # faradaic voltage scale [V]
+    links: list           # link resistances, clamp first [Ohm]
+    c_A: object
+    tau: object
+    beta: object
+    curv_per_charge: object  # kappa = curv_per_charge * (q - beta r) [1/m per C/m^2]
+    omega_1: object       # first natural frequency [rad/s]
+    zeta: object
+    stiffness_force: object  # k_b = 3 E I / s_f^3 [N/m]
+    s_m: object
+    s_f: object
+
+
+def unpack(p, g, n: int) -> Segments:
+    """Segment constants from parameter vector ``p`` and geometry vector ``g``."""
+    P = {name: p[i] for i, name in enumerate(PARAM_NAMES)}
+    L, W, H, s_m, s_f = (g[i] for i in range(5))
+    delta = L / n
+    area = W * delta
+    half_link = P["rho_s"] * delta / W
+    links = [P["R_0"] + half_link] + [2 * half_link] * (n - 1)
+    second_moment = W * H**3 / 12
+    omega_1 = LAMBDA_1**2 * ca.sqrt(P["E"] * second_moment / (P["rho_m"] * W * H * L**4))
+    return Segments(
+        n=n, length=L, delta=delta, area=area,
+        g_c=area / (P["r_c"] * H), cap=P["c_A"] * area, g_p=area / (P["r_p"] * H),
+        i_f=area * P["j_0"], V_0=P["V_0"], links=links,
+        c_A=P["c_A"], tau=P["tau"], beta=P["beta"],
+        # M = alpha_0 H W (q - beta r), kappa = M/(E I) = 12 alpha_0 (q - beta r)/(E H^2)
+        curv_per_charge=12 * P["alpha_0"] / (P["E"] * H**2),
+        omega_1=omega_1, zeta=P["zeta"],
+        stiffness_force=3 * P["E"] * second_moment / s_f**3,
+        s_m=s_m, s_f=s_f,
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Circuit
+# ---------------------------------------------------------------------------------
+def solve_ladder(V, G: list, J: list, links: list):
+    """Solve the linear ladder network exactly (a Thomas sweep).
+
+    Branch k draws ``G[k] e_k + J[k]`` from node k; link k (resistance
+    ``links[k]``, k = 0 from the source) feeds node k. Works for zero link
+    resistances (no division by R), which the rho_s = 0 checks need.
+
+    Returns
+    -------
+    e : list
+        Node voltages [V].
+    current : expression
+        Current drawn from the source [A].
+    """
+    n = len(G)
+    Y = [None] * n  # admittance looking tipwards from node k
+    S = [None] * n  # current offset looking tipwards from node k
+    Y[-1], S[-1] = G[-1], J[-1]
+    for k in range(n - 1, 0, -1):
+        d = 1 + links[k] * Y[k]
+        Y[k - 1] = G[k - 1] + Y[k] / d
+        S[k - 1] = J[k - 1] + S[k] / d
+    e = [None] * n
+    e_prev = V
+    current = None
+    for k in range(n):
+        i_k = (Y[k] * e_prev + S[k]) / (1 + links[k] * Y[k])
+        if k == 0:
+            current = i_k
+        e[k] = e_prev - links[k] * i_k
+        e_prev = e[k]
+    return e, current
+
+
+def solve_circuit(V, v_known: list, c: object, seg: Segments, e_guess: list, iterations: int):
+    """Newton solve of the node voltages for an implicit stage (or an output point).
+
+    The capacitor voltage of branch k is eliminated as
+    ``v_k = (v_known_k + c e_k)/(1 + c)`` with ``c = h a_ii g_c / C``
+    (``c = 0``: capacitor voltage given, as at a sample instant), so the
+    remaining unknowns are the node voltages, solved by Newton on the ladder.
+
+    Returns ``(e, current, last_update)``; ``last_update`` is the max-norm of
+    the final Newton correction [V], a convergence diagnostic.
+    """
+    g_ion = seg.g_c / (1 + c)
+    e = list(e_guess)
+    update = 0
+    for _ in range(iterations):
+        G, J = [], []
+        for k in range(seg.n):
+            x = e[k] / seg.V_0
+            i_b = g_ion * (e[k] - v_known[k]) + seg.g_p * e[k] + seg.i_f * ca.sinh(x)
+            G_k = g_ion + seg.g_p + seg.i_f * ca.cosh(x) / seg.V_0
+            G.append(G_k)
+            J.append(i_b - G_k * e[k])
+        e_new, current = solve_ladder(V, G, J, seg.links)
+        update = ca.mmax(ca.fabs(ca.vertcat(*e_new) - ca.vertcat(*e)))
+        e = e_new
+    return e, current, update
+
+
+def branch_currents(V, e: list, v: list, seg: Segments):
+    """KCL residuals of the ladder for given node and capacitor voltages [A]."""
+    i_b = [seg.g_c * (e[k] - v[k]) + seg.g_p * e[k] + seg.i_f * ca.sinh(e[k] / seg.V_0) for k in range(seg.n)]
+    return i_b
+
+
+# ---------------------------------------------------------------------------------
+# Beam
+# ---------------------------------------------------------------------------------
+def sinc(u):
+    """sin(u)/u, smooth and finite at 0 (series for |u| < 1)."""
+    u2 = u * u
+    series = 1 - u2 / 6 * (1 - u2 / 20 * (1 - u2 / 42 * (1 - u2 / 72 * (1 - u2 / 110))))
+    safe = ca.if_else(u2 < 1, 1, u)
+    return ca.if_else(u2 < 1, series, ca.sin(safe) / safe)
+
+
+def curvature(q: list, r: list, seg: Segments) -> list:
+    """Active curvature of each segment [1/m] from charge q and relaxation state r [C/m^2]."""
+    return [seg.curv_per_charge * (q[k] - seg.beta * r[k]) for k in range(seg.n)]
+
+
+def arc_point(kappa: list, seg: Segments, s):
+    """Position (x, y) and angle at arclength ``s`` of the arc chain (exact arcs)."""
+    x = 0
+    y = 0
+    theta = 0
+    for k in range(seg.n):
+        ell = ca.fmin(ca.fmax(s - k * seg.delta, 0), seg.delta)
+        half = kappa[k] * ell / 2
+        sc = sinc(half)
+        x += ell * ca.cos(theta + half) * sc
+        y += ell * ca.sin(theta + half) * sc
+        theta = theta + kappa[k] * ell
+    return x, y, theta
+
+
+def tip_shortening(kappa: list, seg: Segments):
+    """L - x_L [m], summed per arc so small deflections keep their precision."""
+    out = 0
+    theta = 0
+    for k in range(seg.n):
+        half = kappa[k] * seg.delta / 2
+        out += seg.delta * (1 - ca.cos(theta + half) * sinc(half))
+        theta = theta + kappa[k] * seg.delta
+    return out
+
+
+def quasi_static_outputs(kappa: list, seg: Segments):
+    """[y(s_m), L - x_L, y_L, theta_L]: quasi-static deflections the first mode filters."""
+    _, y_m, _ = arc_point(kappa, seg, seg.s_m)
+    _, y_L, theta_L = arc_point(kappa, seg, seg.length)
+    return [y_m, tip_shortening(kappa, seg), y_L, theta_L]
+
+
+def free_deflection_small(kappa: list, seg: Segments, s):
+    """Small-deflection free deflection at arclength s [m]: sum of exact segment integrals."""
+    out = 0
+    for k in range(seg.n):
+        a = k * seg.delta
+        ell = ca.fmin(ca.fmax(s - a, 0), seg.delta)
+        out += kappa[k] * (ell * (s - a) - ell**2 / 2)
+    return out
+
+
+def blocked_force(kappa: list, seg: Segments):
+    """Blocked force at the contact point s_f [N]: k_b * y_free(s_f)."""
+    return seg.stiffness_force * free_deflection_small(kappa, seg, seg.s_f)
+
+
+def contact_force(y_free, k_b, k_m):
+    """Strip against a mechanism of stiffness k_m [N/m]: (displacement [m], force [N])."""
+    y = y_free * k_b / (k_b + k_m)
+    return y, k_m * y

@@ -1,0 +1,275 @@
+"""Intensive IPMC parameters with names, SI units, bounds and free/fixed flags.
+
+One `Parameters` set describes the material; it serves strips of any size
+(see ipmc-model.md). Objects are immutable: `replace`, `with_free` and
+friends return new sets.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field, replace as _dc_replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+#: Canonical parameter order of every CasADi function in the toolkit.
+PARAM_NAMES = (
+    "rho_s", "c_A", "r_c", "r_p", "j_0", "V_0", "R_0",
+    "alpha_0", "beta", "tau", "E", "rho_m", "zeta",
+)
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One named parameter.
+
+    ``lower``/``upper`` are the admissible (physical) range; ``lower_open`` /
+    ``upper_open`` say whether the end point itself is excluded. ``transform``
+    is the scaling a fit should use: ``"log"`` for parameters spanning decades.
+    """
+
+    name: str
+    value: float
+    unit: str
+    lower: float
+    upper: float
+    description: str
+    free: bool = True
+    transform: str = "log"
+    lower_open: bool = False
+    upper_open: bool = False
+
+    def check(self, value: float) -> float:
+        """Return ``float(value)`` or raise `InputError` if outside the range."""
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"parameter {self.name} = {value!r} is not a number") from None
+        lo_ok = v > self.lower if self.lower_open else v >= self.lower
+        hi_ok = v < self.upper if self.upper_open else v <= self.upper
+        if not (math.isfinite(v) and lo_ok and hi_ok):
+            lb = "(" if self.lower_open else "["
+            ub = ")" if self.upper_open else "]"
+            raise InputError(
+                f"parameter {self.name} = {value!r} is out of range; allowed {lb}{self.lower:g}, {self.upper:g}{ub} {self.unit}"
+            )
+        return v
+
+
+# name: (reference value, unit, lower, upper, lower_open, upper_open, transform, description)
+_SPEC: dict[str, tuple] = {
+    "rho_s": (2.0, "Ohm/sq", 0.0, 1e4, False, False, "log", "electrode sheet resistance (0 = ideal electrode)"),
+    "c_A": (36.0, "F/m^2", 0.0, 1e5, True, False, "log", "double-layer capacitance per face area"),
+    "r_c": (25.0, "Ohm*m", 0.0, 1e7, True, False, "log", "ion-charging resistivity through the thickness"),
+    "r_p": (250.0, "Ohm*m", 0.0, 1e10, True, False, "log", "leakage resistivity through the thickness"),
+    "j_0": (2.5, "A/m^2", 0.0, 1e4, False, False, "log", "faradaic exchange current density (0 = no electrolysis)"),
+    "V_0": (0.5, "V", 0.0, 100.0, True, False, "log", "faradaic voltage scale of the sinh branch"),
+    "R_0": (1.0, "Ohm", 0.0, 1e4, False, False, "log", "contact resistance at the clamp"),
+    "alpha_0": (0.13, "V", 0.0, 100.0, True, False, "log", "charge-to-moment coupling coefficient (J/C)"),
+    "beta": (0.2, "1", 0.0, 1.0, False, True, "linear", "back-relaxation fraction"),
+    "tau": (8.0, "s", 0.0, 1e6, True, False, "log", "back-relaxation time constant"),
+    "E": (0.2e9, "Pa", 0.0, 1e12, True, False, "log", "Young's modulus"),
+    "rho_m": (2000.0, "kg/m^3", 0.0, 1e5, True, False, "log", "density"),
+    "zeta": (0.1, "1", 0.0, 10.0, True, False, "log", "damping ratio of the first bending mode"),
+}
+assert tuple(_SPEC) == PARAM_NAMES
+
+
+def _reference_entries() -> dict[str, Parameter]:
+    out = {}
+    for name, (value, unit, lo, hi, lo_open, hi_open, tr, desc) in _SPEC.items():
+        out[name] = Parameter(name, value, unit, lo, hi, desc, True, tr, lo_open, hi_open)
+    return out
+
+
+@dataclass(frozen=True)
+class Parameters(Mapping):
+    """The 13 intensive IPMC parameters (canonical names in `PARAM_NAMES`).
+
+    Behaves as a read-only mapping name -> value [SI]. Build with
+    `Parameters.reference()` and derive variants with `replace`.
+
+    Examples
+    --------
+    >>> p = Parameters.reference().replace(alpha_0=0.1)
+    >>> p["alpha_0"]
+    0.1
+    """
+
+    entries: dict[str, Parameter] = field(default_factory=_reference_entries)
+
+    def __post_init__(self) -> None:
+        unknown = set(self.entries) - set(PARAM_NAMES)
+        missing = set(PARAM_NAMES) - set(self.entries)
+        if unknown or missing:
+            raise InputError(f"parameter set must have exactly {', '.join(PARAM_NAMES)}; unknown {sorted(unknown)}, missing {sorted(missing)}")
+        for name, entry in self.entries.items():
+            entry.check(entry.value)
+        # Keep canonical order whatever order the caller used.
+        object.__setattr__(self, "entries", {n: self.entries[n] for n in PARAM_NAMES})
+
+    # ---- construction -------------------------------------------------------------
+    @classmethod
+    def reference(cls) -> "Parameters":
+        """The reference strip of ipmc-model.md section 6 (illustrative, not measured)."""
+        return cls()
+
+    def replace(self, **values: float) -> "Parameters":
+        """Return a copy with new values, e.g. ``p.replace(alpha_0=0.1)``."""
+        self._check_names(values)
+        entries = dict(self.entries)
+        for name, value in values.items():
+            entries[name] = _dc_replace(entries[name], value=entries[name].check(value))
+        return Parameters(entries)
+
+    def with_free(self, names: Iterable[str] | None, free: bool = True) -> "Parameters":
+        """Mark ``names`` free (or fixed with ``free=False``); ``None`` means all."""
+        names = list(PARAM_NAMES if names is None else names)
+        self._check_names(names)
+        entries = {n: (_dc_replace(e, free=free) if n in names else e) for n, e in self.entries.items()}
+        return Parameters(entries)
+
+    def with_only_free(self, names: Iterable[str]) -> "Parameters":
+        """Free exactly ``names`` and fix every other parameter."""
+        names = list(names)
+        self._check_names(names)
+        return Parameters({n: _dc_replace(e, free=n in names) for n, e in self.entries.items()})
+
+    def with_bounds(self, name: str, lower: float | None = None, upper: float | None = None) -> "Parameters":
+        """Narrow the admissible range of one parameter (a fit then stays inside)."""
+        self._check_names([name])
+        e = self.entries[name]
+        lo = e.lower if lower is None else max(float(lower), e.lower)
+        hi = e.upper if upper is None else min(float(upper), e.upper)
+        if lo > hi:
+            raise InputError(f"bounds for {name} are empty: [{lo:g}, {hi:g}]")
+        new = _dc_replace(e, lower=lo, upper=hi, lower_open=e.lower_open and lo == e.lower, upper_open=e.upper_open and hi == e.upper)
+        return Parameters({**self.entries, name: new})
+
+    # ---- mapping protocol ---------------------------------------------------------
+    def __getitem__(self, name: str) -> float:
+        try:
+            return self.entries[name].value
+        except KeyError:
+            raise KeyError(f"unknown parameter {name!r}; known: {', '.join(PARAM_NAMES)}") from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(PARAM_NAMES)
+
+    def __len__(self) -> int:
+        return len(PARAM_NAMES)
+
+    # ---- views -----------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Canonical parameter names in vector order."""
+        return PARAM_NAMES
+
+    @property
+    def free_names(self) -> tuple[str, ...]:
+        """Names of the free parameters, in canonical order."""
+        return tuple(n for n in PARAM_NAMES if self.entries[n].free)
+
+    @property
+    def units(self) -> dict[str, str]:
+        """Unit of each parameter."""
+        return {n: e.unit for n, e in self.entries.items()}
+
+    def vector(self) -> np.ndarray:
+        """Values [SI] as a vector in `PARAM_NAMES` order (the CasADi input ``p``)."""
+        return np.array([self.entries[n].value for n in PARAM_NAMES], dtype=float)
+
+    def with_vector(self, values: Iterable[float], names: Iterable[str] | None = None) -> "Parameters":
+        """Return a copy with ``values`` for ``names`` (default: all, canonical order)."""
+        names = list(PARAM_NAMES if names is None else names)
+        values = list(np.asarray(list(values), dtype=float).ravel())
+        if len(values) != len(names):
+            raise InputError(f"with_vector got {len(values)} values for {len(names)} names")
+        return self.replace(**dict(zip(names, values)))
+
+    def bounds(self, names: Iterable[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) arrays of the admissible range for ``names`` (default all)."""
+        names = list(PARAM_NAMES if names is None else names)
+        return (np.array([self.entries[n].lower for n in names]), np.array([self.entries[n].upper for n in names]))
+
+    def _check_names(self, names: Iterable[str]) -> None:
+        bad = [n for n in names if n not in PARAM_NAMES]
+        if bad:
+            raise InputError(f"unknown parameter {', '.join(map(repr, bad))}; known: {', '.join(PARAM_NAMES)}")
+
+    # ---- serialisation ------------------------------------------------------------
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain dict name -> {value, unit, lower, upper, free, transform, description}."""
+        out = {}
+        for n, e in self.entries.items():
+            d = asdict(e)
+            d.pop("name")
+            out[n] = d
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Parameters":
+        """Inverse of `to_dict`. Also accepts ``{name: value}`` and partial sets
+        (missing names keep their reference entries) and identification result
+        files (``{"parameters": {...}}``)."""
+        if "parameters" in data and isinstance(data["parameters"], Mapping):
+            data = data["parameters"]
+        entries = _reference_entries()
+        unknown = [k for k in data if k not in PARAM_NAMES]
+        if unknown:
+            raise InputError(f"unknown parameter {', '.join(map(repr, unknown))}; known: {', '.join(PARAM_NAMES)}")
+        for n, item in data.items():
+            if isinstance(item, Mapping):
+                kw = {k: item[k] for k in ("value", "lower", "upper", "free", "transform", "lower_open", "upper_open") if k in item}
+                if "value" not in kw:
+                    raise InputError(f"parameter {n} has no 'value'")
+                if "unit" in item and item["unit"] != entries[n].unit:
+                    raise InputError(f"parameter {n} has unit {item['unit']!r}; this toolkit expects {entries[n].unit!r} (SI)")
+                kw["value"] = float(kw["value"])
+                entries[n] = _dc_replace(entries[n], **kw)
+            else:
+                entries[n] = _dc_replace(entries[n], value=item)
+        return cls(entries)
+
+    def to_json(self, path: str | Path | None = None, indent: int = 2) -> str:
+        """Serialise to JSON text; also write it to ``path`` when given."""
+        text = json.dumps(self.to_dict(), indent=indent)
+        if path is not None:
+            Path(path).write_text(text + "\n", encoding="utf-8")
+        return text
+
+    @classmethod
+    def from_json(cls, source: str | Path) -> "Parameters":
+        """Read a JSON file (path) or JSON text written by `to_json` or by ``ipmc identify``."""
+        text = str(source)
+        if not text.lstrip().startswith("{"):
+            path = Path(source)
+            try:
+                text = path.read_text(encoding="utf-8")
+            except FileNotFoundError:
+                raise InputError(f"{path}: parameter file does not exist") from None
+            try:
+                return cls.from_dict(json.loads(text))
+            except json.JSONDecodeError as exc:
+                raise InputError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+        return cls.from_dict(json.loads(text))
+
+    # ---- display ----------------------------------------------------------------
+    def __str__(self) -> str:
+        rows = [f"{'name':<8} {'value':>12} {'unit':<8} {'free':<5} {'range':<24} description"]
+        for n, e in self.entries.items():
+            lb = "(" if e.lower_open else "["
+            ub = ")" if e.upper_open else "]"
+            rng = f"{lb}{e.lower:g}, {e.upper:g}{ub}"
+            rows.append(f"{n:<8} {e.value:>12.6g} {e.unit:<8} {'yes' if e.free else 'no':<5} {rng:<24} {e.description}")
+        return "\n".join(rows)
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{n}={e.value:.6g}" for n, e in self.entries.items())
+        return f"Parameters({inner})"
