@@ -107,18 +107,18 @@ def solve_ladder(V, G: list, J: list, links: list):
     return e, current
 
 
-def solve_circuit(V, v_known: list, c: object, seg: Segments, e_guess: list, iterations: int):
-    """Newton solve of the node voltages for an implicit stage (or an output point).
+def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterations: int):
+    """Newton solve of the node voltages of the ladder.
 
-    The capacitor voltage of branch k is eliminated as
-    ``v_k = (v_known_k + c e_k)/(1 + c)`` with ``c = h a_ii g_c / C``
-    (``c = 0``: capacitor voltage given, as at a sample instant), so the
-    remaining unknowns are the node voltages, solved by Newton on the ladder.
+    Branch k draws ``g_ion (e_k - v_known_k) + g_p e_k + A j_0 sinh(e_k / V_0)``.
+    At a sample instant ``g_ion = g_c`` and ``v_known`` are the capacitor
+    voltages; inside an implicit stage the capacitor voltage is eliminated,
+    ``v_k = (v_known_k + c e_k)/(1 + c)``, which gives ``g_ion = g_c/(1 + c)``;
+    in steady state ``g_ion = 0`` (no charging current).
 
     Returns ``(e, current, last_update)``; ``last_update`` is the max-norm of
     the final Newton correction [V], a convergence diagnostic.
     """
-    g_ion = seg.g_c / (1 + c)
     e = list(e_guess)
     update = 0
     for _ in range(iterations):
@@ -133,12 +133,6 @@ def solve_circuit(V, v_known: list, c: object, seg: Segments, e_guess: list, ite
         update = ca.mmax(ca.fabs(ca.vertcat(*e_new) - ca.vertcat(*e)))
         e = e_new
     return e, current, update
-
-
-def branch_currents(V, e: list, v: list, seg: Segments):
-    """KCL residuals of the ladder for given node and capacitor voltages [A]."""
-    i_b = [seg.g_c * (e[k] - v[k]) + seg.g_p * e[k] + seg.i_f * ca.sinh(e[k] / seg.V_0) for k in range(seg.n)]
-    return i_b
 
 
 # ---------------------------------------------------------------------------------

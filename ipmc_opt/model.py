@@ -23,6 +23,8 @@ import casadi as ca
 import numpy as np
 
 from . import equations as eq
+from .linear import LinearModel, linearize as _linearize
+from .statics import SteadyState, steady_state as _steady_state
 from .errors import InputError
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
@@ -174,6 +176,19 @@ class IPMCModel:
         return ca.Function(f"ipmc_d{output}_d{wrt}", [u, p, g, dt, x0], [row, ca.jacobian(row, var)],
                            ["u", "p", "g", "dt", "x0"], [output, f"d{output}_d{wrt}"])
 
+    # ---- steady state and linearisation ---------------------------------------------
+    def steady_state(self, voltage: float, params: Parameters | Mapping[str, float] | None = None,
+                     geometry: Geometry | None = None) -> SteadyState:
+        """DC response to a constant ``voltage`` [V] (see `ipmc_opt.statics`)."""
+        V = _check_voltage(voltage)
+        return _steady_state(self.n, V, as_parameter_vector(params), (geometry or self.geometry).vector())
+
+    def linearize(self, params: Parameters | Mapping[str, float] | None = None, voltage: float = 0.0,
+                  geometry: Geometry | None = None) -> LinearModel:
+        """State-space model about the DC steady state at ``voltage`` [V] (see `ipmc_opt.linear`)."""
+        V = _check_voltage(voltage)
+        return _linearize(self.n, as_parameter_vector(params), (geometry or self.geometry).vector(), V)
+
     # ---- numeric front end ---------------------------------------------------------
     def simulate(
         self,
@@ -263,6 +278,16 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
     return t, u, dt
 
 
+def _check_voltage(voltage) -> float:
+    try:
+        V = float(voltage)
+    except (TypeError, ValueError):
+        raise InputError(f"voltage = {voltage!r} is not a number [V]") from None
+    if not np.isfinite(V):
+        raise InputError(f"voltage = {voltage!r} is not finite; it must be a finite number [V]")
+    return V
+
+
 def as_parameter_vector(params) -> np.ndarray:
     """Parameter vector from a `Parameters`, a mapping (partial: reference fills in) or None."""
     if params is None:
@@ -288,7 +313,7 @@ def _stage(xk, u, seg: eq.Segments, hg, e_guess, iterations):
     n = seg.n
     v_known, r_known, m_known = xk[:n], xk[n:2 * n], xk[2 * n:]
     c = hg * seg.g_c / seg.cap
-    e, _, update = eq.solve_circuit(u, v_known, c, seg, e_guess, iterations)
+    e, _, update = eq.solve_circuit(u, seg.g_c / (1 + c), v_known, seg, e_guess, iterations)
     v = [(v_known[k] + c * e[k]) / (1 + c) for k in range(n)]
     q = [seg.c_A * vk for vk in v]
     a = hg / seg.tau
@@ -315,7 +340,7 @@ def _step_function(n: int, iterations: int, segments: bool) -> ca.Function:
     v, r, m = x[:n], x[n:2 * n], x[2 * n:]
 
     # Outputs at the sample instant, with the new voltage applied (right limit).
-    e0, current, upd0 = eq.solve_circuit(u, v, 0, seg, e_guess, iterations)
+    e0, current, upd0 = eq.solve_circuit(u, seg.g_c, v, seg, e_guess, iterations)
     q = [seg.c_A * vk for vk in v]
     kappa = eq.curvature(q, r, seg)
     outputs = [current, m[0], seg.length - m[2], m[4], m[6], eq.blocked_force(kappa, seg)]
