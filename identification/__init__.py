@@ -1,0 +1,25 @@
+"""Identification of IPMC strips from measured data.
+
+Measured-data layer (`Experiment`, `read_experiment`, writers), a bounded
+least-squares engine with exact Jacobians (`levenberg_marquardt`), uncertainty
+and identifiability helpers, and `curve_fit` with scipy's calling convention
+and algorithmic derivatives.
+"""
+
+from .least_squares import (
+    LeastSquaresResult,
+    correlation,
+    covariance_from_jacobian,
+    identifiability,
+    levenberg_marquardt,
+    solve_ipopt_gauss_newton,
+)
+
+__all__ = [
+    "LeastSquaresResult",
+    "levenberg_marquardt",
+    "solve_ipopt_gauss_newton",
+    "covariance_from_jacobian",
+    "correlation",
+    "identifiability",
+]

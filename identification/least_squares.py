@@ -1,0 +1,687 @@
+"""Bounded least-squares engine core, model-agnostic.
+
+`levenberg_marquardt` minimises ``0.5 * ||r(x)||^2`` for a callable returning the
+residual vector and its exact Jacobian. It is a scaled Levenberg-Marquardt
+method in the spirit of MINPACK's ``lmder`` (Moré 1978): the step solves the
+damped problem ``min ||J p + r||^2 + lam ||D p||^2`` by an orthogonal
+factorisation of the stacked matrix (never the normal equations, which would
+square the condition number of Jacobians such as those of polynomial or
+multi-exponential models), with ``D`` the running maximum of the Jacobian's
+column norms (or ``1/x_scale``) and the damping updated from the ratio of actual
+to predicted reduction (Nielsen 1999). Bounds are handled by an active set
+(variables held at a bound when the gradient pushes them outwards) and by
+projecting the step onto the box.
+
+`solve_ipopt_gauss_newton` solves the same problem with IPOPT and a
+Gauss-Newton Hessian for residuals written as CasADi Functions, so both solvers
+can be compared on one residual.
+
+The helpers `covariance_from_jacobian`, `correlation` and `identifiability`
+turn the Jacobian at the optimum into uncertainties and name the parameter
+combinations the data cannot determine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from ipmc_opt import InputError
+
+__all__ = [
+    "LeastSquaresResult",
+    "levenberg_marquardt",
+    "solve_ipopt_gauss_newton",
+    "covariance_from_jacobian",
+    "correlation",
+    "identifiability",
+    "Identifiability",
+    "Combination",
+]
+
+_EPS = np.finfo(float).eps
+
+
+@dataclass
+class LeastSquaresResult:
+    """Outcome of a least-squares solve.
+
+    Attributes
+    ----------
+    x : ndarray
+        Solution (in the coordinates the residual function takes).
+    cost : float
+        ``0.5 * ||residual||^2`` at `x`.
+    residual : ndarray
+        Residual vector at `x`, shape (m,).
+    jacobian : ndarray
+        Jacobian of the residual at `x`, shape (m, n).
+    iterations : int
+        Number of linearisations (outer iterations).
+    n_evaluations : int
+        Number of calls of the residual function.
+    status : str
+        ``"converged"``, ``"max_iterations"``, ``"stopped"`` (by the callback) or
+        ``"failed"``.
+    message : str
+        Which test ended the solve, in words.
+    success : bool
+        True when `status` is ``"converged"``.
+    seconds : float
+        Wall-clock time of the solve [s].
+    optimality : float
+        Largest cosine between the residual and a free Jacobian column
+        (0 at an exact stationary point; scale invariant).
+    active_mask : ndarray
+        Per variable: -1 held at its lower bound, +1 at its upper bound, 0 free.
+    solver : str
+        ``"lm"`` or ``"ipopt-gn"``.
+    """
+
+    x: np.ndarray
+    cost: float
+    residual: np.ndarray
+    jacobian: np.ndarray
+    iterations: int
+    n_evaluations: int
+    status: str
+    message: str
+    success: bool
+    seconds: float
+    optimality: float = float("nan")
+    active_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    solver: str = "lm"
+
+    def __str__(self) -> str:
+        lines = [
+            f"[[Least squares ({self.solver})]]",
+            f"    status       = {self.status} ({self.message})",
+            f"    cost         = {self.cost:.10g}",
+            f"    iterations   = {self.iterations}",
+            f"    evaluations  = {self.n_evaluations}",
+            f"    optimality   = {self.optimality:.3g}",
+            f"    seconds      = {self.seconds:.3g}",
+            f"    data points  = {self.residual.size}",
+            f"    variables    = {self.x.size}",
+        ]
+        for i, v in enumerate(self.x):
+            flag = {-1: "  (at lower bound)", 1: "  (at upper bound)"}.get(int(self.active_mask[i]) if self.active_mask.size else 0, "")
+            lines.append(f"    x[{i}] = {v:.12g}{flag}")
+        return "\n".join(lines)
+
+    def to_dict(self, arrays: bool = False) -> dict[str, Any]:
+        """JSON-serialisable summary.
+
+        Parameters
+        ----------
+        arrays : bool, optional
+            Also include the residual vector and the Jacobian (as nested lists).
+
+        Returns
+        -------
+        dict
+            ``x``, ``cost``, ``iterations``, ``n_evaluations``, ``status``,
+            ``message``, ``success``, ``seconds``, ``optimality``,
+            ``active_mask``, ``solver`` (and ``residual``, ``jacobian``).
+        """
+        out: dict[str, Any] = {
+            "x": [float(v) for v in self.x],
+            "cost": float(self.cost),
+            "iterations": int(self.iterations),
+            "n_evaluations": int(self.n_evaluations),
+            "status": self.status,
+            "message": self.message,
+            "success": bool(self.success),
+            "seconds": float(self.seconds),
+            "optimality": float(self.optimality),
+            "active_mask": [int(v) for v in self.active_mask],
+            "solver": self.solver,
+        }
+        if arrays:
+            out["residual"] = [float(v) for v in self.residual]
+            out["jacobian"] = np.asarray(self.jacobian, dtype=float).tolist()
+        return out
+
+
+def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        lo, hi = bounds
+    except (TypeError, ValueError):
+        raise InputError(f"bounds = {bounds!r} must be a pair (lower, upper) of scalars or length-{n} arrays") from None
+    lo = np.broadcast_to(np.asarray(lo, dtype=float), (n,)).copy()
+    hi = np.broadcast_to(np.asarray(hi, dtype=float), (n,)).copy()
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise InputError("bounds contain NaN; use -inf/inf for unbounded variables")
+    bad = np.flatnonzero(lo >= hi)
+    if bad.size:
+        k = int(bad[0])
+        raise InputError(f"bounds for variable {k}: lower {lo[k]!r} >= upper {hi[k]!r}; each lower bound must be below its upper bound")
+    return lo, hi
+
+
+def _call(fun: Callable, x: np.ndarray, m: int | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    r, J = fun(x.copy())
+    r = np.asarray(r, dtype=float).ravel()
+    J = np.asarray(J, dtype=float)
+    if J.ndim == 1 and n == 1:
+        J = J.reshape(-1, 1)
+    if J.shape != (r.size, n):
+        raise InputError(f"fun returned a Jacobian of shape {J.shape}; with {r.size} residuals and {n} variables it must be ({r.size}, {n})")
+    if m is not None and r.size != m:
+        raise InputError(f"fun returned {r.size} residuals after returning {m} at the start; the residual length must not change")
+    return r, J
+
+
+def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
+    rnorm = float(np.linalg.norm(r))
+    if rnorm == 0.0 or not np.any(free):
+        return 0.0
+    cn = np.linalg.norm(J[:, free], axis=0)
+    g = np.abs(J[:, free].T @ r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.where(cn > 0, g / (cn * rnorm), 0.0)
+    return float(np.max(cos))
+
+
+def levenberg_marquardt(
+    fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    x0: Sequence[float],
+    bounds: tuple = (-np.inf, np.inf),
+    x_scale: Sequence[float] | None = None,
+    max_iterations: int = 100,
+    ftol: float = 1e-10,
+    xtol: float = 1e-10,
+    gtol: float = 1e-10,
+    callback: Callable[[int, np.ndarray, float], Any] | None = None,
+    damping: float = 1e-3,
+) -> LeastSquaresResult:
+    """Minimise ``0.5 * ||r(x)||^2`` subject to bounds with a scaled Levenberg-Marquardt method.
+
+    Parameters
+    ----------
+    fun : callable
+        ``fun(x) -> (r, J)``: residual vector, shape (m,), and its exact
+        Jacobian, shape (m, n), as numpy arrays. Non-finite values at a trial
+        point make the solver shorten the step.
+    x0 : array_like, shape (n,)
+        Start; clipped into the bounds.
+    bounds : (lower, upper), optional
+        Scalars or arrays of length n; ``-inf``/``inf`` for none.
+    x_scale : array_like, optional
+        Typical magnitude of each variable. By default the scaling follows the
+        Jacobian's column norms (invariant to rescaling a variable).
+    max_iterations : int, optional
+        Largest number of linearisations.
+    ftol : float, optional
+        Stop when both the actual and predicted relative reduction of the
+        cost in a step are below `ftol`.
+    xtol : float, optional
+        Stop when the scaled step is below ``xtol * (xtol + ||D x||)``.
+    gtol : float, optional
+        Stop when the cosine between the residual and every free Jacobian
+        column is below `gtol`.
+    callback : callable, optional
+        ``callback(iteration, x, cost)`` after each iteration; returning True
+        stops the solve with status ``"stopped"``.
+    damping : float, optional
+        Initial damping relative to the largest scaled diagonal of ``J^T J``.
+
+    Returns
+    -------
+    LeastSquaresResult
+        Solution, cost, residual and Jacobian at the solution, counts, status.
+
+    Raises
+    ------
+    ipmc_opt.InputError
+        Bad `x0`, `bounds`, `x_scale`, tolerances, or a residual/Jacobian of
+        inconsistent shape.
+    """
+    t_start = time.perf_counter()
+    x = np.array(x0, dtype=float).ravel()
+    n = x.size
+    if n == 0:
+        raise InputError("x0 is empty; at least one variable is needed")
+    if not np.all(np.isfinite(x)):
+        raise InputError(f"x0 = {x!r} contains non-finite values; the start must be finite")
+    lo, hi = _as_bounds(bounds, n)
+    if int(max_iterations) < 0:
+        raise InputError(f"max_iterations = {max_iterations!r} must be >= 0")
+    for name, tol in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
+        if not (tol >= 0 and np.isfinite(tol)):
+            raise InputError(f"{name} = {tol!r} must be a finite number >= 0")
+    fixed_scale = x_scale is not None
+    if fixed_scale:
+        xs = np.broadcast_to(np.asarray(x_scale, dtype=float), (n,))
+        if not np.all(np.isfinite(xs)) or np.any(xs <= 0):
+            raise InputError(f"x_scale = {x_scale!r} must be finite and > 0 for every variable")
+        D = 1.0 / xs
+    x = np.clip(x, lo, hi)
+
+    r, J = _call(fun, x, None, n)
+    m = r.size
+    nfev = 1
+
+    def done(status: str, message: str, iterations: int, active: np.ndarray) -> LeastSquaresResult:
+        free = active == 0
+        return LeastSquaresResult(
+            x=x.copy(), cost=0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("nan"), residual=r.copy(),
+            jacobian=J.copy(), iterations=iterations, n_evaluations=nfev, status=status, message=message,
+            success=status == "converged", seconds=time.perf_counter() - t_start,
+            optimality=_cosine_optimality(J, r, free) if np.all(np.isfinite(J)) and np.all(np.isfinite(r)) else float("nan"),
+            active_mask=active.copy(), solver="lm")
+
+    zero_active = np.zeros(n, dtype=int)
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+        return done("failed", "the residual or Jacobian is not finite at the start", 0, zero_active)
+    cost = 0.5 * float(r @ r)
+    colnorm = np.linalg.norm(J, axis=0)
+    if not fixed_scale:
+        D = np.where(colnorm > 0, colnorm, 1.0)
+    lam = float(damping) * float(np.max((colnorm / D) ** 2)) if np.any(colnorm > 0) else float(damping)
+    lam = max(lam, 1e-300)
+    nu = 2.0
+    active = zero_active.copy()
+
+    for iteration in range(1, int(max_iterations) + 1):
+        g = J.T @ r
+        # Hold a variable at its bound only while the descent direction points out of the box.
+        span = np.maximum(1.0, np.abs(x))
+        at_lo = (x <= lo + 4 * _EPS * span) & (g > 0)
+        at_hi = (x >= hi - 4 * _EPS * span) & (g < 0)
+        active = np.where(at_lo, -1, np.where(at_hi, 1, 0))
+        free = active == 0
+        if cost == 0.0:
+            return done("converged", "the residual is exactly zero", iteration - 1, active)
+        if _cosine_optimality(J, r, free) <= gtol:
+            return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
+        if not np.any(free):
+            return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
+        colnorm = np.linalg.norm(J, axis=0)
+        if not fixed_scale:
+            D = np.maximum(D, colnorm)
+        Jf = J[:, free] / D[free]
+        nf = int(free.sum())
+        while True:
+            A = np.vstack([Jf, math.sqrt(lam) * np.eye(nf)])
+            b = np.concatenate([-r, np.zeros(nf)])
+            try:
+                q = np.linalg.lstsq(A, b, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
+            p = np.zeros(n)
+            p[free] = q / D[free]
+            x_new = np.clip(x + p, lo, hi)
+            step = x_new - x
+            lin = r + J @ step
+            pred = cost - 0.5 * float(lin @ lin)
+            dnorm = float(np.linalg.norm(D * step))
+            xnorm = float(np.linalg.norm(D * x))
+            if dnorm <= xtol * (xtol + xnorm):
+                return done("converged", f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", iteration, active)
+            r_new, J_new = _call(fun, x_new, m, n)
+            nfev += 1
+            if np.all(np.isfinite(r_new)) and np.all(np.isfinite(J_new)):
+                cost_new = 0.5 * float(r_new @ r_new)
+                actred = cost - cost_new
+            else:
+                cost_new, actred = float("inf"), -float("inf")
+            rho = actred / pred if pred > 0 else -float("inf")
+            rel_act, rel_pred = abs(actred) / cost, max(pred, 0.0) / cost
+            accepted = rho > 1e-4
+            if accepted:
+                x, r, J, cost = x_new, r_new, J_new, cost_new
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+            else:
+                lam *= nu
+                nu *= 2.0
+            # MINPACK's test: the model predicts, and the trial shows, no relative progress left.
+            if rel_act <= ftol and rel_pred <= ftol and rho <= 2.0 and np.isfinite(actred):
+                return done("converged", f"cost test: relative reduction below ftol={ftol:g}", iteration, active)
+            if accepted:
+                break
+            if lam > 1e300 or nu > 1e300:
+                return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
+        if callback is not None and callback(iteration, x.copy(), cost):
+            return done("stopped", "stopped by the callback", iteration, active)
+    return done("max_iterations", f"reached max_iterations={max_iterations} before the convergence tests passed", int(max_iterations), active)
+
+
+# ---------------------------------------------------------------- IPOPT (Gauss-Newton)
+
+_IPOPT_CACHE: dict[tuple, tuple[ca.Function, ca.Function, ca.Function]] = {}
+
+
+def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, options: dict) -> tuple[ca.Function, ca.Function]:
+    key = (id(residual), residual.name(), arg_shapes, options_key)
+    hit = _IPOPT_CACHE.get(key)
+    if hit is not None and hit[2] is residual:
+        return hit[0], hit[1]
+    n = residual.size1_in(0)
+    x = ca.MX.sym("x", n, 1)
+    data = [ca.MX.sym(f"d{i}", *shape) for i, shape in enumerate(arg_shapes)]
+    r = ca.vec(residual(x, *data))
+    p = ca.vertcat(*[ca.vec(d) for d in data]) if data else ca.MX.sym("p", 0, 1)
+    Jr = ca.jacobian(r, x)
+    f = 0.5 * ca.dot(r, r)
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", 0, 1)
+    # Only one triangle of the symmetric Gauss-Newton matrix is passed: CasADi's
+    # IPOPT interface asks for the upper one and hands IPOPT its transpose (lower).
+    hess = ca.Function("hess_lag_gn", [x, p, lam_f, lam_g], [ca.triu(lam_f * ca.mtimes(Jr.T, Jr))],
+                       ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    opts = {"hess_lag": hess, "print_time": False}
+    opts.update(options)
+    solver = ca.nlpsol("ls_ipopt_gn", "ipopt", {"x": x, "p": p, "f": f}, opts)
+    rj = ca.Function("ls_rj", [x, p], [r, Jr])
+    _IPOPT_CACHE[key] = (solver, rj, residual)
+    return solver, rj
+
+
+def solve_ipopt_gauss_newton(
+    residual: ca.Function,
+    x0: Sequence[float],
+    bounds: tuple = (-np.inf, np.inf),
+    args: Sequence[Any] = (),
+    max_iterations: int = 100,
+    tol: float = 1e-10,
+    print_level: int = 0,
+    options: dict | None = None,
+) -> LeastSquaresResult:
+    """Minimise ``0.5 * ||r(x, *args)||^2`` with IPOPT and a Gauss-Newton Hessian.
+
+    Parameters
+    ----------
+    residual : casadi.Function
+        ``residual(x, *args) -> r``; first input the n variables (column),
+        further inputs numeric data (passed as NLP parameters, never baked into
+        the graph). The first output is the residual (any shape; vectorised).
+    x0 : array_like, shape (n,)
+        Start; clipped into the bounds.
+    bounds : (lower, upper), optional
+        Scalars or arrays of length n.
+    args : sequence, optional
+        Numeric values for the further inputs of `residual`.
+    max_iterations : int, optional
+        IPOPT's ``max_iter``.
+    tol : float, optional
+        IPOPT's ``tol``.
+    print_level : int, optional
+        IPOPT's ``print_level`` (0 silent).
+    options : dict, optional
+        Extra ``ipopt.*`` (or CasADi nlpsol) options.
+
+    Returns
+    -------
+    LeastSquaresResult
+        With ``solver="ipopt-gn"``; residual and Jacobian at the solution.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(residual, ca.Function):
+        raise InputError(f"residual must be a casadi.Function (x, *args) -> r; got {type(residual).__name__}")
+    if residual.n_in() != 1 + len(args):
+        raise InputError(f"residual takes {residual.n_in()} inputs but 1 + {len(args)} (x and args) were given")
+    n = residual.size1_in(0)
+    x = np.array(x0, dtype=float).ravel()
+    if x.size != n or residual.size2_in(0) != 1:
+        raise InputError(f"x0 has {x.size} entries; the residual's first input is {residual.size1_in(0)}x{residual.size2_in(0)}; it must be a column of len(x0)")
+    lo, hi = _as_bounds(bounds, n)
+    x = np.clip(x, lo, hi)
+    arg_vals = [np.asarray(a, dtype=float) for a in args]
+    shapes = tuple((residual.size1_in(i + 1), residual.size2_in(i + 1)) for i in range(len(args)))
+    for i, (a, s) in enumerate(zip(arg_vals, shapes)):
+        if a.size != s[0] * s[1]:
+            raise InputError(f"args[{i}] has {a.size} values; the residual's input {i + 1} is {s[0]}x{s[1]}")
+    opts = {"ipopt.print_level": int(print_level), "ipopt.sb": "yes", "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tol),
+            "ipopt.hessian_constant": "no"}
+    opts.update(options or {})
+    okey = tuple(sorted((k, repr(v)) for k, v in opts.items()))
+    solver, rj = _ipopt_solver(residual, shapes, okey, opts)
+    pval = np.concatenate([a.reshape(s, order="F").ravel(order="F") for a, s in zip(arg_vals, shapes)]) if arg_vals else np.zeros(0)
+    sol = solver(x0=x, p=pval, lbx=lo, ubx=hi)
+    stats = solver.stats()
+    xs = np.array(sol["x"]).ravel()
+    r_dm, J_dm = rj(xs, pval)
+    r = np.array(r_dm).ravel()
+    J = np.array(ca.densify(J_dm))
+    rs = stats.get("return_status", "")
+    if rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        status = "converged"
+    elif rs == "Maximum_Iterations_Exceeded":
+        status = "max_iterations"
+    else:
+        status = "failed"
+    active = np.where(xs <= lo, -1, np.where(xs >= hi, 1, 0))
+    nfev = int(stats.get("n_call_nlp_f", 0) or 0)
+    return LeastSquaresResult(
+        x=xs, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(stats.get("iter_count", 0)), n_evaluations=nfev,
+        status=status, message=f"IPOPT: {rs}", success=status == "converged", seconds=time.perf_counter() - t_start,
+        optimality=_cosine_optimality(J, r, active == 0), active_mask=active, solver="ipopt-gn")
+
+
+# ---------------------------------------------------------------- uncertainty
+
+def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | None = None, absolute_sigma: bool = False) -> np.ndarray:
+    """Parameter covariance from the Gauss-Newton matrix at the optimum.
+
+    ``(J^T J)^-1`` (pseudo-inverse through the SVD, dropping singular values
+    below ``eps * max(m, n) * s_max`` as scipy's curve_fit does), scaled by
+    ``s^2 = 2 cost / (m - n)`` unless `absolute_sigma`.
+
+    Parameters
+    ----------
+    jacobian : ndarray, shape (m, n)
+        Jacobian of the (weighted) residual at the optimum.
+    cost : float
+        ``0.5 * ||r||^2`` at the optimum.
+    n_data : int, optional
+        Number of data points m (default: rows of `jacobian`).
+    absolute_sigma : bool, optional
+        True when the residual is already weighted by the true noise sigma.
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        Covariance; filled with ``inf`` when it cannot be estimated (rank
+        deficient Jacobian, or ``m <= n`` without `absolute_sigma`).
+    """
+    J = np.atleast_2d(np.asarray(jacobian, dtype=float))
+    m = J.shape[0] if n_data is None else int(n_data)
+    n = J.shape[1]
+    cov = np.full((n, n), np.inf)
+    if not np.all(np.isfinite(J)) or n == 0:
+        return cov
+    _, s, VT = np.linalg.svd(J, full_matrices=False)
+    if s.size == 0 or s[0] == 0:
+        return cov
+    keep = s > _EPS * max(J.shape) * s[0]
+    if not np.all(keep):
+        return cov
+    pcov = (VT.T / s**2) @ VT
+    if not absolute_sigma:
+        if m <= n:
+            return cov
+        pcov = pcov * (2.0 * float(cost) / (m - n))
+    return pcov
+
+
+def correlation(cov: np.ndarray) -> np.ndarray:
+    """Correlation matrix from a covariance matrix.
+
+    Parameters
+    ----------
+    cov : ndarray, shape (n, n)
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        ``cov_ij / sqrt(cov_ii cov_jj)``; NaN where a variance is zero or not
+        finite, 1 on the diagonal of finite positive variances.
+    """
+    cov = np.atleast_2d(np.asarray(cov, dtype=float))
+    sd = np.sqrt(np.diag(cov))
+    ok = np.isfinite(sd) & (sd > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sd, sd)
+    corr[~(ok[:, None] & ok[None, :])] = np.nan
+    corr = np.clip(corr, -1.0, 1.0)
+    idx = np.flatnonzero(ok)
+    corr[idx, idx] = 1.0
+    return corr
+
+
+@dataclass
+class Combination:
+    """A parameter direction the data determine poorly.
+
+    Attributes
+    ----------
+    singular_value : float
+        Relative singular value (``s / s_max``) of the column-scaled Jacobian.
+    coefficients : dict
+        Name -> component of the unit right singular vector (column-scaled
+        coordinates); a change along it barely changes the residual.
+    names : list of str
+        Names with ``|coefficient| >= 0.1``, largest first: the parameters
+        involved.
+    """
+
+    singular_value: float
+    coefficients: dict[str, float]
+    names: list[str]
+
+    def __str__(self) -> str:
+        terms = " ".join(f"{self.coefficients[k]:+.3f}*{k}" for k in self.names)
+        return f"{terms}  (relative singular value {self.singular_value:.3g})"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form.
+
+        Returns
+        -------
+        dict
+            ``singular_value``, ``coefficients``, ``names``.
+        """
+        return {"singular_value": float(self.singular_value), "coefficients": {k: float(v) for k, v in self.coefficients.items()},
+                "names": list(self.names)}
+
+
+@dataclass
+class Identifiability:
+    """SVD analysis of the column-scaled Jacobian.
+
+    Attributes
+    ----------
+    names : list of str
+        Parameter names in column order.
+    singular_values : ndarray
+        Singular values of the column-scaled Jacobian, descending.
+    condition_number : float
+        ``s_max / s_min`` (inf when rank deficient).
+    column_scale : ndarray
+        Norms of the Jacobian's columns (the scaling removed before the SVD).
+    combinations : list of Combination
+        Directions with ``s < rtol * s_max``, weakest first.
+    rtol : float
+        The threshold used.
+    """
+
+    names: list[str]
+    singular_values: np.ndarray
+    condition_number: float
+    column_scale: np.ndarray
+    combinations: list[Combination]
+    rtol: float
+
+    @property
+    def identifiable(self) -> bool:
+        """True when no combination falls below the threshold."""
+        return not self.combinations
+
+    @property
+    def unidentifiable_names(self) -> list[str]:
+        """Names involved in any poorly determined combination, in column order."""
+        involved = {k for c in self.combinations for k in c.names}
+        return [k for k in self.names if k in involved]
+
+    def __str__(self) -> str:
+        lines = ["[[Identifiability]]",
+                 f"    condition number = {self.condition_number:.3g}",
+                 "    relative singular values = " + ", ".join(f"{v:.3g}" for v in self.singular_values / (self.singular_values[0] if self.singular_values.size and self.singular_values[0] > 0 else 1.0))]
+        if self.combinations:
+            lines.append(f"    not determined by the data (below rtol={self.rtol:g}):")
+            lines.extend(f"      {c}" for c in self.combinations)
+        else:
+            lines.append("    all parameters determined")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form.
+
+        Returns
+        -------
+        dict
+            ``names``, ``singular_values``, ``condition_number``,
+            ``column_scale``, ``combinations``, ``rtol``.
+        """
+        return {"names": list(self.names), "singular_values": [float(v) for v in self.singular_values],
+                "condition_number": float(self.condition_number), "column_scale": [float(v) for v in self.column_scale],
+                "combinations": [c.to_dict() for c in self.combinations], "rtol": float(self.rtol)}
+
+
+def identifiability(jacobian: np.ndarray, names: Sequence[str] | None = None, rtol: float = 1e-6) -> Identifiability:
+    """Name the parameter combinations a (weighted) Jacobian cannot determine.
+
+    Each column is divided by its norm first, so the answer does not depend on
+    the units of the parameters; then the right singular vectors whose
+    singular value is below ``rtol * s_max`` are the combinations the data
+    barely see. A zero column is a parameter the data do not see at all.
+
+    Parameters
+    ----------
+    jacobian : ndarray, shape (m, n)
+        Jacobian of the weighted residual (with respect to the fitted,
+        e.g. log-transformed, coordinates).
+    names : sequence of str, optional
+        Parameter names (default ``x0, x1, ...``).
+    rtol : float, optional
+        Relative singular-value threshold.
+
+    Returns
+    -------
+    Identifiability
+        Singular values, condition number and the weak combinations.
+    """
+    J = np.atleast_2d(np.asarray(jacobian, dtype=float))
+    n = J.shape[1]
+    names = [f"x{i}" for i in range(n)] if names is None else list(names)
+    if len(names) != n:
+        raise InputError(f"names has {len(names)} entries but the Jacobian has {n} columns")
+    if not np.all(np.isfinite(J)):
+        raise InputError("jacobian contains non-finite values; identifiability needs a finite Jacobian")
+    if not rtol > 0:
+        raise InputError(f"rtol = {rtol!r} must be > 0")
+    scale = np.linalg.norm(J, axis=0)
+    Js = J / np.where(scale > 0, scale, 1.0)
+    _, s, VT = np.linalg.svd(Js, full_matrices=True)
+    sv = np.zeros(n)
+    sv[: s.size] = s
+    smax = sv[0] if sv.size else 0.0
+    cond = float(smax / sv[-1]) if sv[-1] > 0 else float("inf")
+    combos = []
+    for k in range(n - 1, -1, -1):
+        rel = sv[k] / smax if smax > 0 else 0.0
+        if rel >= rtol:
+            break
+        v = VT[k]
+        v = v * (np.sign(v[np.argmax(np.abs(v))]) or 1.0)
+        order = np.argsort(-np.abs(v))
+        involved = [names[i] for i in order if abs(v[i]) >= 0.1]
+        combos.append(Combination(singular_value=float(rel), coefficients={names[i]: float(v[i]) for i in range(n)}, names=involved))
+    return Identifiability(names=names, singular_values=sv, condition_number=cond, column_scale=scale, combinations=combos, rtol=float(rtol))
