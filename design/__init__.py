@@ -1,0 +1,3 @@
+"""Device models driven by the IPMC strip, and their design tools."""
+
+from .strip import STATIC_OUTPUTS, StaticResponse, StripActuator
