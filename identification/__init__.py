@@ -6,6 +6,7 @@ and identifiability helpers, and `curve_fit` with scipy's calling convention
 and algorithmic derivatives.
 """
 
+from .data import Experiment, read_experiment, write_csv, write_hdf5, write_mat
 from .least_squares import (
     LeastSquaresResult,
     correlation,
@@ -16,6 +17,11 @@ from .least_squares import (
 )
 
 __all__ = [
+    "Experiment",
+    "read_experiment",
+    "write_csv",
+    "write_hdf5",
+    "write_mat",
     "LeastSquaresResult",
     "levenberg_marquardt",
     "solve_ipopt_gauss_newton",
