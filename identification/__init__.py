@@ -6,6 +6,7 @@ and identifiability helpers, and `curve_fit` with scipy's calling convention
 and algorithmic derivatives.
 """
 
+from .curve_fit import curve_fit
 from .data import Experiment, read_experiment, write_csv, write_hdf5, write_mat
 from .least_squares import (
     LeastSquaresResult,
@@ -17,6 +18,7 @@ from .least_squares import (
 )
 
 __all__ = [
+    "curve_fit",
     "Experiment",
     "read_experiment",
     "write_csv",
