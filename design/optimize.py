@@ -1,0 +1,542 @@
+"""Design optimisation driver: CasADi Opti + IPOPT, derivative-free comparison, verification.
+
+A device states its design problem as a `DesignProblem`: named variables with
+bounds, one objective (``sense`` "max" or "min") and inequality constraints
+``value >= bound`` ("min") or ``value <= bound`` ("max"), all computed by one
+CasADi Function ``x -> (objective, constraint values)`` through the whole
+chain voltage -> strip -> mechanism -> performance. `optimize` solves it with
+IPOPT and exact derivatives; `solve_derivative_free` solves the same problem
+with `scipy.optimize.differential_evolution` on the same Function evaluated
+numerically; `DesignResult` reports the optimum with its active constraints
+and multipliers and a re-simulation of the optimum with the dynamic model.
+
+Scaling: variables are mapped to [0, 1] between their bounds, the objective is
+divided by its value at the start, each constraint by its bound, so IPOPT sees
+O(1) quantities whatever the units. Multipliers are reported unscaled as
+``d objective / d bound`` (objective unit per constraint unit): how much the
+optimum would improve (or worsen) per unit relaxation of that bound, which is
+what limits the design; ``elasticity`` is the same as a ratio of relative changes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import casadi as ca
+import numpy as np
+
+from ipmc_opt.errors import InputError
+
+#: Scaled slack below which a constraint counts as active.
+ACTIVE_TOL = 1e-6
+#: Relative violation above which a point is infeasible.
+FEASIBILITY_TOL = 1e-6
+
+
+@dataclass
+class Variable:
+    """A design variable: name, unit, bounds and starting value (SI)."""
+
+    name: str
+    unit: str
+    lower: float
+    upper: float
+    start: float
+
+
+@dataclass
+class ConstraintSpec:
+    """A requirement ``value >= bound`` (kind "min") or ``value <= bound`` (kind "max")."""
+
+    name: str
+    unit: str
+    kind: str
+    bound: float
+
+    def violation(self, value: float) -> float:
+        """Relative violation max(0, shortfall / |bound|) (0 when satisfied)."""
+        scale = abs(self.bound) if self.bound != 0 else 1.0
+        short = (self.bound - value) if self.kind == "min" else (value - self.bound)
+        return max(0.0, short / scale)
+
+
+@dataclass
+class DesignProblem:
+    """A design optimisation problem over one CasADi Function.
+
+    Attributes
+    ----------
+    name : str
+        Problem name (for reports).
+    variables : list of Variable
+        Design variables in the order of the Function input.
+    objective_name, objective_unit, sense : str
+        Objective and whether to maximise ("max") or minimise ("min") it.
+    constraints : list of ConstraintSpec
+        Requirements, in the order of the Function's second output.
+    function : casadi.Function
+        ``x[n] -> (objective, constraint values[m])``, symbolic-capable.
+    verify : callable, optional
+        ``x -> dict`` of objective and constraint values recomputed with the
+        dynamic model (re-simulation); keys are constraint/objective names.
+    describe : callable, optional
+        ``x -> dict`` of further design figures for the report.
+    expand : bool
+        Expand the graph to SX for IPOPT (faster when the chain is pure SX).
+    hessian : str
+        "exact" or "limited-memory".
+    """
+
+    name: str
+    variables: list[Variable]
+    objective_name: str
+    objective_unit: str
+    sense: str
+    constraints: list[ConstraintSpec]
+    function: ca.Function
+    verify: Callable[[np.ndarray], dict] | None = None
+    describe: Callable[[np.ndarray], dict] | None = None
+    expand: bool = True
+    hessian: str = "exact"
+
+    def __post_init__(self) -> None:
+        if self.sense not in ("max", "min"):
+            raise InputError(f"sense = {self.sense!r}; choose 'max' or 'min'")
+        for c in self.constraints:
+            if c.kind not in ("min", "max"):
+                raise InputError(f"constraint {c.name}: kind = {c.kind!r}; choose 'min' or 'max'")
+
+    # ---- scaling ---------------------------------------------------------------------
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower bounds of the variables."""
+        return np.array([v.lower for v in self.variables], dtype=float)
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper bounds of the variables."""
+        return np.array([v.upper for v in self.variables], dtype=float)
+
+    @property
+    def start(self) -> np.ndarray:
+        """Starting point of the variables."""
+        return np.array([v.start for v in self.variables], dtype=float)
+
+    def to_x(self, z):
+        """Physical design from the scaled variables z in [0, 1] (numbers or symbols)."""
+        return self.lower + (self.upper - self.lower) * z
+
+    def to_z(self, x) -> np.ndarray:
+        """Scaled variables of a physical design."""
+        return (np.asarray(x, dtype=float) - self.lower) / (self.upper - self.lower)
+
+    def evaluate(self, x) -> tuple[float, np.ndarray]:
+        """Objective and constraint values at the physical design ``x`` (numeric)."""
+        obj, g = self.function(np.asarray(x, dtype=float))
+        return float(obj), np.asarray(g, dtype=float).ravel()
+
+    def _scales(self) -> tuple[float, np.ndarray, np.ndarray]:
+        obj0, g0 = self.evaluate(self.start)
+        s_f = abs(obj0) if obj0 != 0 and math.isfinite(obj0) else 1.0
+        sgn = np.array([1.0 if c.kind == "min" else -1.0 for c in self.constraints])
+        scale = np.array([abs(c.bound) if c.bound != 0 else max(abs(gi), 1e-300) for c, gi in zip(self.constraints, g0)])
+        return s_f, sgn, scale
+
+    def scaled_constraints(self, g, sgn: np.ndarray, scale: np.ndarray):
+        """Constraints as ``c >= 0`` (relative to each bound)."""
+        b = np.array([c.bound for c in self.constraints])
+        return sgn * (g - b) / scale
+
+
+@dataclass
+class ConstraintResult:
+    """One constraint (or variable bound) at the optimum.
+
+    ``multiplier`` is d objective / d bound [objective unit per constraint
+    unit] (zero for an inactive constraint); ``elasticity`` the relative
+    version (d objective / objective) / (d bound / bound).
+    """
+
+    name: str
+    value: float
+    bound: float
+    unit: str
+    kind: str
+    active: bool
+    multiplier: float
+    elasticity: float
+
+
+@dataclass
+class Verification:
+    """Re-simulation of a design with the dynamic model.
+
+    ``max_violation`` is the largest relative constraint violation
+    (0 = every constraint holds), ``values`` the re-simulated figures,
+    ``objective`` the re-simulated objective and ``objective_error`` its
+    relative difference from the optimiser's value.
+    """
+
+    max_violation: float
+    values: dict[str, float]
+    objective: float
+    objective_error: float
+    violations: dict[str, float]
+
+
+@dataclass
+class DerivativeFreeResult:
+    """The same problem solved by differential evolution (no derivatives)."""
+
+    method: str
+    objective: float
+    variables: dict[str, float]
+    max_violation: float
+    feasible: bool
+    evaluations: int
+    seconds: float
+    message: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-ready)."""
+        return asdict(self)
+
+
+@dataclass
+class DesignResult:
+    """Optimum of a design problem (lmfit-style report).
+
+    Attributes
+    ----------
+    problem : str
+        Problem name.
+    objective : dict
+        ``{name, value, unit, sense}``.
+    variables : dict
+        name -> ``{value, unit, lower, upper}``.
+    constraints : list of ConstraintResult
+        Requirements, then variable bounds (``<name>_min``/``<name>_max``).
+    feasible : bool
+        False when IPOPT finds the specification infeasible; then
+        ``conflicting`` names the constraints violated or binding at the
+        least-infeasible point and the values are not an optimum.
+    conflicting : list of str
+    status : str
+        IPOPT return status.
+    iterations : int
+    evaluations : int
+        Model evaluations: every objective, constraint, gradient, Jacobian and
+        Hessian call IPOPT made (``evaluation_counts`` has the breakdown).
+    evaluation_counts : dict
+    seconds : float
+        Wall time of the solve [s].
+    verified : Verification or None
+    derivative_free : DerivativeFreeResult or None
+    performance : dict
+        Further design figures at the optimum.
+    """
+
+    problem: str
+    objective: dict[str, Any]
+    variables: dict[str, dict[str, Any]]
+    constraints: list[ConstraintResult]
+    feasible: bool
+    conflicting: list[str]
+    status: str
+    iterations: int
+    evaluations: int
+    evaluation_counts: dict[str, int]
+    seconds: float
+    verified: Verification | None = None
+    derivative_free: DerivativeFreeResult | None = None
+    performance: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def x(self) -> np.ndarray:
+        """Design vector at the optimum (SI)."""
+        return np.array([v["value"] for v in self.variables.values()], dtype=float)
+
+    @property
+    def active(self) -> list[ConstraintResult]:
+        """Active constraints and bounds: what limits the design."""
+        return [c for c in self.constraints if c.active]
+
+    def comparison(self) -> dict[str, float] | None:
+        """Gradient-based against derivative-free: objective ratio and evaluation ratio."""
+        if self.derivative_free is None:
+            return None
+        df = self.derivative_free
+        ratio = self.objective["value"] / df.objective if df.objective else float("nan")
+        return {"objective_ratio": ratio, "evaluations_ratio": df.evaluations / max(self.evaluations, 1),
+                "seconds_ratio": df.seconds / max(self.seconds, 1e-12)}
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict in the layout of ``ipmc design --out`` (JSON-ready)."""
+        d = {
+            "problem": self.problem,
+            "objective": dict(self.objective),
+            "variables": {k: dict(v) for k, v in self.variables.items()},
+            "constraints": [asdict(c) for c in self.constraints],
+            "feasible": self.feasible,
+            "conflicting": list(self.conflicting),
+            "status": self.status,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "evaluation_counts": dict(self.evaluation_counts),
+            "seconds": self.seconds,
+            "verified": asdict(self.verified) if self.verified is not None else None,
+            "derivative_free": self.derivative_free.to_dict() if self.derivative_free is not None else None,
+            "comparison": self.comparison(),
+            "performance": dict(self.performance),
+        }
+        return _jsonable(d)
+
+    def to_json(self, path: str | Path | None = None, indent: int = 2) -> str:
+        """JSON text; written atomically to ``path`` when given."""
+        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
+        if path is not None:
+            write_atomic(Path(path), text + "\n")
+        return text
+
+    def __str__(self) -> str:
+        o = self.objective
+        head = "OPTIMUM" if self.feasible else "INFEASIBLE SPECIFICATION (no optimum)"
+        lines = [f"[[{self.problem} design: {head}]]",
+                 f"  objective   {o['sense']} {o['name']} = {o['value']:.6g} {o['unit']}",
+                 f"  solver      IPOPT {self.status}, {self.iterations} iterations, "
+                 f"{self.evaluations} model evaluations, {self.seconds:.3g} s"]
+        if not self.feasible:
+            lines.append(f"  conflicting {', '.join(self.conflicting)}")
+        lines.append("[[variables]]")
+        for k, v in self.variables.items():
+            lines.append(f"  {k:<22} {v['value']:.6g} {v['unit']}  (bounds {v['lower']:.4g} .. {v['upper']:.4g})")
+        lines.append("[[constraints]]   value / bound [unit]   active   d objective / d bound")
+        for c in self.constraints:
+            rel = ">=" if c.kind == "min" else "<="
+            flag = "ACTIVE" if c.active else "      "
+            mult = f"{c.multiplier:.4g} {o['unit']}/{c.unit} (elasticity {c.elasticity:.3g})" if c.active else ""
+            lines.append(f"  {c.name:<22} {c.value:.6g} {rel} {c.bound:.6g} {c.unit:<4} {flag} {mult}")
+        if self.verified is not None:
+            lines.append(f"[[re-simulation]] max violation {self.verified.max_violation:.3g}, objective "
+                         f"{self.verified.objective:.6g} {o['unit']} (rel. diff {self.verified.objective_error:.2g})")
+        if self.derivative_free is not None:
+            df = self.derivative_free
+            cmp = self.comparison()
+            lines.append(f"[[derivative-free: {df.method}]] objective {df.objective:.6g} {o['unit']}, "
+                         f"{df.evaluations} evaluations, {df.seconds:.3g} s, max violation {df.max_violation:.2g}")
+            lines.append(f"  gradient/derivative-free objective ratio {cmp['objective_ratio']:.6f}; "
+                         f"{cmp['evaluations_ratio']:.1f}x fewer evaluations")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------
+# Gradient-based solve
+# ---------------------------------------------------------------------------------
+def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bool = False,
+             tol: float = 1e-10, max_iter: int = 500, seed: int = 0, print_level: int = 0) -> DesignResult:
+    """Solve ``problem`` with CasADi Opti + IPOPT (exact first and second derivatives).
+
+    Parameters
+    ----------
+    problem : DesignProblem
+    verify : bool
+        Re-simulate the optimum with the dynamic model (``problem.verify``).
+    derivative_free : bool
+        Also solve with `solve_derivative_free` for comparison.
+    tol, max_iter : float, int
+        IPOPT tolerance and iteration limit.
+    seed : int
+        Seed of the derivative-free search.
+    print_level : int
+        IPOPT print level (0 silent).
+
+    Returns
+    -------
+    DesignResult
+        ``feasible`` is False (and ``conflicting`` names the constraints) if
+        IPOPT reports the specification infeasible or ends with a violation.
+    """
+    s_f, sgn, scale = problem._scales()
+    nv = len(problem.variables)
+    opti = ca.Opti()
+    z = opti.variable(nv)
+    x = problem.to_x(z)
+    obj, g = problem.function(x)
+    sigma = -1.0 if problem.sense == "max" else 1.0
+    opti.minimize(sigma * obj / s_f)
+    b = np.array([c.bound for c in problem.constraints])
+    c_expr = sgn * (g - b) / scale
+    con = c_expr >= 0
+    opti.subject_to(con)
+    z_lo, z_hi = z >= 0, z <= 1
+    opti.subject_to(z_lo)
+    opti.subject_to(z_hi)
+    opti.set_initial(z, problem.to_z(problem.start))
+    ipopt = {"print_level": print_level, "tol": tol, "max_iter": max_iter, "sb": "yes",
+             "hessian_approximation": problem.hessian}
+    opti.solver("ipopt", {"expand": problem.expand, "print_time": False}, ipopt)
+    t0 = time.perf_counter()
+    sol = opti.solve_limited()
+    seconds = time.perf_counter() - t0
+    stats = opti.stats()
+    zv = np.clip(np.asarray(sol.value(z), dtype=float).ravel(), 0.0, 1.0)
+    lam_c = np.atleast_1d(np.asarray(sol.value(opti.dual(con)), dtype=float)).ravel()
+    mu_lo = np.atleast_1d(np.asarray(sol.value(opti.dual(z_lo)), dtype=float)).ravel()
+    mu_hi = np.atleast_1d(np.asarray(sol.value(opti.dual(z_hi)), dtype=float)).ravel()
+    xv = problem.to_x(zv)
+    objv, gv = problem.evaluate(xv)
+    cv = problem.scaled_constraints(gv, sgn, scale)
+
+    rows: list[ConstraintResult] = []
+    for i, c in enumerate(problem.constraints):
+        active = bool(cv[i] < ACTIVE_TOL)
+        # Opti's multiplier mu >= 0 of "c >= delta" is dJ/d(delta); delta = sgn (bound shift) / scale.
+        mult = sigma * s_f * lam_c[i] * sgn[i] / scale[i] if active else 0.0
+        rows.append(ConstraintResult(c.name, float(gv[i]), float(c.bound), c.unit, c.kind, active, float(mult),
+                                     _elasticity(mult, c.bound, objv)))
+    width = problem.upper - problem.lower
+    for i, v in enumerate(problem.variables):
+        for kind, bound, slack, mu in (("min", v.lower, zv[i], mu_lo[i]), ("max", v.upper, 1 - zv[i], -mu_hi[i])):
+            active = bool(slack < ACTIVE_TOL)
+            mult = sigma * s_f * mu / width[i] if active else 0.0
+            rows.append(ConstraintResult(f"{v.name}_{kind}", float(xv[i]), float(bound), v.unit, kind, active,
+                                         float(mult), _elasticity(mult, bound, objv)))
+
+    status = str(stats.get("return_status", "unknown"))
+    violations = {c.name: c.violation(gv[i]) for i, c in enumerate(problem.constraints)}
+    worst = max(violations.values(), default=0.0)
+    infeasible_status = status in ("Infeasible_Problem_Detected", "Restoration_Failed",
+                                   "Error_In_Step_Computation", "Not_Enough_Degrees_Of_Freedom")
+    feasible = worst <= FEASIBILITY_TOL and not infeasible_status
+    conflicting: list[str] = []
+    if not feasible:
+        conflicting = [n for n, v in violations.items() if v > FEASIBILITY_TOL]
+        conflicting += [r.name for r in rows if r.active and r.name not in conflicting]
+    counts = {k[len("n_call_"):]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")}
+    result = DesignResult(
+        problem=problem.name,
+        objective={"name": problem.objective_name, "value": objv, "unit": problem.objective_unit, "sense": problem.sense},
+        variables={v.name: {"value": float(xv[i]), "unit": v.unit, "lower": v.lower, "upper": v.upper}
+                   for i, v in enumerate(problem.variables)},
+        constraints=rows, feasible=bool(feasible), conflicting=conflicting, status=status,
+        iterations=int(stats.get("iter_count", -1)), evaluations=int(sum(counts.values())),
+        evaluation_counts=counts, seconds=float(seconds),
+        performance=problem.describe(xv) if problem.describe is not None else {},
+    )
+    if verify and feasible and problem.verify is not None:
+        result.verified = verify_design(problem, xv, objv)
+    if derivative_free:
+        result.derivative_free = solve_derivative_free(problem, seed=seed)
+    return result
+
+
+def _elasticity(mult: float, bound: float, obj: float) -> float:
+    return float(mult * bound / obj) if obj and mult else 0.0
+
+
+def verify_design(problem: DesignProblem, x: np.ndarray, objective: float) -> Verification:
+    """Re-evaluate every constraint of ``problem`` at ``x`` with ``problem.verify`` (re-simulation)."""
+    if problem.verify is None:
+        raise InputError(f"problem {problem.name} has no verification (re-simulation) function")
+    values = {k: float(v) for k, v in problem.verify(np.asarray(x, dtype=float)).items()}
+    missing = [c.name for c in problem.constraints if c.name not in values]
+    if missing or problem.objective_name not in values:
+        raise InputError(f"verification of {problem.name} lacks {', '.join(missing + [problem.objective_name])}")
+    violations = {c.name: c.violation(values[c.name]) for c in problem.constraints}
+    obj = values[problem.objective_name]
+    err = abs(obj - objective) / abs(objective) if objective else abs(obj)
+    return Verification(max_violation=max(violations.values(), default=0.0), values=values, objective=obj,
+                        objective_error=float(err), violations=violations)
+
+
+# ---------------------------------------------------------------------------------
+# Derivative-free solve
+# ---------------------------------------------------------------------------------
+def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int = 15, maxiter: int = 1000,
+                          tol: float = 1e-8, polish: bool = True) -> DerivativeFreeResult:
+    """Solve ``problem`` with `scipy.optimize.differential_evolution` (no exact derivatives).
+
+    Same Function, same scaling; constraints as a ``NonlinearConstraint``
+    (DE's feasibility rules), then DE's own polish (trust-constr with finite
+    differences). ``evaluations`` counts distinct model evaluations (each
+    yields the objective and every constraint), polish included.
+    """
+    from scipy.optimize import NonlinearConstraint, differential_evolution
+
+    s_f, sgn, scale = problem._scales()
+    sigma = -1.0 if problem.sense == "max" else 1.0
+    numeric = problem.function
+    cache: OrderedDict[bytes, tuple[float, np.ndarray]] = OrderedDict()
+    count = [0]
+
+    def model(z):
+        z = np.asarray(z, dtype=float)
+        key = z.tobytes()
+        hit = cache.get(key)
+        if hit is None:
+            count[0] += 1
+            obj, g = numeric(problem.to_x(z))
+            hit = (float(obj), np.asarray(g, dtype=float).ravel())
+            cache[key] = hit
+            if len(cache) > 4096:
+                cache.popitem(last=False)
+        return hit
+
+    def objective(z):
+        obj = model(z)[0]
+        return sigma * obj / s_f if math.isfinite(obj) else 1e10
+
+    def constraints(z):
+        g = model(z)[1]
+        return problem.scaled_constraints(g, sgn, scale)
+
+    t0 = time.perf_counter()
+    res = differential_evolution(objective, bounds=[(0.0, 1.0)] * len(problem.variables),
+                                 constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=seed,
+                                 popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol")
+    seconds = time.perf_counter() - t0
+    z = np.clip(res.x, 0, 1)
+    xv = problem.to_x(z)
+    objv, gv = problem.evaluate(xv)
+    worst = max((c.violation(gv[i]) for i, c in enumerate(problem.constraints)), default=0.0)
+    return DerivativeFreeResult(method="scipy.optimize.differential_evolution", objective=objv,
+                                variables={v.name: float(xv[i]) for i, v in enumerate(problem.variables)},
+                                max_violation=float(worst), feasible=bool(worst <= FEASIBILITY_TOL),
+                                evaluations=int(count[0]), seconds=float(seconds), message=str(res.message))
+
+
+# ---------------------------------------------------------------------------------
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and `os.replace`."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
