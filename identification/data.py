@@ -277,7 +277,8 @@ def _build(source: str, columns: dict[str, np.ndarray], meta: dict[str, Any], wh
         check_time_and_input(t, u)
     except InputError as exc:
         k = _sample_of_message(str(exc))
-        msg = str(exc).replace("t is not", "time is not").replace("t[", "time[")
+        msg = re.sub(r"np\.float64\(([^)]*)\)", r"\1", str(exc))
+        msg = re.sub(r"\bt\[", "time[", msg).replace("t is not", "time is not").replace("t must be", "time must be")
         raise InputError(f"{where.row(k)}: {msg}") from None
     return Experiment(geometry=geometry, t=t, voltage=u, channels=outputs, metadata=rest, source=source)
 
