@@ -1,0 +1,169 @@
+"""The closed loop (plant model + controller) as one CasADi graph.
+
+One closed-loop sample reads the plant output from the state, adds the
+measurement noise/disturbance ``v_k``, lets the controller choose ``u_k`` from
+``(r_k, y_k)``, limits it to the actuator range, adds an input disturbance
+and advances the plant. The sample is an expanded SX function repeated over
+the reference with ``mapaccum``; the controller parameters ``rho`` and the
+plant data ``theta`` are inputs, so one graph per structure serves every
+iteration, and the exact sensitivities dy/drho, du/drho (forward AD) give the
+algorithmic IFT gradient and Gauss-Newton matrix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ipmc_opt import InputError
+
+from .controllers import Controller
+from .plants import PlantModel, check_reference
+
+__all__ = ["ClosedLoop", "ClosedLoopResult", "closed_loop"]
+
+_GRAPH_CACHE: dict = {}
+
+
+@dataclass
+class ClosedLoopResult:
+    """Simulated closed loop and (optionally) its exact sensitivities.
+
+    Attributes
+    ----------
+    y, u : ndarray
+        Measured output (incl. the given v) and controller output, length N.
+    dy, du : ndarray or None
+        dy/drho and du/drho, shape (N, n_rho).
+    """
+
+    y: np.ndarray
+    u: np.ndarray
+    dy: np.ndarray | None = None
+    du: np.ndarray | None = None
+
+
+def _build(pm: PlantModel, ctrl: Controller, n: int):
+    upd = ctrl.casadi_update()
+    nxp = pm.step.size1_in(0)
+    nxc = upd.size1_in(0)
+    nth = pm.step.size1_in(2)
+    nrho = upd.size1_in(3)
+    X = ca.SX.sym("X", nxp + nxc)
+    w = ca.SX.sym("w", 3)  # r_k, v_k (output noise), d_k (input disturbance)
+    rho = ca.SX.sym("rho", nrho)
+    th = ca.SX.sym("theta", nth)
+    xp, xc = X[:nxp], X[nxp:]
+    y = pm.output(xp, th) + w[1]
+    xc_next, u = upd(xc, w[0], y, rho)
+    ua = u
+    if pm.input_limit is not None:
+        ua = ca.fmin(ca.fmax(u, -pm.input_limit), pm.input_limit)
+    xp_next = pm.step(xp, ua + w[2], th)
+    f = ca.Function("cl_step", [X, w, rho, th], [ca.vertcat(xp_next, xc_next), ca.vertcat(y, u)])
+    acc = f.mapaccum("cl_record", n)
+    Wm = ca.MX.sym("W", 3, n)
+    rm = ca.MX.sym("rho", nrho)
+    tm = ca.MX.sym("theta", nth)
+    x0 = ca.MX.sym("x0", nxp + nxc)
+    _, Y = acc(x0, Wm, rm, tm)
+    sim = ca.Function("cl_sim", [rm, Wm, tm, x0], [Y], ["rho", "w", "theta", "x0"], ["yu"])
+    yu = ca.vec(Y.T)  # [y_0..y_{N-1}, u_0..u_{N-1}]
+    jac = ca.Function("cl_jac", [rm, Wm, tm, x0], [yu, ca.jacobian(yu, rm)], ["rho", "w", "theta", "x0"],
+                      ["yu", "dyu_drho"])
+    return sim, jac, nxc
+
+
+class ClosedLoop:
+    """CasADi closed loop of a plant model and a controller structure over N samples.
+
+    Parameters
+    ----------
+    plant_model : PlantModel
+        From ``plant.closed_loop_model()``.
+    controller : Controller
+        Fixes the controller structure (its parameters are an input).
+    n_samples : int
+        Record length N.
+    """
+
+    def __init__(self, plant_model: PlantModel, controller: Controller, n_samples: int) -> None:
+        if not isinstance(n_samples, (int, np.integer)) or n_samples < 2:
+            raise InputError(f"n_samples = {n_samples!r}; the record needs at least 2 samples")
+        self.plant_model = plant_model
+        self.controller = controller
+        self.n = int(n_samples)
+        key = (plant_model.key, plant_model.input_limit, type(controller), controller._structure_key(),
+               controller.state_size, self.n)
+        if key not in _GRAPH_CACHE:
+            _GRAPH_CACHE[key] = _build(plant_model, controller, self.n)
+        self._sim, self._jac, self._nxc = _GRAPH_CACHE[key]
+
+    def _inputs(self, reference, v, d):
+        r = check_reference(reference)
+        if r.size != self.n:
+            raise InputError(f"reference has {r.size} samples; this closed loop was built for {self.n}")
+        W = np.zeros((3, self.n))
+        W[0] = r
+        for i, (name, s) in enumerate((("v", v), ("d", d)), start=1):
+            if s is not None:
+                s = np.asarray(s, dtype=float).ravel()
+                if s.size < self.n or not np.all(np.isfinite(s[:self.n])):
+                    raise InputError(f"{name} must hold at least {self.n} finite samples")
+                W[i] = s[:self.n]
+        x0 = np.concatenate([self.plant_model.x0, np.zeros(self._nxc)])
+        return W, x0
+
+    def simulate(self, rho, reference, v=None, d=None, sensitivities: bool = False,
+                 theta: np.ndarray | None = None) -> ClosedLoopResult:
+        """Simulate the loop from rest.
+
+        Parameters
+        ----------
+        rho : array_like
+            Controller parameters.
+        reference : array_like
+            Reference, N samples.
+        v, d : array_like, optional
+            Additive output noise/disturbance and input disturbance (default 0).
+        sensitivities : bool, optional
+            Also return dy/drho and du/drho (exact, forward AD).
+        theta : ndarray, optional
+            Plant data (default: the plant model's).
+
+        Returns
+        -------
+        ClosedLoopResult
+        """
+        W, x0 = self._inputs(reference, v, d)
+        th = self.plant_model.theta if theta is None else np.asarray(theta, float)
+        rho = np.asarray(rho, dtype=float).ravel()
+        if sensitivities:
+            yu, J = self._jac(rho, W, th, x0)
+            yu = np.asarray(yu).ravel()
+            J = np.asarray(J)
+            return ClosedLoopResult(y=yu[:self.n], u=yu[self.n:], dy=J[:self.n], du=J[self.n:])
+        Y = np.asarray(self._sim(rho, W, th, x0))
+        return ClosedLoopResult(y=Y[0], u=Y[1])
+
+
+def closed_loop(plant, controller: Controller, n_samples: int) -> ClosedLoop:
+    """`ClosedLoop` of a plant that provides ``closed_loop_model()``.
+
+    Parameters
+    ----------
+    plant : DiscretePlant, IPMCPlant or compatible
+        Its CasADi model is used (noise-free).
+    controller : Controller
+    n_samples : int
+
+    Returns
+    -------
+    ClosedLoop
+    """
+    if not hasattr(plant, "closed_loop_model"):
+        raise InputError(f"{type(plant).__name__} has no closed_loop_model(); the algorithmic route needs a "
+                         "plant model (DiscretePlant, IPMCPlant) - pass it as model=")
+    return ClosedLoop(plant.closed_loop_model(), controller, n_samples)
