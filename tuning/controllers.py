@@ -514,7 +514,7 @@ class PI(Controller):
         super().__init__([kp, ki], dt)
 
     def _structure_key(self):
-        return ()
+        return (self.dt,)
 
     def _numerators(self, rho):
         kp, ki = rho
