@@ -24,7 +24,7 @@ import scipy.linalg
 
 from ipmc_opt import InputError
 
-from .least_squares import LeastSquaresResult, covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton
+from .least_squares import _as_bounds, covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton
 
 __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
 
@@ -249,6 +249,14 @@ def curve_fit(
             raise InputError(f"sigma has shape {s.shape}; it must be ({n_points},) or ({n_points}, {n_points})")
 
     fun_model = model_function(f, n, x2.shape[0], n_points)
+
+    lo, hi = _as_bounds(bounds, n)
+    y0, J0 = (np.asarray(v) for v in fun_model(x2, np.clip(p0, lo, hi)))
+    bad = np.flatnonzero(~np.isfinite(y0.ravel()))
+    if bad.size or not np.all(np.isfinite(J0)):
+        k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])
+        raise InputError(f"f(xdata, *p0) or its derivative is not finite at data point {k} (p0 = {list(p0)}); choose a p0 where the "
+                         "model is defined, and write f with casadi operations (float() or math.* of a symbol gives NaN or fails)")
 
     max_iterations = int(kwargs.pop("max_iterations", kwargs.pop("maxfev", 200 * (n + 1) if method != "ipopt" else 500)))
     if method == "ipopt":
