@@ -287,8 +287,10 @@ def curve_fit(
         if unknown:
             raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iterations (maxfev)")
 
+        x_dm = ca.DM(x2)  # converted once, not on every evaluation
+
         def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            yy, jj = fun_model(x2, pv)
+            yy, jj = fun_model(x_dm, pv)
             return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
 
         # Tolerances near machine precision: the exact Jacobian lets the solver run

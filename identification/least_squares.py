@@ -177,11 +177,19 @@ def _call(fun: Callable, x: np.ndarray, m: int | None, n: int) -> tuple[np.ndarr
     return r, J
 
 
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _colnorms(J: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->j", J, J))
+
+
 def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
-    rnorm = float(np.linalg.norm(r))
-    if rnorm == 0.0 or not np.any(free):
+    rnorm = _norm(r)
+    if rnorm == 0.0 or not free.any():
         return 0.0
-    cn = np.linalg.norm(J[:, free], axis=0)
+    cn = _colnorms(J[:, free])
     g = np.abs(J[:, free].T @ r)
     with np.errstate(invalid="ignore", divide="ignore"):
         cos = np.where(cn > 0, g / (cn * rnorm), 0.0)
@@ -280,7 +288,7 @@ def levenberg_marquardt(
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
         return done("failed", "the residual or Jacobian is not finite at the start", 0, zero_active)
     cost = 0.5 * float(r @ r)
-    colnorm = np.linalg.norm(J, axis=0)
+    colnorm = _colnorms(J)
     if not fixed_scale:
         D = np.where(colnorm > 0, colnorm, 1.0)
     lam = float(damping) * float(np.max((colnorm / D) ** 2)) if np.any(colnorm > 0) else float(damping)
@@ -302,14 +310,19 @@ def levenberg_marquardt(
             return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
         if not np.any(free):
             return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
-        colnorm = np.linalg.norm(J, axis=0)
+        colnorm = _colnorms(J)
         if not fixed_scale:
             D = np.maximum(D, colnorm)
         Jf = J[:, free] / D[free]
         nf = int(free.sum())
+        # One orthogonal factorisation per linearisation; each damping trial then
+        # solves only the small stacked system [R; sqrt(lam) I] (as MINPACK's qrsolv).
+        Q, R = np.linalg.qr(Jf)
+        qtr = Q.T @ r
+        eye, zeros = np.eye(nf), np.zeros(nf)
         while True:
-            A = np.vstack([Jf, math.sqrt(lam) * np.eye(nf)])
-            b = np.concatenate([-r, np.zeros(nf)])
+            A = np.vstack([R, math.sqrt(lam) * eye])
+            b = np.concatenate([-qtr, zeros])
             try:
                 q = np.linalg.lstsq(A, b, rcond=None)[0]
             except np.linalg.LinAlgError:
@@ -318,16 +331,18 @@ def levenberg_marquardt(
             p[free] = q / D[free]
             x_new = np.clip(x + p, lo, hi)
             step = x_new - x
-            lin = r + J @ step
-            pred = cost - 0.5 * float(lin @ lin)
-            dnorm = float(np.linalg.norm(D * step))
-            xnorm = float(np.linalg.norm(D * x))
+            Js = J @ step
+            # Predicted reduction written without the cancellation of cost - 0.5||r + Js||^2.
+            pred = -float(r @ Js) - 0.5 * float(Js @ Js)
+            dnorm = _norm(D * step)
+            xnorm = _norm(D * x)
             if dnorm <= xtol * (xtol + xnorm):
                 return done("converged", f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", iteration, active)
             r_new, J_new = _call(fun, x_new, m, n)
             nfev += 1
-            if np.all(np.isfinite(r_new)) and np.all(np.isfinite(J_new)):
+            with np.errstate(over="ignore", invalid="ignore"):
                 cost_new = 0.5 * float(r_new @ r_new)
+            if math.isfinite(cost_new) and np.isfinite(J_new).all():
                 actred = cost - cost_new
             else:
                 cost_new, actred = float("inf"), -float("inf")

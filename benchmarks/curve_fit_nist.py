@@ -1,0 +1,108 @@
+"""NIST StRD nonlinear regression: certified digits and time, identification.curve_fit vs scipy.
+
+For every problem in ``../shared/data/nist`` and both certified starts, fits with
+``identification.curve_fit`` (exact CasADi Jacobian, scaled Levenberg-Marquardt)
+and with ``scipy.optimize.curve_fit(method="lm")`` (MINPACK with
+finite-difference Jacobian, default tolerances), and prints the smallest number
+of significant digits shared with the certified values (LRE) and the time of
+each (best of ``--repeat`` runs, after a first call that traces the CasADi
+model; the one-off trace time is printed separately).
+
+Two diagnostic columns separate the causes of scipy's lost digits: scipy's
+MINPACK with tight tolerances (``xtol=ftol=1e-15``) but still finite
+differences, and with tight tolerances and our exact Jacobian (``Dfun``).
+
+Run: ``python benchmarks/curve_fit_nist.py [--repeat 5] [--data DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy.optimize
+
+from identification.curve_fit import curve_fit
+from identification.curve_fit import model_function
+from identification.nist import load_problems, min_lre
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nist"
+
+
+def _best_time(fn, repeat: int) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        try:
+            out = fn()
+        except RuntimeError as exc:
+            out = exc
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _digits(out, certified) -> float:
+    if isinstance(out, Exception):
+        return 0.0
+    return min_lre(out[0], certified)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the digits table and time ratios; return 0."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with the NIST .dat files")
+    ap.add_argument("--repeat", type=int, default=5, help="timing repeats (best of)")
+    args = ap.parse_args(argv)
+    problems = load_problems(args.data)
+    if not problems:
+        print(f"no NIST problems found in {args.data}")
+        return 1
+    warnings.simplefilter("ignore")
+    head = (f"{'problem':10s} {'start':>5s} | {'ours':>5s} {'scipy':>5s} | {'t_ours[ms]':>10s} {'t_scipy[ms]':>11s} {'ratio':>6s} | "
+            f"{'iters':>5s} {'trace[ms]':>9s} | {'sp_tight':>8s} {'sp_exactJ':>9s}")
+    print(head)
+    print("-" * len(head))
+    ratios, rows = [], []
+    for p in problems:
+        f, fn = p.model("casadi"), p.model("numpy")
+        k = 1 if p.x.ndim == 1 else p.x.shape[0]
+        t0 = time.perf_counter()
+        fun = model_function(f, p.n_parameters, k, p.y.size)
+        trace = time.perf_counter() - t0
+        X = np.atleast_2d(p.x)
+
+        def jac(xd, *b):
+            return np.asarray(fun(X, np.array(b))[1])
+
+        for s in (0, 1):
+            b0 = p.starts[s]
+            t_ours, ours = _best_time(lambda: curve_fit(f, p.x, p.response, b0, full_output=True), args.repeat)
+            t_sp, sp = _best_time(lambda: scipy.optimize.curve_fit(fn, p.x, p.response, b0, method="lm"), args.repeat)
+            _, tight = _best_time(lambda: scipy.optimize.curve_fit(fn, p.x, p.response, b0, method="lm", xtol=1e-15, ftol=1e-15,
+                                                                   maxfev=100000), 1)
+            _, exact = _best_time(lambda: scipy.optimize.curve_fit(fn, p.x, p.response, b0, method="lm", xtol=1e-15, ftol=1e-15,
+                                                                   maxfev=100000, jac=jac), 1)
+            d_ours, d_sp = _digits(ours, p.certified), _digits(sp, p.certified)
+            iters = ours[2]["result"].iterations if not isinstance(ours, Exception) else -1
+            ratios.append(t_ours / t_sp)
+            rows.append((p.name, s + 1, d_ours, d_sp))
+            print(f"{p.name:10s} {s + 1:5d} | {d_ours:5.2f} {d_sp:5.2f} | {1e3 * t_ours:10.3f} {1e3 * t_sp:11.3f} {t_ours / t_sp:6.2f} | "
+                  f"{iters:5d} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f}")
+    ours_ge6 = sum(d >= 6 for _, _, d, _ in rows)
+    sp_ge6 = sum(d >= 6 for _, _, _, d in rows)
+    target = all(d_o >= 6 for _, _, d_o, d_s in rows if d_s >= 6)
+    fewer = [(n, s, d_o, d_s) for n, s, d_o, d_s in rows if d_o < d_s]
+    print("-" * len(head))
+    print(f"cases: {len(rows)}; >= 6 digits: ours {ours_ge6}, scipy {sp_ge6}; target (ours >= 6 wherever scipy >= 6): {'met' if target else 'NOT met'}")
+    print(f"median digits: ours {np.median([r[2] for r in rows]):.2f}, scipy {np.median([r[3] for r in rows]):.2f}")
+    print(f"time ratio ours/scipy (per fit, model traced): median {np.median(ratios):.2f}, range {min(ratios):.2f}..{max(ratios):.2f}")
+    if fewer:
+        print("ours fewer digits than scipy: " + ", ".join(f"{n} start {s} ({d_o:.2f} vs {d_s:.2f})" for n, s, d_o, d_s in fewer))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
