@@ -1,0 +1,336 @@
+"""The book's control cases on the virtual rig, one module per device.
+
+Every case builds a `tuning.rig.VirtualRig` (the IPMC strip model with a
+perturbed, drying strip and sensor noise) with the device's mechanics, tunes
+its controller by IFT and returns a `CaseResult`: initial and final
+criterion, plant experiments used, stability and saturation flags, the final
+controller and case-specific comparisons. ``size="ci"`` keeps each case to
+well under a minute (short records, few iterations, 6-8 strip segments);
+``size="full"`` runs the longer version.
+
+=============  ================================================================
+case           what it shows
+=============  ================================================================
+position       tip-position PID, step + sinusoid tracking, classical IFT
+finger         rotary finger joint: PID tuned at several amplitudes, cvxpy gain
+               schedule K(amplitude) against the best single PID
+pump           micropump membrane: online IFT over consecutive periods of the
+               0.1 Hz / 0.05 Hz, 100 um / 300 um references on a drying strip
+manipulator    2-DOF PID tuned for disturbance rejection, then set point,
+               against a 1-DOF PID tuned on the same criterion
+surgical       cutting-force PI with a gain schedule over the commanded force
+=============  ================================================================
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ipmc_opt import InputError
+
+__all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary"]
+
+#: Case name -> (module, one-line description).
+CASES = {
+    "position": ("tuning.cases.position", "IPMC tip-position PID: step and sinusoid tracking, classical IFT"),
+    "finger": ("tuning.cases.finger", "rotary finger joint: gain-scheduled PID (cvxpy) vs the best single PID"),
+    "pump": ("tuning.cases.pump", "micropump membrane: online IFT on periodic references, drying strip"),
+    "manipulator": ("tuning.cases.manipulator", "micromanipulator axis: 2-DOF PID (DR then SP) vs 1-DOF"),
+    "surgical": ("tuning.cases.surgical", "cutting tool: gain-scheduled PI force control against tissue"),
+}
+#: Problem sizes every case accepts.
+SIZES = ("ci", "full")
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    return v
+
+
+@dataclass
+class CaseResult:
+    """Outcome of one control case.
+
+    Attributes
+    ----------
+    case, size : str
+        Case name and problem size.
+    seed : int
+        Seed of the rig (strip perturbation and noise).
+    criterion_initial, criterion_final : float
+        Criterion J of the starting and of the tuned controller, as measured on
+        the rig in the tuner's first and final normal experiments (for cases
+        with several tuning runs: their sum, see ``details``).
+    experiments : int
+        Plant (rig) experiments the tuning used.
+    closed_loop_stable : bool
+        The tuned controller gives a stable loop on the nominal model.
+    rejected_iterations, unstable_iterations : int
+        Iterations whose proposed step the safeguards rejected (any reason) /
+        rejected because the loop would be unstable on the model.
+    saturated : bool
+        Some tuning experiment hit the +-3 V drive limit (the IFT identities
+        then do not hold; such iterations are flagged).
+    saturated_iterations : list of int
+        Iterations with the ``saturated`` flag.
+    controller_initial, controller_final : dict
+        Controller descriptions (`Controller.to_dict`).
+    history : list of dict
+        Per iteration: criterion, parameters, experiments so far, flags.
+    details : dict
+        Case-specific numbers (comparisons, schedules, per-amplitude criteria).
+    units : dict
+        Units of the controlled output and the criterion.
+    seconds : float
+        Wall time of the case [s].
+    traces : dict
+        Time records for figures (not serialised): panel title -> dict with
+        ``t`` and labelled series.
+    """
+
+    case: str
+    size: str
+    seed: int
+    criterion_initial: float
+    criterion_final: float
+    experiments: int
+    closed_loop_stable: bool
+    rejected_iterations: int
+    unstable_iterations: int
+    saturated: bool
+    saturated_iterations: list
+    controller_initial: dict
+    controller_final: dict
+    history: list
+    details: dict = field(default_factory=dict)
+    units: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    traces: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def improvement(self) -> float:
+        """Improvement ratio J_initial / J_final (> 1: better)."""
+        return self.criterion_initial / self.criterion_final if self.criterion_final > 0 else math.inf
+
+    @property
+    def stable(self) -> bool:
+        """Stable on the model and no iteration rejected as unstable."""
+        return bool(self.closed_loop_stable and self.unstable_iterations == 0)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (traces excluded)."""
+        return _jsonable({
+            "case": self.case, "size": self.size, "seed": self.seed,
+            "description": CASES[self.case][1] if self.case in CASES else "",
+            "criterion": {"initial": self.criterion_initial, "final": self.criterion_final,
+                          "improvement_ratio": self.improvement, "unit": self.units.get("criterion", "")},
+            "experiments": self.experiments,
+            "stability": {"closed_loop_stable_on_model": self.closed_loop_stable,
+                          "rejected_iterations": self.rejected_iterations,
+                          "unstable_iterations": self.unstable_iterations,
+                          "no_rejected_or_unstable_iterations": self.rejected_iterations == 0
+                          and self.unstable_iterations == 0},
+            "saturation": {"any": self.saturated, "iterations": self.saturated_iterations},
+            "controller": {"initial": self.controller_initial, "final": self.controller_final},
+            "units": self.units,
+            "details": self.details,
+            "history": self.history,
+            "seconds": self.seconds,
+        })
+
+    def to_json(self, indent: int = 2) -> str:
+        """`to_dict` as a JSON string."""
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def __str__(self) -> str:
+        fin = self.controller_final.get("parameters", {})
+        lines = [f"case {self.case} ({self.size}, seed {self.seed}): {CASES.get(self.case, ('', ''))[1]}",
+                 f"  criterion   {self.criterion_initial:.4g} -> {self.criterion_final:.4g} "
+                 f"(x{self.improvement:.3g} better) {self.units.get('criterion', '')}",
+                 f"  experiments {self.experiments}; stable on model: {self.closed_loop_stable}; rejected steps: "
+                 f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
+                 "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items()),
+                 f"  {self.seconds:.1f} s"]
+        return "\n".join(lines)
+
+
+def tuner_summary(tuner, model) -> dict:
+    """Criterion, experiments, stability and saturation numbers of a fitted `IFTTuner`.
+
+    Parameters
+    ----------
+    tuner : IFTTuner
+        Fitted tuner.
+    model : object with ``is_closed_loop_stable``
+        The nominal model the final controller is checked on.
+
+    Returns
+    -------
+    dict
+        Keys ``criterion_initial``, ``criterion_final``, ``experiments``,
+        ``closed_loop_stable``, ``rejected_iterations``, ``unstable_iterations``,
+        ``saturated``, ``saturated_iterations``, ``controller_initial``,
+        ``controller_final``, ``history`` (the `CaseResult` fields).
+    """
+    hist = tuner.history_
+    rejected = [h.iteration for h in hist if any(f.startswith("rejected") or f == "step_rejected" for f in h.flags)]
+    unstable = [h.iteration for h in hist if "rejected_unstable" in h.flags]
+    sat = [h.iteration for h in hist if "saturated" in h.flags]
+    names = tuner.controller.parameter_names
+    return {
+        "criterion_initial": float(tuner.initial_criterion_),
+        "criterion_final": float(tuner.criterion_),
+        "experiments": int(tuner.experiments_),
+        "closed_loop_stable": bool(model.is_closed_loop_stable(tuner.controller_)),
+        "rejected_iterations": len(rejected),
+        "unstable_iterations": len(unstable),
+        "saturated": bool(sat),
+        "saturated_iterations": sat,
+        "controller_initial": tuner.controller.to_dict(),
+        "controller_final": tuner.controller_.to_dict(),
+        "history": [{"iteration": h.iteration, "criterion": h.criterion,
+                     "parameters": dict(zip(names, np.asarray(h.parameters, float).tolist())),
+                     "experiments_total": h.experiments_total, "gamma": h.gamma, "flags": list(h.flags)}
+                    for h in hist],
+    }
+
+
+def _module(name: str):
+    if name not in CASES:
+        raise InputError(f"unknown case {name!r}; choose one of {', '.join(CASES)}")
+    return importlib.import_module(CASES[name][0])
+
+
+def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
+    """Run one control case.
+
+    Parameters
+    ----------
+    name : str
+        One of `CASES`.
+    size : {"ci", "full"}, optional
+        Problem size (default "ci": under a minute).
+    seed : int, optional
+        Seed of the rig's strip perturbation and noise (default 0).
+
+    Returns
+    -------
+    CaseResult
+    """
+    if size not in SIZES:
+        raise InputError(f"size = {size!r}; choose one of {', '.join(SIZES)}")
+    try:
+        seed = int(seed)
+    except (TypeError, ValueError):
+        raise InputError(f"seed = {seed!r} must be an integer") from None
+    if seed < 0:
+        raise InputError(f"seed = {seed} must be >= 0")
+    mod = _module(name)
+    t0 = time.perf_counter()
+    res = mod.run(size=size, seed=seed)
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
+    """Figure of a case: its time traces and the criterion over the iterations.
+
+    Parameters
+    ----------
+    result : CaseResult
+        A result with traces (from `run_case`).
+    path : path-like
+        Output image (PNG, PDF, SVG: by extension), written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = list(result.traces.items())
+    n = len(panels) + 1
+    ncol = 2 if n > 2 else 1
+    nrow = math.ceil(n / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 2.8 * nrow), squeeze=False)
+    axes = axes.ravel()
+    for ax, (title, panel) in zip(axes, panels):
+        x = panel.get("t")
+        for label, series in panel["series"].items():
+            style = "--" if label.startswith(("reference", "desired")) else "-"
+            ax.plot(x if x is not None else np.arange(len(series)), series, style, label=label, lw=1.2)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel(panel.get("xlabel", "time [s]"))
+        ax.set_ylabel(panel.get("ylabel", ""))
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    ax = axes[len(panels)]
+    J = [h["criterion"] for h in result.history]
+    ax.semilogy(np.arange(len(J)), J, "o-")
+    ax.set_title(f"criterion over the iterations ({result.experiments} experiments)", fontsize=9)
+    ax.set_xlabel("iteration / period pair" if result.case == "pump" else "iteration")
+    ax.set_ylabel(f"J [{result.units.get('criterion', '')}]")
+    ax.grid(alpha=0.3)
+    for extra in axes[n:]:
+        extra.set_visible(False)
+    fig.suptitle(f"{result.case}: J {result.criterion_initial:.3g} -> {result.criterion_final:.3g}", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent if str(path.parent) else ".")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+
+
+def write_json(data: dict, path: str | os.PathLike) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (temporary file + `os.replace`).
+
+    Parameters
+    ----------
+    data : dict
+        JSON-serialisable data (numpy values are converted).
+    path : path-like
+        Output file; its folder must exist.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"--out {str(path)!r}: folder {str(folder)!r} does not exist")
+    text = json.dumps(_jsonable(data), indent=2)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
