@@ -81,6 +81,9 @@ class LeastSquaresResult:
         Per variable: -1 held at its lower bound, +1 at its upper bound, 0 free.
     solver : str
         ``"lm"`` or ``"ipopt-gn"``.
+    n_jacobians : int
+        Number of Jacobian evaluations (equal to `n_evaluations` unless a
+        separate residual function was given).
     """
 
     x: np.ndarray
@@ -96,6 +99,7 @@ class LeastSquaresResult:
     optimality: float = float("nan")
     active_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     solver: str = "lm"
+    n_jacobians: int = 0
 
     def __str__(self) -> str:
         lines = [
@@ -103,7 +107,7 @@ class LeastSquaresResult:
             f"    status       = {self.status} ({self.message})",
             f"    cost         = {self.cost:.10g}",
             f"    iterations   = {self.iterations}",
-            f"    evaluations  = {self.n_evaluations}",
+            f"    evaluations  = {self.n_evaluations} (Jacobians {self.n_jacobians})",
             f"    optimality   = {self.optimality:.3g}",
             f"    seconds      = {self.seconds:.3g}",
             f"    data points  = {self.residual.size}",
@@ -134,6 +138,7 @@ class LeastSquaresResult:
             "cost": float(self.cost),
             "iterations": int(self.iterations),
             "n_evaluations": int(self.n_evaluations),
+            "n_jacobians": int(self.n_jacobians),
             "status": self.status,
             "message": self.message,
             "success": bool(self.success),
@@ -185,6 +190,13 @@ def _colnorms(J: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->j", J, J))
 
 
+def _call_residual(residual: Callable, x: np.ndarray, m: int) -> np.ndarray:
+    r = np.asarray(residual(x.copy()), dtype=float).ravel()
+    if r.size != m:
+        raise InputError(f"residual returned {r.size} values but fun returned {m}; both must give the same residual vector")
+    return r
+
+
 def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
     rnorm = _norm(r)
     if rnorm == 0.0 or not free.any():
@@ -207,6 +219,7 @@ def levenberg_marquardt(
     gtol: float = 1e-10,
     callback: Callable[[int, np.ndarray, float], Any] | None = None,
     damping: float = 1e-3,
+    residual: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> LeastSquaresResult:
     """Minimise ``0.5 * ||r(x)||^2`` subject to bounds with a scaled Levenberg-Marquardt method.
 
@@ -238,6 +251,10 @@ def levenberg_marquardt(
         stops the solve with status ``"stopped"``.
     damping : float, optional
         Initial damping relative to the largest scaled diagonal of ``J^T J``.
+    residual : callable, optional
+        ``residual(x) -> r`` alone, when it is much cheaper than `fun`: trial
+        points are then evaluated without the Jacobian, and `fun` is called
+        only at accepted points (``n_jacobians`` in the result counts those).
 
     Returns
     -------
@@ -273,13 +290,13 @@ def levenberg_marquardt(
 
     r, J = _call(fun, x, None, n)
     m = r.size
-    nfev = 1
+    nfev = njev = 1
 
     def done(status: str, message: str, iterations: int, active: np.ndarray) -> LeastSquaresResult:
         free = active == 0
         return LeastSquaresResult(
             x=x.copy(), cost=0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("nan"), residual=r.copy(),
-            jacobian=J.copy(), iterations=iterations, n_evaluations=nfev, status=status, message=message,
+            jacobian=J.copy(), iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
             success=status == "converged", seconds=time.perf_counter() - t_start,
             optimality=_cosine_optimality(J, r, free) if np.all(np.isfinite(J)) and np.all(np.isfinite(r)) else float("nan"),
             active_mask=active.copy(), solver="lm")
@@ -338,17 +355,26 @@ def levenberg_marquardt(
             xnorm = _norm(D * x)
             if dnorm <= xtol * (xtol + xnorm):
                 return done("converged", f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", iteration, active)
-            r_new, J_new = _call(fun, x_new, m, n)
+            if residual is None:
+                r_new, J_new = _call(fun, x_new, m, n)
+                njev += 1
+            else:
+                r_new, J_new = _call_residual(residual, x_new, m), None
             nfev += 1
             with np.errstate(over="ignore", invalid="ignore"):
                 cost_new = 0.5 * float(r_new @ r_new)
-            if math.isfinite(cost_new) and np.isfinite(J_new).all():
+            if math.isfinite(cost_new) and (J_new is None or np.isfinite(J_new).all()):
                 actred = cost - cost_new
             else:
                 cost_new, actred = float("inf"), -float("inf")
             rho = actred / pred if pred > 0 else -float("inf")
             rel_act, rel_pred = abs(actred) / cost, max(pred, 0.0) / cost
             accepted = rho > 1e-4
+            if accepted and J_new is None:
+                r_new, J_new = _call(fun, x_new, m, n)
+                njev += 1
+                if not np.isfinite(J_new).all():
+                    accepted = False
             if accepted:
                 x, r, J, cost = x_new, r_new, J_new, cost_new
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
@@ -476,6 +502,7 @@ def solve_ipopt_gauss_newton(
     nfev = int(stats.get("n_call_nlp_f", 0) or 0)
     return LeastSquaresResult(
         x=xs, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(stats.get("iter_count", 0)), n_evaluations=nfev,
+        n_jacobians=int(stats.get("n_call_nlp_grad_f", 0) or 0),
         status=status, message=f"IPOPT: {rs}", success=status == "converged", seconds=time.perf_counter() - t_start,
         optimality=_cosine_optimality(J, r, active == 0), active_mask=active, solver="ipopt-gn")
 

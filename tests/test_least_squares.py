@@ -239,3 +239,19 @@ def test_identifiability_full_rank_and_zero_column():
 def test_result_dataclass_fields():
     names = set(LeastSquaresResult.__dataclass_fields__)
     assert {"x", "cost", "residual", "jacobian", "iterations", "n_evaluations", "status", "message", "success", "seconds"} <= names
+
+
+def test_separate_residual_skips_jacobians_of_rejected_trials():
+    calls = {"jac": 0}
+
+    def counted(x):
+        calls["jac"] += 1
+        return rosenbrock(x)
+
+    a = levenberg_marquardt(rosenbrock, [-1.2, 1.0], damping=1e-9)
+    b = levenberg_marquardt(counted, [-1.2, 1.0], damping=1e-9, residual=lambda x: rosenbrock(x)[0])
+    np.testing.assert_array_equal(a.x, b.x)  # same iterates
+    assert a.n_evaluations == b.n_evaluations and a.n_jacobians == a.n_evaluations
+    assert b.n_jacobians == calls["jac"] < b.n_evaluations  # rejected trials cost no Jacobian
+    with pytest.raises(ipmc_opt.InputError, match="same residual"):
+        levenberg_marquardt(rosenbrock, [-1.2, 1.0], residual=lambda x: np.zeros(3))
