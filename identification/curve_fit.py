@@ -122,6 +122,31 @@ def model_function(f: Callable, n_params: int, n_dims: int, n_points: int) -> ca
     return fun
 
 
+def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[int, int], kind: str) -> ca.Function:
+    """Weighted residual ``(p, X, Y[, w or L^-1]) -> r`` for IPOPT, cached with the traced model."""
+    key = ("ipopt", n, xshape, kind)
+    try:
+        per_f = _CACHE.setdefault(f, {})
+    except TypeError:
+        per_f = {}
+    if key in per_f:
+        return per_f[key]
+    N = xshape[1]
+    X, P, Y = ca.MX.sym("X", *xshape), ca.MX.sym("p", n), ca.MX.sym("Y", N)
+    e = fun_model(X, P)[0] - Y
+    ins = [P, X, Y]
+    if kind == "vector":
+        W = ca.MX.sym("w", N)
+        ins.append(W)
+        e = e * W
+    elif kind == "matrix":
+        Linv = ca.MX.sym("Linv", N, N)
+        ins.append(Linv)
+        e = ca.mtimes(Linv, e)
+    per_f[key] = ca.Function("curve_fit_residual", ins, [e])
+    return per_f[key]
+
+
 def _n_params_from_signature(f: Callable) -> int:
     try:
         sig = inspect.signature(f)
@@ -260,24 +285,13 @@ def curve_fit(
 
     max_iterations = int(kwargs.pop("max_iterations", kwargs.pop("maxfev", 200 * (n + 1) if method != "ipopt" else 500)))
     if method == "ipopt":
-        # A weighted-residual Function with the data as inputs.
-        X = ca.MX.sym("X", *x2.shape)
-        P = ca.MX.sym("p", n)
-        Y = ca.MX.sym("Y", n_points)
-        yhat = fun_model(X, P)[0]
-        if sigma is None:
-            r = yhat - Y
-            args = [x2, y]
-        elif np.ndim(sigma) == 1:
-            Wv = ca.MX.sym("w", n_points)
-            r = (yhat - Y) * Wv
-            args = [x2, y, 1.0 / np.asarray(sigma, dtype=float)]
-        else:
-            Linv = ca.MX.sym("Linv", n_points, n_points)
-            r = ca.mtimes(Linv, yhat - Y)
-            args = [x2, y, np.linalg.inv(np.linalg.cholesky(np.asarray(sigma, dtype=float)))]
-        ins = [P, X, Y] + ([Wv] if sigma is not None and np.ndim(sigma) == 1 else []) + ([Linv] if sigma is not None and np.ndim(sigma) == 2 else [])
-        resid = ca.Function("curve_fit_residual", ins, [r])
+        kind = "none" if sigma is None else ("vector" if np.ndim(sigma) == 1 else "matrix")
+        resid = _ipopt_residual(f, fun_model, n, x2.shape, kind)
+        args = [x2, y]
+        if kind == "vector":
+            args.append(1.0 / np.asarray(sigma, dtype=float))
+        elif kind == "matrix":
+            args.append(np.linalg.inv(np.linalg.cholesky(np.asarray(sigma, dtype=float))))
         unknown = set(kwargs) - {"tol", "options", "print_level"}
         if unknown:
             raise InputError(f"unknown keyword(s) {sorted(unknown)} for method 'ipopt'; allowed tol, options, print_level, max_iterations")

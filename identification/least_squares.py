@@ -421,6 +421,8 @@ def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, 
     opts.update(options)
     solver = ca.nlpsol("ls_ipopt_gn", "ipopt", {"x": x, "p": p, "f": f}, opts)
     rj = ca.Function("ls_rj", [x, p], [r, Jr])
+    if len(_IPOPT_CACHE) >= 32:  # bounded: drop the oldest solver
+        _IPOPT_CACHE.pop(next(iter(_IPOPT_CACHE)))
     _IPOPT_CACHE[key] = (solver, rj, residual)
     return solver, rj
 
