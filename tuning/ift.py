@@ -170,10 +170,18 @@ def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: floa
     if np.all(zs >= lo) and np.all(zs <= hi):
         return zs / scale
     solver = osqp.OSQP()
-    solver.setup(P=sparse.csc_matrix(np.triu(Rs)), q=gs, A=sparse.identity(n, format="csc"),
-                 l=np.maximum(lo, -1e30), u=np.minimum(hi, 1e30), eps_abs=1e-12, eps_rel=1e-12,
-                 max_iter=20000, polish=True, verbose=False)
-    res = solver.solve()
+    opts = dict(P=sparse.csc_matrix(np.triu(Rs)), q=gs, A=sparse.identity(n, format="csc"),
+                l=np.maximum(lo, -1e30), u=np.minimum(hi, 1e30), eps_abs=1e-12, eps_rel=1e-12,
+                max_iter=20000, verbose=False)
+    try:  # osqp >= 1.0 renamed the option
+        solver.setup(polishing=True, **opts)
+    except (TypeError, ValueError):
+        solver = osqp.OSQP()
+        solver.setup(polish=True, **opts)
+    try:
+        res = solver.solve(raise_error=False)
+    except TypeError:
+        res = solver.solve()
     z = np.asarray(res.x, dtype=float)
     if not np.all(np.isfinite(z)):
         raise RuntimeError(f"OSQP failed on the step QP (status {res.info.status})")
