@@ -11,7 +11,9 @@
       gradients; IFT is only an approximation here and the difference is the
       measured figure;
 (iv)  the plant experiments each route needs to reach the same criterion
-      (algorithmic within 1 % of classical's final J).
+      (algorithmic within 1 % of classical's final J);
+(v)   the same tuning when the plant differs from the model (a drier,
+      stiffer strip): what tuning on the model alone costs, and the hybrid.
 
 Relative differences are ``max_i |a_i - b_i| / max_i |b_i|``.
 """
@@ -271,15 +273,51 @@ def _experiments_case(size: str, setup: dict) -> dict:
     return {
         "loop": "IPMCPlant displacement, PI, 1 mm step up and down", "iterations": cfg["iterations"],
         "target_criterion": target, "classical_final_criterion": classical.criterion_,
-        "classical": n_classical, "algorithmic": n_algo, "algorithmic_model_only": n_model,
-        "classical_total": classical.experiments_, "algorithmic_total": algo.experiments_,
-        "algorithmic_model_only_total": model_only.experiments_,
-        "algorithmic_final_criterion": algo.criterion_, "algorithmic_model_only_final_criterion": model_only.criterion_,
-        "ratio_algorithmic_to_classical": (None if not (n_algo and n_classical) else n_algo / n_classical),
+        # The algorithmic route tunes on the model (no plant experiment) and verifies once on the plant.
+        "algorithmic_strategy": "tuned on the CasADi model, one verification experiment on the plant",
+        "classical": n_classical, "algorithmic": n_model,
+        "algorithmic_measured_each_iteration": n_algo,
+        "classical_total": classical.experiments_, "algorithmic_total": model_only.experiments_,
+        "algorithmic_measured_each_iteration_total": algo.experiments_,
+        "algorithmic_final_criterion": model_only.criterion_,
+        "algorithmic_measured_each_iteration_final_criterion": algo.criterion_,
+        "ratio_algorithmic_to_classical": (None if not (n_model and n_classical) else n_model / n_classical),
         "initial_criterion": classical.initial_criterion_,
         "final_parameters": {"classical": classical.controller_.parameters.tolist(),
-                             "algorithmic": algo.controller_.parameters.tolist()},
+                             "algorithmic": model_only.controller_.parameters.tolist(),
+                             "algorithmic_measured_each_iteration": algo.controller_.parameters.tolist()},
     }
+
+
+#: Plant/model mismatch of section (v): the "rig" strip is drier and stiffer than the model's.
+MISMATCH = {"c_A": 0.9, "alpha_0": 0.9, "E": 1.15}
+
+
+def _mismatch_case(size: str, setup: dict) -> dict:
+    """(v) Plant != model: classical on the plant, model-only and hybrid, all judged on the plant."""
+    cfg = _SIZES[size]
+    model_plant, dt, n, tdm, lam = setup["plant"], setup["dt"], setup["n"], setup["tdm"], setup["lam"]
+    p = model_plant.params
+    rig = IPMCPlant(model_plant.model, params=p.replace(**{k: p[k] * f for k, f in MISMATCH.items()}), dt=dt)
+    r = 1e-3 * np.ones(n)
+    r[n // 2:] = 0.0
+    start = PI(60.0, 300.0, dt)
+    common = dict(reference_model=tdm, weight_u=lam, trust_region=1.0)
+    it = cfg["iterations"]
+    classical = IFTTuner(rig, start, r, gradient="classical", **common).fit(it)
+    target = 1.01 * classical.criterion_
+    model_only = IFTTuner(rig, start, r, gradient="algorithmic", model=model_plant, measure_on_plant=False,
+                          **common).fit(it)
+    hybrid = IFTTuner(rig, start, r, gradient="hybrid", model=model_plant, **common).fit(it)
+    # Start classical IFT from the model's optimum (the model-only tuning used no rig experiment).
+    refined = IFTTuner(rig, model_only.controller_, r, gradient="classical", **common).fit(it)
+    out = {"mismatch_factors": MISMATCH, "iterations": it, "target_criterion": target}
+    for name, t in (("classical", classical), ("algorithmic_model_only", model_only), ("hybrid", hybrid),
+                    ("model_then_classical", refined)):
+        out[name] = {"final_criterion_on_plant": t.criterion_, "experiments_total": t.experiments_,
+                     "experiments_to_target": experiments_to_reach(t, target),
+                     "parameters": t.controller_.parameters.tolist()}
+    return out
 
 
 def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
@@ -297,7 +335,7 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     -------
     dict
         Keys ``lti_noise_free``, ``lti_noise``, ``ipmc_model``,
-        ``experiments_to_target``, ``seconds``; in particular
+        ``experiments_to_target``, ``plant_model_mismatch``, ``seconds``; in particular
         ``lti_noise_free.max_rel_diff_ift_vs_ad``,
         ``ipmc_model.max_rel_diff_ift_vs_ad`` and
         ``experiments_to_target.{classical, algorithmic}``.
@@ -312,5 +350,7 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     lti, noise = _lti_case(size, seed)
     ipmc, setup = _ipmc_case(size)
     exps = _experiments_case(size, setup)
+    mismatch = _mismatch_case(size, setup)
     return {"size": size, "seed": seed, "lti_noise_free": lti, "lti_noise": noise, "ipmc_model": ipmc,
-            "experiments_to_target": exps, "seconds": time.perf_counter() - t0}
+            "experiments_to_target": exps, "plant_model_mismatch": mismatch,
+            "seconds": time.perf_counter() - t0}
