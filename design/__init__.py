@@ -1,3 +1,7 @@
 """Device models driven by the IPMC strip, and their design tools."""
 
 from .strip import STATIC_OUTPUTS, StaticResponse, StripActuator
+from .micromanipulator import ManipulatorDesign, ManipulatorPerformance, Micromanipulator, tip_position
+from .micropump import Micropump, PumpDesign, PumpPerformance, membrane_stiffness, swept_volume
+from .optimize import DesignProblem, DesignResult, optimize, solve_derivative_free
+from .specs import Spec, load_spec

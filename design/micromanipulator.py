@@ -377,12 +377,13 @@ class Micromanipulator:
 
     # ---- verification by simulation --------------------------------------------------
     def simulated_strip(self, design: ManipulatorDesign | np.ndarray, settle_taus: float = 20.0,
-                        samples_per_tau: int = 40) -> np.ndarray:
+                        samples_per_tau: int = 160) -> np.ndarray:
         """Strip quantities (`STRIP_QUANTITIES`) measured from dynamic simulations.
 
         The strip is simulated with `ipmc_opt.IPMCModel.simulate` holding a
         small voltage then V_max, each for ``settle_taus`` back-relaxation
-        time constants; the settled tip deflection and blocked force give
+        time constants (sampled finely enough, tau / 160 by default, that the
+        first-mode filter settles exactly); the settled tip deflection and blocked force give
         ``y_0``, ``F_b``, the slope ``dy/dV`` (small-voltage plateau) and
         ``k_b = F_b / y`` in the small-deflection regime.
         """
@@ -413,3 +414,38 @@ def _as_design(design) -> ManipulatorDesign:
     if isinstance(design, ManipulatorDesign):
         return design
     return ManipulatorDesign.from_vector(design)
+
+
+def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray, path=None):
+    """Figure of a manipulator design: axis angle against voltage and the tool-tip workspace.
+
+    Saved atomically to ``path`` (PNG) when given; returns the matplotlib Figure.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = _as_design(design)
+    vmax = device.spec["drive"]["voltage_max"]
+    v = np.linspace(-vmax, vmax, 25)
+    beta = device.angles(d, v)
+    ws = device.workspace(d, n_points=13)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    ax1.plot(v, np.degrees(beta), "-o", ms=3)
+    req = np.degrees(device.spec["requirements"]["range"])
+    ax1.axhline(req, ls="--", c="gray")
+    ax1.axhline(-req, ls="--", c="gray", label=f"required +-{req:g} deg")
+    ax1.set(xlabel="drive voltage [V]", ylabel="axis angle [deg]", title="Range per axis")
+    ax1.legend()
+    ax1.grid(True, alpha=0.3)
+    ax2.plot(1e3 * ws["x"], 1e3 * ws["y"], "k-", lw=0.5)
+    ax2.plot(1e3 * ws["x"].T, 1e3 * ws["y"].T, "k-", lw=0.5)
+    ax2.set(xlabel="tool tip x [mm]", ylabel="tool tip y [mm]", title="Tool-tip workspace (drive grid)")
+    ax2.set_aspect("equal")
+    fig.tight_layout()
+    if path is not None:
+        from .optimize import save_figure
+
+        save_figure(fig, path)
+    return fig

@@ -540,3 +540,18 @@ def _jsonable(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
+
+
+def save_figure(fig, path: str | Path) -> None:
+    """Save a matplotlib figure atomically (temporary file in the same folder, then `os.replace`)."""
+    path = Path(path)
+    suffix = path.suffix or ".png"
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
