@@ -1,0 +1,173 @@
+"""Generate the synthetic "measured" example data set of examples/data/.
+
+The files are SYNTHETIC: simulated with the toolkit's own model from the
+documented generating parameter set `TRUE_VALUES` below (every value 15-25 %
+away from the reference strip of ipmc-model.md, so a fit that merely returns
+its start cannot pass), plus white Gaussian sensor noise:
+
+* current: 0.2 mA standard deviation (a current probe / shunt amplifier),
+* laser displacement: 1.5 um (a triangulation laser on a mm-range strip),
+* blocked force: 0.1 mN (a small load cell).
+
+Two strip sizes (strip A 30 x 5 x 0.2 mm, strip B 40 x 8 x 0.25 mm), 100 Hz
+sampling, steps at several voltages (0.5 to 3 V), sines, current and
+displacement records and one blocked-force record (current and force). The
+records are simulated with the same discretisation the fit uses by default
+(`N_SEGMENTS` segments, same sampling step), so the example tests the
+estimator rather than discretisation error. One further record of strip B is
+written to ``examples/data/validation/`` and is NOT used by the fit: it is the
+held-out experiment for ``ipmc validate``.
+
+Run from the repository root::
+
+    python examples/make_example_data.py            # writes examples/data/
+
+and then::
+
+    ipmc identify examples/data/*.csv --out result.json
+    ipmc validate result.json examples/data/validation/*.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+import ipmc_opt
+from identification.data import Experiment, write_csv
+
+#: Generating ("true") parameter values [SI]; reference values in the comments.
+TRUE_VALUES = {
+    "rho_s": 2.4,       # 2.0 Ohm/sq   (+20 %)
+    "c_A": 30.0,        # 36 F/m^2     (-17 %)
+    "r_c": 30.0,        # 25 Ohm*m     (+20 %)
+    "r_p": 200.0,       # 250 Ohm*m    (-20 %)
+    "j_0": 2.0,         # 2.5 A/m^2    (-20 %)
+    "V_0": 0.6,         # 0.5 V        (+20 %)
+    "R_0": 1.2,         # 1.0 Ohm      (+20 %)
+    "alpha_0": 0.11,    # 0.13 V       (-15 %)
+    "beta": 0.25,       # 0.2          (+25 %)
+    "tau": 6.0,         # 8 s          (-25 %)
+    "E": 0.25e9,        # 0.2 GPa      (+25 %)
+    "rho_m": 1700.0,    # 2000 kg/m^3  (-15 %)
+    "zeta": 0.12,       # 0.1          (+20 %)
+}
+#: Sensor noise standard deviations [SI].
+NOISE = {"current_A": 0.2e-3, "displacement_m": 1.5e-6, "force_N": 0.1e-3}
+#: Model segments used to simulate (the default of `identification.IPMCIdentifier`).
+N_SEGMENTS = 10
+#: Sampling step [s] (100 Hz).
+DT = 0.01
+STRIPS = {
+    "A": ipmc_opt.Geometry(length=30e-3, width=5e-3, thickness=0.2e-3),
+    "B": ipmc_opt.Geometry(length=40e-3, width=8e-3, thickness=0.25e-3),
+}
+
+
+def _steps(duration: float, levels: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Time grid and a piecewise-constant voltage: ``levels`` = [(start time s, volts), ...]."""
+    t = np.arange(int(round(duration / DT))) * DT
+    v = np.zeros_like(t)
+    for start, volts in levels:
+        v[t >= start - 1e-12] = volts
+    return t, v
+
+
+def _sine(duration: float, amplitude: float, freq_hz: float, start: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(int(round(duration / DT))) * DT
+    v = np.where(t >= start, amplitude * np.sin(2 * np.pi * freq_hz * (t - start)), 0.0)
+    return t, v
+
+
+#: (file name, strip, (t, voltage), measured channels, description).
+EXPERIMENTS = [
+    ("A_step_1V.csv", "A", _steps(8.0, [(0.2, 1.0)]), ("current_A", "displacement_m"),
+     "1 V step at 0.2 s, held 7.8 s (back-relaxation)"),
+    ("A_staircase_0V5_1V5_3V.csv", "A", _steps(8.0, [(0.2, 0.5), (2.0, 1.5), (4.0, 3.0), (6.0, 0.0)]),
+     ("current_A", "displacement_m"), "steps 0.5 V, 1.5 V, 3 V, back to 0 V"),
+    ("A_sine_2V_2Hz.csv", "A", _sine(4.0, 2.0, 2.0), ("current_A", "displacement_m"), "2 V amplitude sine at 2 Hz"),
+    ("A_blocked_2V5.csv", "A", _steps(6.0, [(0.2, 2.5)]), ("current_A", "force_N"),
+     "blocked-force test: 2.5 V step, tip held against a load cell"),
+    ("B_step_1V5.csv", "B", _steps(6.0, [(0.2, 1.5)]), ("current_A", "displacement_m"), "1.5 V step at 0.2 s"),
+    ("B_sine_1V5_1Hz.csv", "B", _sine(4.0, 1.5, 1.0), ("current_A", "displacement_m"), "1.5 V amplitude sine at 1 Hz"),
+]
+#: Held-out record for ``ipmc validate`` (not fitted).
+VALIDATION = [
+    ("B_staircase_validate.csv", "B", _steps(8.0, [(0.2, 1.0), (2.5, 2.0), (5.0, -1.0), (6.5, 0.0)]),
+     ("current_A", "displacement_m"), "held-out: steps 1 V, 2 V, -1 V, 0 V"),
+]
+
+
+def true_parameters() -> ipmc_opt.Parameters:
+    """The generating parameter set as an `ipmc_opt.Parameters`."""
+    return ipmc_opt.Parameters.reference().replace(**TRUE_VALUES)
+
+
+def simulate_experiment(name: str, strip: str, tv: tuple[np.ndarray, np.ndarray], channels: tuple[str, ...],
+                        description: str, rng: np.random.Generator, noise: dict[str, float] | None = None) -> Experiment:
+    """Simulate one record with the true parameters and add sensor noise.
+
+    Parameters
+    ----------
+    name, strip, tv, channels, description
+        One entry of `EXPERIMENTS`.
+    rng : numpy.random.Generator
+        Noise source (seeded by the caller for reproducible files).
+    noise : dict, optional
+        Noise sigma per channel [SI] (default `NOISE`).
+
+    Returns
+    -------
+    identification.data.Experiment
+    """
+    noise = NOISE if noise is None else noise
+    geometry = STRIPS[strip]
+    t, v = tv
+    model = ipmc_opt.IPMCModel(geometry, n_segments=N_SEGMENTS)
+    res = model.simulate(t, v, true_parameters())
+    clean = {"current_A": res.current, "displacement_m": res.displacement, "force_N": res.blocked_force}
+    data = {c: clean[c] + noise[c] * rng.standard_normal(t.size) for c in channels}
+    comments = [
+        "SYNTHETIC data generated by examples/make_example_data.py (not a measurement)",
+        f"{description}; true parameters in TRUE_PARAMETERS.json",
+        "noise sigma: " + ", ".join(f"{c} {noise[c]:g}" for c in channels),
+    ]
+    return Experiment(geometry=geometry, t=t, voltage=v, channels=data,
+                      metadata={"sample": f"strip-{strip} (synthetic)", "comments": comments}, source=name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Write the example files; return the exit status."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "data"), help="output folder (default examples/data)")
+    ap.add_argument("--seed", type=int, default=20261212, help="noise seed")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    (out / "validation").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(args.seed)
+    for folder, items in ((out, EXPERIMENTS), (out / "validation", VALIDATION)):
+        for item in items:
+            exp = simulate_experiment(*item, rng=rng)
+            write_csv(exp, folder / item[0], precision=8)
+            print(f"wrote {folder / item[0]}")
+    truth = {
+        "description": "SYNTHETIC example set: generating parameters of examples/data/*.csv (see examples/make_example_data.py)",
+        "n_segments": N_SEGMENTS,
+        "noise_sigma": NOISE,
+        "strips": {k: g.to_dict() for k, g in STRIPS.items()},
+        "parameters": {n: {"value": float(true_parameters()[n]), "unit": true_parameters().entries[n].unit}
+                       for n in ipmc_opt.PARAM_NAMES},
+    }
+    tmp = out / "TRUE_PARAMETERS.json.tmp"
+    tmp.write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, out / "TRUE_PARAMETERS.json")
+    print(f"wrote {out / 'TRUE_PARAMETERS.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,227 @@
+"""``ipmc identify`` and ``ipmc validate``: identification from measured files.
+
+``ipmc identify DATA... --out result.json`` fits one intensive parameter set to
+every file together and writes the result file of interfaces.md (atomically;
+an existing file only with ``--force``). Exit status 0 when the solver
+converged, 1 when it did not (the result file then says so in
+``solver.status``), 2 for bad input (one-line message, no result file).
+
+``ipmc validate RESULT.json DATA...`` predicts held-out experiments with the
+identified parameters and reports the NRMSE per file and channel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+from ipmc_opt import PARAM_NAMES, InputError, Parameters
+
+__all__ = ["register", "identify_main", "validate_main"]
+
+
+def register(subparsers) -> None:
+    """Add the ``identify`` and ``validate`` subcommands to the ``ipmc`` parser.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        The ``ipmc`` subcommand collection.
+    """
+    p = subparsers.add_parser(
+        "identify", help="fit the IPMC parameters to measured files",
+        description="Fit one intensive IPMC parameter set to all DATA files together (strips of different sizes "
+                    "included) and write the result file. Exit status: 0 converged, 1 not converged, 2 bad input.")
+    p.add_argument("data", nargs="+", metavar="DATA", help="measured files (.csv, .h5, .hdf5, .mat)")
+    p.add_argument("--out", required=True, metavar="RESULT.json", help="result file to write")
+    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters to fit (default: all not fixed)")
+    p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
+    p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a previous result file); default: reference strip")
+    p.add_argument("--plot", metavar="FIG.png", help="plot data vs model per experiment and channel, with residuals")
+    p.add_argument("--force", action="store_true", help="overwrite an existing result file")
+    p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
+    p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
+    p.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="worker processes for --multistart (default 1)")
+    p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
+    p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
+    p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
+                   help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
+    p.add_argument("--quiet", action="store_true", help="do not print the result table")
+    p.set_defaults(func=identify_main)
+
+    v = subparsers.add_parser(
+        "validate", help="predict held-out files with an identification result",
+        description="Simulate held-out DATA files with the parameters of RESULT.json and report the NRMSE "
+                    "(RMS error over the data range) per file and channel.")
+    v.add_argument("result", metavar="RESULT.json", help="result file of ipmc identify (or a parameter JSON file)")
+    v.add_argument("data", nargs="+", metavar="DATA", help="held-out measured files")
+    v.add_argument("--out", metavar="FILE.json", help="also write the NRMSE table as JSON")
+    v.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    v.add_argument("--plot", metavar="FIG.png", help="plot data vs prediction with residuals")
+    v.add_argument("--n-segments", type=_positive_int, default=None, metavar="N",
+                   help="model segments (default: the value in the result file, else 10)")
+    v.add_argument("--max-nrmse", type=float, default=None, metavar="X",
+                   help="exit with status 1 when any channel's NRMSE exceeds X (e.g. 0.05)")
+    v.set_defaults(func=validate_main)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+# ---------------------------------------------------------------------------------
+# Argument checks (all before any work, so bad input never leaves a file behind)
+# ---------------------------------------------------------------------------------
+def _parse_free(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise InputError(f"--free {text!r} names no parameter; give comma-separated names from {', '.join(PARAM_NAMES)}")
+    bad = [n for n in names if n not in PARAM_NAMES]
+    if bad:
+        raise InputError(f"--free: unknown parameter {bad[0]!r}; known: {', '.join(PARAM_NAMES)}")
+    return names
+
+
+def _parse_assignments(items: list[str], option: str, known: tuple[str, ...]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise InputError(f"{option} {item!r} must have the form NAME=VALUE")
+        if name not in known:
+            raise InputError(f"{option} {item!r}: unknown name {name!r}; known: {', '.join(known)}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise InputError(f"{option} {item!r}: {value!r} is not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"{option} {item!r}: the value must be finite")
+        out[name] = v
+    return out
+
+
+def _check_output(path: str | None, force: bool, option: str) -> None:
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {path}: is a folder; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{option} {path}: folder {parent} does not exist")
+    if p.exists() and not force:
+        raise InputError(f"{option} {path}: file exists; use --force to overwrite it")
+
+
+def _check_plot(path: str | None) -> None:
+    if path is None:
+        return
+    _check_output(path, True, "--plot")
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in formats:
+        raise InputError(f"--plot {path}: unknown image format {suffix!r}; use one of {', '.join(sorted(formats))}")
+
+
+def _read_all(paths: list[str]) -> list:
+    from .data import read_experiment
+
+    return [read_experiment(p) for p in paths]
+
+
+# ---------------------------------------------------------------------------------
+# Handlers
+# ---------------------------------------------------------------------------------
+def identify_main(args: argparse.Namespace) -> int:
+    """Handler of ``ipmc identify``; returns the exit status (0, 1)."""
+    from .fit import IPMCIdentifier
+    from .report import plot_fit
+
+    _check_output(args.out, args.force, "--out")
+    _check_plot(args.plot)
+    free = _parse_free(args.free)
+    fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
+    sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
+    base = Parameters.from_json(args.start) if args.start else Parameters.reference()
+    for name, value in fixed.items():
+        base.entries[name].check(value)
+    experiments = _read_all(args.data)
+    est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
+                         n_jobs=args.jobs, max_iterations=args.max_iterations, n_segments=args.n_segments,
+                         progress=args.multistart > 1 and sys.stderr.isatty())
+    est.fit(experiments)
+    result = est.result_
+    result.to_json(args.out)
+    if args.plot:
+        plot_fit(experiments, est.predict(experiments), args.plot, title=f"ipmc identify: {result.solver['status']}")
+    if not args.quiet:
+        print(result)
+        print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
+    if not result.converged:
+        print(f"ipmc identify: solver did not converge ({result.solver['status']}: {result.solver.get('message', '')})",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def validate_main(args: argparse.Namespace) -> int:
+    """Handler of ``ipmc validate``; returns the exit status (0, or 1 above ``--max-nrmse``)."""
+    from .fit import predict, validate
+    from .report import plot_fit, write_json_atomic
+
+    _check_output(args.out, args.force, "--out")
+    _check_plot(args.plot)
+    if args.max_nrmse is not None and not (args.max_nrmse > 0 and math.isfinite(args.max_nrmse)):
+        raise InputError(f"--max-nrmse {args.max_nrmse!r} must be a finite number > 0")
+    params = Parameters.from_json(args.result)
+    n_segments = args.n_segments
+    if n_segments is None:
+        n_segments = _segments_of(args.result)
+    experiments = _read_all(args.data)
+    table = validate(params, experiments, n_segments=n_segments)
+    worst = 0.0
+    for f, ch in table.items():
+        print(f"{f}: " + ", ".join(f"{c} NRMSE {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
+        worst = max([worst] + [d["nrmse"] for d in ch.values()])
+    if args.out:
+        write_json_atomic(args.out, json.dumps({"result": str(args.result), "n_segments": n_segments, "fit": table}, indent=2) + "\n")
+    if args.plot:
+        plot_fit(experiments, predict(params, experiments, n_segments=n_segments), args.plot, title="ipmc validate")
+    if args.max_nrmse is not None and worst > args.max_nrmse:
+        print(f"ipmc validate: largest NRMSE {100 * worst:.3g} % exceeds --max-nrmse {100 * args.max_nrmse:g} %", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _segments_of(path: str) -> int:
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        n = int(data.get("solver", {}).get("n_segments", 10))
+        return n if n >= 1 else 10
+    except (OSError, ValueError, AttributeError, TypeError):
+        return 10

@@ -1,0 +1,535 @@
+"""`IPMCIdentifier`: one intensive IPMC parameter set fitted to several experiments.
+
+scikit-learn style: the configuration goes into the constructor, the work into
+`IPMCIdentifier.fit`, learned attributes end in ``_``. The fit minimises the
+noise-weighted residual of `identification.residuals.ResidualProblem` in
+internal coordinates (log values for log-scaled parameters) with the exact
+CasADi Jacobian, by the bounded Levenberg-Marquardt method of
+`identification.least_squares` (default) or IPOPT with a Gauss-Newton
+Hessian.
+
+Procedure of `fit`:
+
+1. Fit from the start (and from ``multistart - 1`` random starts, in
+   processes); keep the lowest cost.
+2. When the noise levels were estimated from the data and the RMS residual
+   of an experiment's channel differs from its estimate by more than
+   ``noise_ratio_limit``, use the RMS residuals as weights and refine the
+   fit once (feasible weighted least squares), so the weights and the
+   covariance reflect what the model cannot explain as well as the noise.
+3. Identifiability: SVD of the weighted Jacobian at the optimum
+   (`identification.least_squares.identifiability`) and the standard errors
+   of the internal coordinates. A parameter in a combination the data cannot
+   determine (relative singular value below ``identifiability_rtol``, or an
+   internal standard error above ``max_internal_stderr``) is held at its
+   start value, reported ``free: false`` with a warning naming the
+   combination, and the fit is repeated without it.
+4. Uncertainty: covariance ``s^2 (J^T J)^-1`` of the internal coordinates,
+   95 % intervals from Student's t mapped back to physical values
+   (asymmetric for log-scaled parameters), correlation matrix.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import multiprocessing
+import numpy as np
+from scipy import stats
+
+import ipmc_opt
+from ipmc_opt import PARAM_NAMES, InputError, Parameters
+
+from .least_squares import (
+    LeastSquaresResult,
+    correlation,
+    covariance_from_jacobian,
+    identifiability,
+    levenberg_marquardt,
+    solve_ipopt_gauss_newton,
+)
+from .report import IdentificationResult, ParameterEstimate
+from .residuals import ResidualProblem, nrmse
+
+__all__ = ["IPMCIdentifier", "predict", "validate", "SOLVERS"]
+
+#: Solver names accepted by `IPMCIdentifier`.
+SOLVERS = ("lm", "ipopt")
+
+
+@dataclass(frozen=True)
+class _Task:
+    """Everything a worker process needs for one start (picklable)."""
+
+    experiments: tuple
+    params: Parameters
+    free_names: tuple[str, ...]
+    n_segments: int
+    sigma: Any
+    solver: str
+    z0: np.ndarray
+    bounds: tuple[np.ndarray, np.ndarray]
+    max_iterations: int
+    tol: float
+
+
+def _solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_iterations: int, tol: float) -> LeastSquaresResult:
+    if solver == "lm":
+        return levenberg_marquardt(problem, z0, bounds=bounds, max_iterations=max_iterations, ftol=tol, xtol=tol, gtol=tol)
+    fun, values = problem.casadi_residual()
+    res = solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=tol)
+    return res
+
+
+def _run_task(task: _Task) -> LeastSquaresResult:
+    problem = ResidualProblem(list(task.experiments), task.params, list(task.free_names), n_segments=task.n_segments, sigma=task.sigma)
+    return _solve(problem, task.solver, task.z0, task.bounds, task.max_iterations, task.tol)
+
+
+class IPMCIdentifier:
+    """Identify the intensive IPMC parameters from measured experiments.
+
+    Parameters
+    ----------
+    free : sequence of str, optional
+        Parameters to estimate (default: all 13 minus those in `fixed`).
+    fixed : mapping, optional
+        ``{name: value}`` held fixed at the given values [SI].
+    start : Parameters or mapping or path, optional
+        Start values (default: the reference strip); a path or JSON text is
+        read with `ipmc_opt.Parameters.from_json` (result files work).
+    solver : {"lm", "ipopt"}, optional
+        Levenberg-Marquardt with the exact Jacobian (default; faster and more
+        robust on the example set, see ``benchmarks/identify.py``) or IPOPT
+        with a Gauss-Newton Hessian.
+    sigma : mapping or sequence of mappings, optional
+        Noise standard deviation per channel [SI] (``{"current_A": 2e-4,
+        ...}``, or one mapping per experiment). Default: estimated from each
+        record and refined from the residuals.
+    multistart : int, optional
+        Number of starts (the given start plus random ones, log-uniform within
+        a factor `multistart_spread` of it).
+    multistart_spread : float, optional
+        Factor of the random starts around the start (default 3).
+    n_jobs : int, optional
+        Worker processes for multi-start (default 1: in this process).
+    max_iterations : int, optional
+        Iteration limit of each solve.
+    tol : float, optional
+        Relative cost/step tolerance of the solver.
+    n_segments : int, optional
+        Model segments (default 10: within 0.06 % NRMSE of 40 segments on the
+        example set, see examples/README.md).
+    search_factor : float, optional
+        Log-scaled parameters are searched within ``[start / factor, start *
+        factor]`` (inside their admissible range) to keep the solver away from
+        values where the model overflows.
+    identifiability_rtol : float, optional
+        Relative singular-value threshold of the column-scaled Jacobian below
+        which a combination counts as not determined.
+    max_internal_stderr : float, optional
+        A parameter whose internal standard error (of ``log(value)``, or of the
+        value for linear parameters) exceeds this is not determined (default
+        0.5: worse than a factor 1.65 at one sigma).
+    refine_noise : bool, optional
+        Compare the estimated noise levels with the RMS residual of each
+        experiment and channel after the first fit; when any ratio leaves
+        ``[1 / noise_ratio_limit, noise_ratio_limit]``, use the RMS residuals
+        as weights and refine once (feasible weighted least squares).
+    noise_ratio_limit : float, optional
+        See `refine_noise` (default 1.25).
+    random_state : int, optional
+        Seed of the random starts.
+    progress : bool, optional
+        Show a tqdm progress bar over the starts.
+
+    Attributes
+    ----------
+    params_ : Parameters
+        Estimated parameter set (fixed and non-identifiable ones at their held
+        values; free flags as fitted).
+    stderr_ : dict
+        Standard error per free parameter [SI].
+    ci95_ : dict
+        95 % interval per free parameter [SI].
+    covariance_ : ndarray
+        Covariance of the internal coordinates of `free_names_`.
+    correlation_ : ndarray
+        Correlation matrix of `free_names_`.
+    free_names_ : list of str
+        Parameters estimated in the final fit.
+    result_ : IdentificationResult
+        The full report (``str(result_)`` is a table; ``result_.to_dict()``
+        the result file).
+    solver_result_ : LeastSquaresResult
+        Raw solver output of the final fit.
+    problem_ : ResidualProblem
+        The final residual problem.
+    """
+
+    def __init__(self, free: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
+                 start: Parameters | Mapping | str | os.PathLike | None = None, solver: str = "lm",
+                 sigma: Mapping | Sequence | None = None, multistart: int = 1, multistart_spread: float = 3.0,
+                 n_jobs: int = 1, max_iterations: int = 60, tol: float = 1e-8, n_segments: int = 10,
+                 search_factor: float = 100.0, identifiability_rtol: float = 1e-5, max_internal_stderr: float = 0.5,
+                 refine_noise: bool = True, noise_ratio_limit: float = 1.25, random_state: int | None = 0, progress: bool = False) -> None:
+        self.free = free
+        self.fixed = fixed
+        self.start = start
+        self.solver = solver
+        self.sigma = sigma
+        self.multistart = multistart
+        self.multistart_spread = multistart_spread
+        self.n_jobs = n_jobs
+        self.max_iterations = max_iterations
+        self.tol = tol
+        self.n_segments = n_segments
+        self.search_factor = search_factor
+        self.identifiability_rtol = identifiability_rtol
+        self.max_internal_stderr = max_internal_stderr
+        self.refine_noise = refine_noise
+        self.noise_ratio_limit = noise_ratio_limit
+        self.random_state = random_state
+        self.progress = progress
+
+    # ---- configuration checks ------------------------------------------------------
+    def _start_params(self) -> Parameters:
+        start = self.start
+        if start is None:
+            p = Parameters.reference()
+        elif isinstance(start, Parameters):
+            p = start
+        elif isinstance(start, Mapping):
+            p = Parameters.from_dict(start)
+        elif isinstance(start, (str, os.PathLike)):
+            p = Parameters.from_json(start)
+        else:
+            raise InputError(f"start must be Parameters, a mapping or a JSON file; got {type(start).__name__}")
+        if self.fixed:
+            p = p.replace(**{k: float(v) for k, v in self.fixed.items()})
+        return p
+
+    def _free_names(self, params: Parameters) -> list[str]:
+        fixed = set(self.fixed or {})
+        if self.free is None:
+            names = [n for n in PARAM_NAMES if n not in fixed]
+        else:
+            names = list(dict.fromkeys(self.free))
+            params._check_names(names)
+            clash = [n for n in names if n in fixed]
+            if clash:
+                raise InputError(f"parameter {clash[0]} is both free and fixed; give it in --free or --fix, not both")
+        if not names:
+            raise InputError("no free parameter left to fit; free at least one (--free) or fix fewer (--fix)")
+        # Parameters whose start is 0 on a log scale (rho_s, j_0, R_0 = 0 means "absent") stay fixed.
+        return [n for n in PARAM_NAMES if n in names]
+
+    def _check_config(self) -> None:
+        if self.solver not in SOLVERS:
+            raise InputError(f"solver = {self.solver!r}; choose one of {', '.join(SOLVERS)}")
+        for name in ("multistart", "n_jobs", "max_iterations", "n_segments"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < (0 if name == "max_iterations" else 1):
+                raise InputError(f"{name} = {v!r} must be an integer >= {0 if name == 'max_iterations' else 1}")
+        if not (self.search_factor > 1):
+            raise InputError(f"search_factor = {self.search_factor!r} must be > 1")
+        if not (self.multistart_spread >= 1):
+            raise InputError(f"multistart_spread = {self.multistart_spread!r} must be >= 1")
+
+    # ---- solving ---------------------------------------------------------------------
+    def _starts(self, problem: ResidualProblem, bounds) -> list[np.ndarray]:
+        z0 = problem.x0()
+        starts = [z0]
+        rng = np.random.default_rng(self.random_state)
+        lo, hi = bounds
+        spread = math.log(self.multistart_spread)
+        for _ in range(self.multistart - 1):
+            z = z0.copy()
+            for i, lg in enumerate(problem.coordinates.log):
+                if lg:
+                    z[i] += rng.uniform(-spread, spread)
+                else:
+                    a, b = max(lo[i], z0[i] - 0.3), min(hi[i], z0[i] + 0.3)
+                    z[i] = rng.uniform(a, b)
+            starts.append(np.clip(z, lo, hi))
+        return starts
+
+    def _solve_starts(self, problem: ResidualProblem, experiments, params, free) -> tuple[LeastSquaresResult, list[dict]]:
+        bounds = problem.bounds(self.search_factor)
+        starts = self._starts(problem, bounds)
+        results: list[LeastSquaresResult | None] = [None] * len(starts)
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(starts), desc="ipmc identify", unit="start", leave=False)
+        try:
+            if self.n_jobs > 1 and len(starts) > 1:
+                tasks = [_Task(tuple(experiments), params, tuple(free), int(self.n_segments), self.sigma_used_, self.solver, z,
+                               bounds, int(self.max_iterations), float(self.tol)) for z in starts]
+                ctx = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(max_workers=min(self.n_jobs, len(tasks)), mp_context=ctx) as pool:
+                    futures = {pool.submit(_run_task, t): k for k, t in enumerate(tasks)}
+                    for fut in as_completed(futures):
+                        results[futures[fut]] = fut.result()
+                        if bar is not None:
+                            bar.update(1)
+            else:
+                for k, z in enumerate(starts):
+                    results[k] = _solve(problem, self.solver, z, bounds, int(self.max_iterations), float(self.tol))
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+        summary = [{"cost": float(r.cost), "status": r.status, "iterations": int(r.iterations), "seconds": float(r.seconds)}
+                   for r in results]
+        finite = [r for r in results if math.isfinite(r.cost)]
+        best = min(finite, key=lambda r: r.cost) if finite else results[0]
+        return best, summary
+
+    # ---- the fit -------------------------------------------------------------------
+    def fit(self, experiments: Sequence) -> "IPMCIdentifier":
+        """Estimate the parameters from ``experiments``.
+
+        Parameters
+        ----------
+        experiments : sequence of identification.data.Experiment
+            Measured records (any strip sizes; channels current, displacement
+            and/or force).
+
+        Returns
+        -------
+        IPMCIdentifier
+            ``self``, with the learned attributes set.
+        """
+        t_start = time.perf_counter()
+        self._check_config()
+        experiments = list(experiments)
+        if not experiments:
+            raise InputError("no experiments given; at least one measured record is needed")
+        start = self._start_params()
+        free = self._free_names(start)
+        warnings: list[str] = []
+        self.sigma_used_ = self.sigma
+        params = start
+        total_iter, runs, starts_summary = 0, 0, []
+        refined = not (self.refine_noise and self.sigma is None)
+        held: dict[str, str] = {}
+
+        while True:
+            problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
+            best, summary = self._solve_starts(problem, experiments, params, free)
+            total_iter += best.iterations
+            runs += 1
+            starts_summary = summary if not starts_summary else starts_summary
+            if not refined and math.isfinite(best.cost):
+                # Weights from what the model leaves unexplained; refine from the optimum only when
+                # they differ noticeably from the estimates (each solve costs Jacobians).
+                refined = True
+                preds = problem.predictions(best.x)
+                rms = [{c: float(np.sqrt(np.mean((preds[i][c] - e.channels[c]) ** 2))) for c in b.channels}
+                       for i, (e, b) in enumerate(zip(experiments, problem.blocks))]
+                ratios = [rms[i][c] / b.sigma[c] for i, b in enumerate(problem.blocks) for c in b.channels]
+                if max(ratios) > self.noise_ratio_limit or min(ratios) < 1 / self.noise_ratio_limit:
+                    self.sigma_used_ = [{c: max(rms[i][c], b.sigma[c] * 1e-3) for c in b.channels} for i, b in enumerate(problem.blocks)]
+                    params = problem.parameters_at(best.x)
+                    problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
+                    best = _solve(problem, self.solver, problem.x0(), problem.bounds(self.search_factor),
+                                  int(self.max_iterations), float(self.tol))
+                    total_iter += best.iterations
+                    runs += 1
+            if not (math.isfinite(best.cost) and np.all(np.isfinite(best.jacobian))):
+                break
+            drop = self._undetermined(best, problem, warnings)
+            if not drop:
+                break
+            for n in drop:
+                held[n] = "not identifiable"
+            free = [n for n in free if n not in drop]
+            # Held at the START value, as the result file promises; the others continue from the optimum.
+            params = problem.parameters_at(best.x).replace(**{n: start[n] for n in drop})
+            if not free:
+                warnings.append("no parameter is determined by the data; every parameter is held at its start value")
+                break
+
+        self._finish(experiments, problem, best, start, free, warnings, total_iter, runs, starts_summary, time.perf_counter() - t_start)
+        return self
+
+    def _undetermined(self, best: LeastSquaresResult, problem: ResidualProblem, warnings: list[str]) -> list[str]:
+        names = list(problem.coordinates.names)
+        ident = identifiability(best.jacobian, names, rtol=self.identifiability_rtol)
+        cov = covariance_from_jacobian(best.jacobian, best.cost, problem.n_data)
+        sd = np.sqrt(np.abs(np.diag(cov))) if np.all(np.isfinite(cov)) else np.full(len(names), np.inf)
+        drop: list[str] = []
+        for combo in ident.combinations:
+            cand = [n for n in combo.names if n not in drop]
+            if not cand:
+                continue
+            # Hold the member the data see least (largest share of the weak direction).
+            pick = max(cand, key=lambda n: abs(combo.coefficients[n]))
+            drop.append(pick)
+            warnings.append(f"the data cannot determine {' and '.join(combo.names)} separately (weak direction {combo}); "
+                            f"{pick} is held at its start value {problem.params[pick]:.6g} {problem.params.entries[pick].unit} "
+                            f"and reported free: false without an interval")
+        if drop:
+            return drop
+        weak = [(sd[i], n) for i, n in enumerate(names) if not sd[i] <= self.max_internal_stderr]
+        if weak:
+            s, pick = max(weak)
+            scale = "log-" if problem.coordinates.log[names.index(pick)] else ""
+            warnings.append(f"the data barely determine {pick} ({scale}standard error {s:.3g} > {self.max_internal_stderr:g}); "
+                            f"it is held at its start value and reported free: false without an interval")
+            return [pick]
+        return []
+
+    def _finish(self, experiments, problem: ResidualProblem, best: LeastSquaresResult, start: Parameters, free: list[str],
+                warnings: list[str], iterations: int, runs: int, starts_summary: list, seconds: float) -> None:
+        names = list(problem.coordinates.names)
+        m = problem.n_data
+        cov = covariance_from_jacobian(best.jacobian, best.cost, m) if names and np.all(np.isfinite(best.jacobian)) else np.full((len(names),) * 2, np.inf)
+        corr = correlation(cov)
+        dof = max(m - len(names), 1)
+        q = float(stats.t.ppf(0.975, dof))
+        fitted = problem.parameters_at(best.x) if names else problem.params
+        estimates: dict[str, ParameterEstimate] = {}
+        self.stderr_, self.ci95_ = {}, {}
+        for n in PARAM_NAMES:
+            entry = fitted.entries[n]
+            if n in names:
+                i = names.index(n)
+                s = float(math.sqrt(cov[i, i])) if np.isfinite(cov[i, i]) else float("inf")
+                z = float(best.x[i])
+                if problem.coordinates.log[i]:
+                    value = math.exp(z)
+                    stderr = value * s
+                    ci = (math.exp(z - q * s), math.exp(z + q * s)) if math.isfinite(s) else None
+                else:
+                    value, stderr = z, s
+                    ci = (z - q * s, z + q * s) if math.isfinite(s) else None
+                estimates[n] = ParameterEstimate(n, value, entry.unit, stderr if math.isfinite(stderr) else None, ci, True, start[n])
+                self.stderr_[n] = stderr
+                self.ci95_[n] = ci
+            else:
+                estimates[n] = ParameterEstimate(n, entry.value, entry.unit, None, None, False, start[n])
+        at_bound = [names[i] for i in range(len(names)) if best.active_mask.size and best.active_mask[i] != 0]
+        if at_bound:
+            warnings.append(f"{', '.join(at_bound)} ended at the search bound (start x/÷ {self.search_factor:g}); "
+                            f"the interval assumes an interior optimum")
+        preds = problem.predictions(best.x)
+        fit_table: dict[str, dict[str, dict[str, float]]] = {}
+        for i, (e, b) in enumerate(zip(experiments, problem.blocks)):
+            key = _unique_key(fit_table, getattr(e, "name", "") or b.source)
+            fit_table[key] = {c: {"nrmse": nrmse(preds[i][c], e.channels[c])} for c in b.channels}
+        noise = {}
+        for i, (e, b) in enumerate(zip(experiments, problem.blocks)):
+            noise[_unique_key(noise, getattr(e, "name", "") or b.source)] = dict(b.sigma)
+        solver_info = {
+            "status": best.status,
+            "iterations": int(iterations),
+            "seconds": float(seconds),
+            "name": "lm" if self.solver == "lm" else "ipopt-gauss-newton",
+            "cost": float(best.cost),
+            "message": best.message,
+            "n_evaluations": int(best.n_evaluations),
+            "n_data": int(m),
+            "n_segments": int(self.n_segments),
+            "solves": int(runs),
+            "starts": starts_summary,
+        }
+        final = ipmc_opt.Parameters({n: _replace_entry(fitted.entries[n], estimates[n]) for n in PARAM_NAMES})
+        self.params_ = final
+        self.covariance_ = cov
+        self.correlation_ = corr
+        self.free_names_ = names
+        self.solver_result_ = best
+        self.problem_ = problem
+        ident = identifiability(best.jacobian, names, rtol=self.identifiability_rtol) if names and np.all(np.isfinite(best.jacobian)) else None
+        self.result_ = IdentificationResult(parameters=estimates, fit=fit_table, solver=solver_info, warnings=list(warnings),
+                                            free_names=names, covariance=cov, correlation=corr, noise_sigma=noise,
+                                            identifiability=ident)
+
+    def predict(self, experiments: Sequence) -> list[dict[str, np.ndarray]]:
+        """Model output of the fitted parameters for each experiment's measured channels.
+
+        Parameters
+        ----------
+        experiments : sequence of Experiment
+            Records whose voltage and geometry drive the model.
+
+        Returns
+        -------
+        list of dict
+            ``{channel: array}`` [SI] per experiment.
+        """
+        if not hasattr(self, "params_"):
+            raise InputError("IPMCIdentifier is not fitted yet; call fit(experiments) first")
+        return predict(self.params_, experiments, n_segments=int(self.n_segments))
+
+
+def _replace_entry(entry, est: ParameterEstimate):
+    from dataclasses import replace
+
+    return replace(entry, value=float(est.value), free=bool(est.free))
+
+
+def _unique_key(table: Mapping, key: str) -> str:
+    if key not in table:
+        return key
+    k = 2
+    while f"{key} ({k})" in table:
+        k += 1
+    return f"{key} ({k})"
+
+
+def predict(params: Parameters, experiments: Sequence, n_segments: int = 10) -> list[dict[str, np.ndarray]]:
+    """Simulate each experiment's measured channels with ``params``.
+
+    Parameters
+    ----------
+    params : Parameters
+        Full parameter set.
+    experiments : sequence of Experiment
+        Records (geometry, time, voltage, measured channels).
+    n_segments : int, optional
+        Model segments.
+
+    Returns
+    -------
+    list of dict
+        ``{channel: array}`` [SI] per experiment.
+    """
+    problem = ResidualProblem(list(experiments), params, [], n_segments=n_segments, sigma=[{c: 1.0 for c in e.channels} for e in experiments])
+    return problem.predictions(np.zeros(0))
+
+
+def validate(params: Parameters, experiments: Sequence, n_segments: int = 10) -> dict[str, dict[str, dict[str, float]]]:
+    """NRMSE of the prediction of held-out experiments.
+
+    Parameters
+    ----------
+    params : Parameters
+        Identified parameter set.
+    experiments : sequence of Experiment
+        Held-out records.
+    n_segments : int, optional
+        Model segments.
+
+    Returns
+    -------
+    dict
+        ``{file: {channel: {"nrmse": value}}}`` (RMS error over the data range).
+    """
+    experiments = list(experiments)
+    preds = predict(params, experiments, n_segments=n_segments)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for e, pr in zip(experiments, preds):
+        key = _unique_key(out, getattr(e, "name", "") or getattr(e, "source", "experiment"))
+        out[key] = {c: {"nrmse": nrmse(pr[c], e.channels[c])} for c in pr}
+    return out

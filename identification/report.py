@@ -1,0 +1,278 @@
+"""Results of an IPMC identification: table, result file (interfaces.md) and fit plots.
+
+`IdentificationResult.to_dict` produces exactly the structure of the
+``ipmc identify`` result file::
+
+    {"parameters": {name: {"value", "unit", "stderr", "ci95", "free"}},
+     "fit": {file: {channel: {"nrmse"}}},
+     "solver": {"status", "iterations", "seconds", ...},
+     "warnings": [...]}
+
+Fixed (or not identifiable) parameters have ``"free": false`` and ``null``
+standard error and interval.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ipmc_opt import PARAM_NAMES, InputError, Parameters
+
+__all__ = ["ParameterEstimate", "IdentificationResult", "write_json_atomic", "plot_fit"]
+
+
+@dataclass
+class ParameterEstimate:
+    """One parameter of an identification result.
+
+    Attributes
+    ----------
+    name : str
+        Canonical parameter name.
+    value : float
+        Estimate (or the held value of a fixed parameter) [SI].
+    unit : str
+        SI unit.
+    stderr : float or None
+        Standard error [unit] (delta method for log-scaled parameters); None
+        when fixed.
+    ci95 : tuple of float or None
+        95 % confidence interval, computed in the internal (log or linear)
+        coordinate and mapped back, so log-scaled parameters get asymmetric
+        intervals; None when fixed.
+    free : bool
+        Whether the parameter was estimated.
+    start : float
+        Start value of the fit [SI].
+    """
+
+    name: str
+    value: float
+    unit: str
+    stderr: float | None
+    ci95: tuple[float, float] | None
+    free: bool
+    start: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """Entry of the result file: ``value, unit, stderr, ci95, free``."""
+        return {"value": float(self.value), "unit": self.unit,
+                "stderr": None if self.stderr is None else float(self.stderr),
+                "ci95": None if self.ci95 is None else [float(self.ci95[0]), float(self.ci95[1])],
+                "free": bool(self.free)}
+
+
+@dataclass
+class IdentificationResult:
+    """Outcome of `identification.IPMCIdentifier.fit`.
+
+    Attributes
+    ----------
+    parameters : dict of str to ParameterEstimate
+        Every one of the 13 parameters, canonical order.
+    fit : dict
+        ``{file: {channel: {"nrmse": value}}}``; NRMSE is the RMS error over
+        the peak-to-peak range of the data.
+    solver : dict
+        ``status`` (``"converged"``, ``"max_iterations"``, ``"failed"``),
+        ``iterations``, ``seconds`` and details (``name``, ``cost``,
+        ``message``, ``n_evaluations``, ``starts``).
+    warnings : list of str
+        What the data could not determine, and other cautions.
+    free_names : list of str
+        Names of the estimated parameters (order of `covariance`).
+    covariance : ndarray
+        Covariance of the internal coordinates (log values for log-scaled
+        parameters).
+    correlation : ndarray
+        Correlation matrix of the internal coordinates.
+    noise_sigma : dict
+        ``{file: {channel: sigma}}`` used as weights [SI].
+    identifiability : object
+        `identification.least_squares.Identifiability` of the final fit.
+    """
+
+    parameters: dict[str, ParameterEstimate]
+    fit: dict[str, dict[str, dict[str, float]]]
+    solver: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+    free_names: list[str] = field(default_factory=list)
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    correlation: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    noise_sigma: dict[str, dict[str, float]] = field(default_factory=dict)
+    identifiability: Any = None
+
+    @property
+    def converged(self) -> bool:
+        """True when the solver reports convergence."""
+        return self.solver.get("status") == "converged"
+
+    def params(self) -> Parameters:
+        """The estimates as an `ipmc_opt.Parameters` (free flags as fitted)."""
+        p = Parameters.reference().replace(**{n: e.value for n, e in self.parameters.items()})
+        return p.with_only_free([n for n, e in self.parameters.items() if e.free])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``ipmc identify`` result-file structure of interfaces.md."""
+        return {
+            "parameters": {n: e.to_dict() for n, e in self.parameters.items()},
+            "fit": {f: {c: {k: float(v) for k, v in d.items()} for c, d in ch.items()} for f, ch in self.fit.items()},
+            "solver": _jsonable(self.solver),
+            "warnings": [str(w) for w in self.warnings],
+        }
+
+    def to_json(self, path: str | os.PathLike | None = None, indent: int = 2) -> str:
+        """JSON text of `to_dict`; written atomically to ``path`` when given."""
+        text = json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
+        if path is not None:
+            write_json_atomic(path, text)
+        return text
+
+    def __str__(self) -> str:
+        s = self.solver
+        lines = [f"[[IPMC identification]]  solver {s.get('name', '?')}: {s.get('status')} after {s.get('iterations')} iterations, "
+                 f"{s.get('seconds', float('nan')):.3g} s, cost {s.get('cost', float('nan')):.6g}"]
+        lines.append(f"    {'name':<8} {'value':>12} {'unit':<8} {'stderr':>10} {'rel %':>7}  {'95 % interval':<27} {'start':>11}")
+        for n, e in self.parameters.items():
+            if e.free and e.stderr is not None and math.isfinite(e.stderr):
+                rel = 100 * e.stderr / abs(e.value) if e.value else float("inf")
+                ci = f"[{e.ci95[0]:.5g}, {e.ci95[1]:.5g}]" if e.ci95 else ""
+                lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {e.stderr:>10.3g} {rel:>7.2f}  {ci:<27} {e.start:>11.5g}")
+            else:
+                lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {'(fixed)':>10} {'':>7}  {'':<27} {e.start:>11.5g}")
+        lines.append("    fit (NRMSE = RMS error / data range):")
+        for f, ch in self.fit.items():
+            lines.append(f"      {f}: " + ", ".join(f"{c} {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
+        if self.free_names and self.correlation.size:
+            strong = []
+            for i in range(len(self.free_names)):
+                for j in range(i + 1, len(self.free_names)):
+                    c = self.correlation[i, j]
+                    if np.isfinite(c) and abs(c) >= 0.9:
+                        strong.append(f"{self.free_names[i]}~{self.free_names[j]} {c:+.3f}")
+            if strong:
+                lines.append("    strong correlations (|r| >= 0.9): " + ", ".join(strong))
+        for w in self.warnings:
+            lines.append(f"    warning: {w}")
+        return "\n".join(lines)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def write_json_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Target file; either the old content or the complete new one exists at
+        any moment.
+    text : str
+        File content (UTF-8).
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+_LABELS = {"current_A": ("current", 1e3, "mA"), "displacement_m": ("displacement", 1e3, "mm"), "force_N": ("force", 1e3, "mN")}
+
+
+def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]], path: str | os.PathLike,
+             title: str | None = None) -> None:
+    """Plot data versus model per experiment and channel, with residuals underneath.
+
+    Parameters
+    ----------
+    experiments : sequence of Experiment
+        The measured records.
+    predictions : sequence of dict
+        Model output per experiment: ``{channel: array}`` [SI].
+    path : str or path-like
+        Image file (format from the suffix, e.g. ``.png``, ``.pdf``); written
+        atomically.
+    title : str, optional
+        Figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if len(experiments) != len(predictions):
+        raise InputError(f"plot_fit got {len(experiments)} experiments but {len(predictions)} predictions")
+    panels = [(i, c) for i, e in enumerate(experiments) for c in e.channels if c in predictions[i]]
+    if not panels:
+        raise InputError("plot_fit: nothing to plot (no measured channel with a prediction)")
+    ncol = min(3, len(panels))
+    nrow = math.ceil(len(panels) / ncol)
+    fig, axes = plt.subplots(2 * nrow, ncol, figsize=(4.6 * ncol, 3.6 * nrow), squeeze=False,
+                             gridspec_kw={"height_ratios": [3, 1] * nrow})
+    for k, (i, c) in enumerate(panels):
+        e = experiments[i]
+        row, col = 2 * (k // ncol), k % ncol
+        label, scale, unit = _LABELS[c]
+        ax, axr = axes[row, col], axes[row + 1, col]
+        ax.plot(e.t, scale * e.channels[c], ".", ms=2, color="0.55", label="data")
+        ax.plot(e.t, scale * predictions[i][c], "-", lw=1.2, color="C0", label="model")
+        ax.set_title(f"{getattr(e, 'name', '') or e.source}: {label}", fontsize=9)
+        ax.set_ylabel(f"{label} [{unit}]")
+        ax.legend(fontsize=7, loc="best")
+        axr.plot(e.t, scale * (e.channels[c] - predictions[i][c]), ".", ms=1.5, color="C3")
+        axr.axhline(0, color="k", lw=0.6)
+        axr.set_ylabel(f"resid. [{unit}]")
+        axr.set_xlabel("time [s]")
+    for k in range(len(panels), nrow * ncol):
+        axes[2 * (k // ncol), k % ncol].set_visible(False)
+        axes[2 * (k // ncol) + 1, k % ncol].set_visible(False)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    suffix = path.suffix or ".png"
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent if str(path.parent) else ".")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    finally:
+        plt.close(fig)

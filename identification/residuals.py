@@ -1,0 +1,452 @@
+"""Weighted residuals of the IPMC model against measured experiments, with exact Jacobians.
+
+One intensive parameter set is fitted to several experiments at once (strips of
+different sizes included: geometry is an input of every graph). The free
+parameters are fitted in *internal coordinates*: ``z = log(p)`` for parameters
+whose ``transform`` is ``"log"`` and ``z = p`` for the linear ones (beta), so a
+Gauss-Newton step is scale-free across parameters that span decades.
+
+For each experiment the residual of channel c is ``(y_model_c - y_data_c) /
+sigma_c``; the model output rows are those of ``ipmc_opt.OUTPUTS`` (current row
+0, displacement row 1, blocked force row 5: a force record is a blocked-force
+experiment). The residual and its Jacobian with respect to ``z`` are one CasADi
+Function of ``(z, p_fixed, u, g, dt, y_data, weights)`` built once per
+(record length, measured channels, free set, n_segments) and cached: the data
+are inputs, never constants in the graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+import ipmc_opt
+from ipmc_opt import PARAM_NAMES, InputError, Parameters
+
+__all__ = [
+    "CHANNEL_ROWS",
+    "CHANNEL_UNITS",
+    "estimate_noise_sigma",
+    "InternalCoordinates",
+    "ResidualProblem",
+    "nrmse",
+]
+
+#: Measured channel -> row of the simulator output (``ipmc_opt.OUTPUTS``).
+CHANNEL_ROWS = {
+    "current_A": ipmc_opt.OUTPUTS.index("current"),
+    "displacement_m": ipmc_opt.OUTPUTS.index("displacement"),
+    "force_N": ipmc_opt.OUTPUTS.index("blocked_force"),
+}
+#: SI unit of each measured channel.
+CHANNEL_UNITS = {"current_A": "A", "displacement_m": "m", "force_N": "N"}
+#: Largest value a linear parameter may take when its upper end is open (beta < 1).
+_OPEN_MARGIN = 1e-6
+
+
+def estimate_noise_sigma(y: np.ndarray, order: int = 3) -> float:
+    """Estimate the white-noise standard deviation of a sampled record.
+
+    Differences of order ``k`` cancel a smooth signal (polynomials of degree
+    < k, and slow sines by a factor ``(2 pi f dt)^k``) while white noise of
+    standard deviation sigma gets the standard deviation
+    ``sigma * sqrt(C(2k, k))``. The median absolute deviation of the
+    differences is robust against the few samples where the signal is not
+    smooth (voltage steps, ringing), so
+
+        sigma = 1.4826 * MAD(diff_k(y)) / sqrt(C(2k, k)).
+
+    Parameters
+    ----------
+    y : ndarray
+        Samples of one channel (uniform sampling).
+    order : int, optional
+        Difference order k (default 3).
+
+    Returns
+    -------
+    float
+        Estimated sigma, in the unit of ``y``; never zero (a noise-free record
+        gets a floor of ``1e-9`` times its range so weights stay finite).
+    """
+    y = np.asarray(y, dtype=float).ravel()
+    if y.size < order + 2:
+        raise InputError(f"a record of {y.size} samples is too short to estimate its noise; give sigma explicitly")
+    d = np.diff(y, n=order)
+    mad = float(np.median(np.abs(d - np.median(d))))
+    from math import comb
+
+    sigma = 1.4826 * mad / np.sqrt(comb(2 * order, order))
+    span = float(np.ptp(y))
+    floor = 1e-9 * span if span > 0 else 1e-300
+    return max(sigma, floor)
+
+
+def nrmse(model: np.ndarray, data: np.ndarray) -> float:
+    """Root-mean-square error normalised by the peak-to-peak range of the data.
+
+    Parameters
+    ----------
+    model, data : ndarray
+        Prediction and measurement of one channel (same length).
+
+    Returns
+    -------
+    float
+        ``rms(model - data) / (max(data) - min(data))`` (dimensionless; inf
+        for a constant record that the model misses).
+    """
+    model = np.asarray(model, dtype=float).ravel()
+    data = np.asarray(data, dtype=float).ravel()
+    rms = float(np.sqrt(np.mean((model - data) ** 2)))
+    span = float(np.ptp(data))
+    if span == 0:
+        return 0.0 if rms == 0 else float("inf")
+    return rms / span
+
+
+@dataclass(frozen=True)
+class InternalCoordinates:
+    """Map between physical values and the fit's internal coordinates.
+
+    Parameters
+    ----------
+    names : tuple of str
+        Free parameter names (canonical order).
+    log : tuple of bool
+        True where the internal coordinate is ``log(value)``.
+    """
+
+    names: tuple[str, ...]
+    log: tuple[bool, ...]
+
+    @classmethod
+    def for_names(cls, names: Sequence[str], params: Parameters) -> "InternalCoordinates":
+        """Coordinates of ``names`` using each parameter's ``transform``."""
+        names = tuple(names)
+        return cls(names, tuple(params.entries[n].transform == "log" for n in names))
+
+    def to_internal(self, values: Sequence[float]) -> np.ndarray:
+        """Physical values [SI] -> internal coordinates."""
+        v = np.asarray(values, dtype=float)
+        mask = np.asarray(self.log, dtype=bool)
+        with np.errstate(divide="ignore"):
+            return np.where(mask, np.log(np.where(mask, v, 1.0)), v)
+
+    def to_physical(self, z: Sequence[float]) -> np.ndarray:
+        """Internal coordinates -> physical values [SI]."""
+        z = np.asarray(z, dtype=float)
+        return np.where(np.asarray(self.log, dtype=bool), np.exp(z), z)
+
+    def bounds(self, params: Parameters, factor: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Internal bounds from the admissible ranges.
+
+        ``factor`` (for log parameters) narrows the search to
+        ``[start / factor, start * factor]`` inside the admissible range, which
+        keeps a fit away from values where the model overflows (sinh of a huge
+        ratio), not a statement about the physics.
+        """
+        lo, hi = params.bounds(self.names)
+        lo = lo.astype(float).copy()
+        hi = hi.astype(float).copy()
+        for i, n in enumerate(self.names):
+            e = params.entries[n]
+            if self.log[i] and factor is not None:
+                lo[i] = max(lo[i], e.value / factor)
+                hi[i] = min(hi[i], e.value * factor)
+            if not self.log[i]:
+                if e.upper_open:
+                    hi[i] = hi[i] - _OPEN_MARGIN * max(1.0, abs(hi[i]))
+                if e.lower_open:
+                    lo[i] = lo[i] + _OPEN_MARGIN * max(1.0, abs(lo[i]))
+        return self.to_internal(lo), self.to_internal(hi)
+
+
+# ---------------------------------------------------------------------------------
+# Cached CasADi graphs
+# ---------------------------------------------------------------------------------
+@lru_cache(maxsize=None)
+def _model(n_segments: int) -> ipmc_opt.IPMCModel:
+    # The geometry of this instance is never used: every graph takes g as input.
+    return ipmc_opt.IPMCModel(ipmc_opt.Geometry.reference(), n_segments=n_segments)
+
+
+#: Measured channel -> name in ``ipmc_opt.OUTPUTS``.
+_OUTPUT_NAME = {c: ipmc_opt.OUTPUTS[r] for c, r in CHANNEL_ROWS.items()}
+
+
+def _inputs(n_samples: int, n_free: int, n_channels: int) -> list:
+    return [ca.MX.sym("z", n_free), ca.MX.sym("p_fixed", len(PARAM_NAMES)), ca.MX.sym("u", 1, n_samples),
+            ca.MX.sym("g", 5), ca.MX.sym("dt"), ca.MX.sym("y_data", n_channels * n_samples),
+            ca.MX.sym("w", n_channels * n_samples)]
+
+
+def _full_parameters(z, p_fixed, free_idx, log_mask):
+    entries = [p_fixed[i] for i in range(len(PARAM_NAMES))]
+    for k, i in enumerate(free_idx):
+        entries[i] = ca.exp(z[k]) if log_mask[k] else z[k]
+    return ca.vertcat(*entries)
+
+
+_IN_NAMES = ["z", "p_fixed", "u", "g", "dt", "y_data", "w"]
+
+
+@lru_cache(maxsize=None)
+def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
+                      log_mask: tuple[bool, ...], laser_at_tip: bool = False) -> ca.Function:
+    """Cached CasADi residual ``(z, p_fixed, u, g, dt, y_data, w) -> (r, y_model)``.
+
+    Parameters
+    ----------
+    n_segments : int
+        Number of model segments.
+    n_samples : int
+        Record length N.
+    channels : tuple of str
+        Measured channels (keys of `CHANNEL_ROWS`), in stacking order.
+    free_idx : tuple of int
+        Indices (in ``PARAM_NAMES``) of the free parameters, in ``z`` order.
+    log_mask : tuple of bool
+        Per free parameter: internal coordinate is the logarithm.
+    laser_at_tip : bool, optional
+        The record's laser point is the tip (smaller graph); False is right
+        for any laser position.
+
+    Returns
+    -------
+    casadi.Function
+        ``r = w * (y_model - y_data)`` (channel-major, length
+        ``len(channels) N``) and the unweighted model outputs.
+    """
+    model = _model(n_segments)
+    z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
+    p = _full_parameters(z, p_fixed, free_idx, log_mask)
+    y, _ = model.simulator(n_samples, laser_at_tip=laser_at_tip)(u, p, g, dt, ca.DM.zeros(model.n_states))
+    # Channel-major stacking: all samples of the first channel, then the next.
+    y_sel = ca.vertcat(*[y[CHANNEL_ROWS[c], :].T for c in channels])
+    return ca.Function("ipmc_fit_residual", args, [w * (y_sel - y_data), y_sel], _IN_NAMES, ["r", "y_model"])
+
+
+@lru_cache(maxsize=None)
+def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
+                      log_mask: tuple[bool, ...], laser_at_tip: bool = False) -> ca.Function:
+    """Cached CasADi ``(z, p_fixed, u, g, dt, y_data, w) -> (r, dr/dz)``, exact.
+
+    The parameter sensitivities come from the model's forward-sensitivity
+    simulator (propagated with the state in one pass), then the chain rule to
+    the internal coordinates (``dp/dz = p`` for log-scaled parameters) and the
+    weights. Same arguments as `residual_function`.
+    """
+    model = _model(n_segments)
+    nw = len(PARAM_NAMES)
+    z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
+    p = _full_parameters(z, p_fixed, free_idx, log_mask)
+    sens = model.sensitivity_function(n_samples, "p", tuple(_OUTPUT_NAME[c] for c in channels), laser_at_tip=laser_at_tip)
+    y, dy = sens(u, p, g, dt, ca.DM.zeros(model.n_states))
+    chain = ca.vertcat(*[p[i] if log_mask[k] else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
+    y_sel = ca.vertcat(*[y[i, :].T for i in range(len(channels))])
+    blocks = []
+    for i in range(len(channels)):
+        d = dy[i * nw:(i + 1) * nw, :].T  # N x 13
+        blocks.append(ca.horzcat(*[d[:, j] for j in free_idx]) if free_idx else ca.MX(n_samples, 0))
+    J = ca.vertcat(*blocks)
+    if free_idx:
+        J = ca.diag(w) @ J @ ca.diag(chain)
+    return ca.Function("ipmc_fit_jacobian", args, [w * (y_sel - y_data), J], _IN_NAMES, ["r", "J"])
+
+
+# ---------------------------------------------------------------------------------
+# The stacked problem
+# ---------------------------------------------------------------------------------
+@dataclass
+class _Block:
+    """Numeric inputs of one experiment's residual."""
+
+    source: str
+    channels: tuple[str, ...]
+    laser_at_tip: bool
+    n_samples: int
+    u: np.ndarray
+    g: np.ndarray
+    dt: float
+    y_data: np.ndarray
+    w: np.ndarray
+    sigma: dict[str, float]
+
+
+@dataclass
+class ResidualProblem:
+    """Stacked weighted residual of several experiments for one parameter set.
+
+    Parameters
+    ----------
+    experiments : sequence of Experiment
+        Measured records (``identification.data.Experiment``: ``geometry``,
+        ``t``, ``voltage``, ``channels`` keyed ``current_A`` /
+        ``displacement_m`` / ``force_N``, ``source``).
+    params : Parameters
+        Full parameter set: values of the fixed parameters, and the start.
+    free_names : sequence of str
+        Parameters to fit (any order; canonical order is used).
+    n_segments : int, optional
+        Model segments (default 10).
+    sigma : mapping or sequence of mappings, optional
+        Noise standard deviation per channel name (SI), overriding the
+        estimate from the data: one mapping ``{channel: sigma}`` for every
+        experiment, or one mapping per experiment (None entries: estimate).
+
+    Attributes
+    ----------
+    coordinates : InternalCoordinates
+        The free parameters and their scaling.
+    blocks : list
+        Per-experiment numeric inputs (data, weights, geometry).
+    n_data : int
+        Total number of residuals.
+    """
+
+    experiments: Sequence
+    params: Parameters
+    free_names: Sequence[str]
+    n_segments: int = 10
+    sigma: Mapping | None = None
+    coordinates: InternalCoordinates = field(init=False)
+    blocks: list = field(init=False)
+    n_data: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.params, Parameters):
+            raise InputError(f"params must be an ipmc_opt.Parameters; got {type(self.params).__name__}")
+        unknown = [n for n in self.free_names if n not in PARAM_NAMES]
+        if unknown:
+            raise InputError(f"unknown parameter {', '.join(map(repr, unknown))} in free names; known: {', '.join(PARAM_NAMES)}")
+        if len(self.experiments) == 0:
+            raise InputError("no experiments given; at least one measured record is needed")
+        names = tuple(n for n in PARAM_NAMES if n in set(self.free_names))
+        self.coordinates = InternalCoordinates.for_names(names, self.params)
+        if self.sigma is not None and not isinstance(self.sigma, Mapping) and len(self.sigma) != len(self.experiments):
+            raise InputError(f"sigma has {len(self.sigma)} entries for {len(self.experiments)} experiments; give one mapping per experiment")
+        self.blocks = [self._block(i, e) for i, e in enumerate(self.experiments)]
+        self.n_data = int(sum(b.y_data.size for b in self.blocks))
+        # A parameter at a zero lower bound has no logarithm: start just inside.
+        for n, lg in zip(self.coordinates.names, self.coordinates.log):
+            if lg and not self.params[n] > 0:
+                raise InputError(f"parameter {n} = {self.params[n]!r} starts at zero but is fitted on a log scale; "
+                                 f"give a positive start value (--start/--fix) or fix it")
+
+    # ---- construction -----------------------------------------------------------
+    def _sigma_for(self, index: int, channel: str, y: np.ndarray) -> float:
+        given = None
+        if self.sigma is not None:
+            spec = self.sigma if isinstance(self.sigma, Mapping) else self.sigma[index]
+            if spec is not None:
+                unknown = [c for c in spec if c not in CHANNEL_ROWS]
+                if unknown:
+                    raise InputError(f"noise sigma given for unknown channel {unknown[0]!r}; known: {', '.join(CHANNEL_ROWS)}")
+                given = spec.get(channel)
+        if given is None:
+            return estimate_noise_sigma(y)
+        s = float(given)
+        if not (np.isfinite(s) and s > 0):
+            raise InputError(f"noise sigma for {channel} = {given!r} must be finite and > 0 (in {CHANNEL_UNITS.get(channel, 'SI')})")
+        return s
+
+    def _block(self, index: int, exp) -> _Block:
+        source = str(getattr(exp, "source", "") or "experiment")
+        chans = tuple(c for c in CHANNEL_ROWS if c in exp.channels)
+        extra = [c for c in exp.channels if c not in CHANNEL_ROWS]
+        if extra:
+            raise InputError(f"{source}: channel {extra[0]!r} cannot be fitted; known channels are {', '.join(CHANNEL_ROWS)}")
+        if not chans:
+            raise InputError(f"{source}: no measured output (current_A, displacement_m or force_N) to fit")
+        t, u, dt = ipmc_opt.model.check_time_and_input(exp.t, exp.voltage)
+        N = t.size
+        ys, ws, sig = [], [], {}
+        for c in chans:
+            y = np.asarray(exp.channels[c], dtype=float).ravel()
+            if y.size != N:
+                raise InputError(f"{source}: channel {c} has {y.size} samples but time has {N}")
+            s = self._sigma_for(index, c, y)
+            sig[c] = s
+            ys.append(y)
+            ws.append(np.full(N, 1.0 / s))
+        g = exp.geometry
+        return _Block(source=source, channels=chans, laser_at_tip=bool(g.laser_position == g.length), n_samples=N,
+                      u=u[None, :], g=exp.geometry.vector(), dt=dt, y_data=np.concatenate(ys), w=np.concatenate(ws), sigma=sig)
+
+    # ---- keys and graphs ------------------------------------------------------------
+    @property
+    def free_idx(self) -> tuple[int, ...]:
+        """Indices of the free parameters in ``PARAM_NAMES``."""
+        return tuple(PARAM_NAMES.index(n) for n in self.coordinates.names)
+
+    def _key(self, b: _Block) -> tuple:
+        return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log, b.laser_at_tip)
+
+    def _args(self, b: _Block, z: np.ndarray, p_fixed: np.ndarray) -> list:
+        return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w]
+
+    def x0(self) -> np.ndarray:
+        """Start in internal coordinates (from ``params``)."""
+        return self.coordinates.to_internal([self.params[n] for n in self.coordinates.names])
+
+    def bounds(self, factor: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Internal bounds (see `InternalCoordinates.bounds`)."""
+        return self.coordinates.bounds(self.params, factor)
+
+    def parameters_at(self, z: np.ndarray) -> Parameters:
+        """Full parameter set with the free values at internal point ``z``."""
+        return self.params.with_vector(self.coordinates.to_physical(z), self.coordinates.names)
+
+    # ---- evaluation ---------------------------------------------------------------
+    def residual(self, z: np.ndarray) -> np.ndarray:
+        """Stacked weighted residual at internal point ``z`` (model simulation only)."""
+        p_fixed = self.params.vector()
+        z = np.asarray(z, dtype=float)
+        out = [np.asarray(residual_function(*self._key(b))(*self._args(b, z, p_fixed))[0]).ravel() for b in self.blocks]
+        return np.concatenate(out)
+
+    def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked weighted residual and its exact Jacobian w.r.t. the internal coordinates."""
+        p_fixed = self.params.vector()
+        z = np.asarray(z, dtype=float)
+        rs, Js = [], []
+        for b in self.blocks:
+            r, J = jacobian_function(*self._key(b))(*self._args(b, z, p_fixed))
+            rs.append(np.asarray(r).ravel())
+            Js.append(np.asarray(ca.densify(J)))
+        return np.concatenate(rs), np.vstack(Js)
+
+    __call__ = residual_and_jacobian
+
+    def predictions(self, z: np.ndarray) -> list[dict[str, np.ndarray]]:
+        """Model output per experiment and measured channel at internal point ``z`` [SI]."""
+        p_fixed = self.params.vector()
+        out = []
+        for b in self.blocks:
+            y = np.asarray(residual_function(*self._key(b))(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
+            N = b.n_samples
+            out.append({c: y[i * N:(i + 1) * N] for i, c in enumerate(b.channels)})
+        return out
+
+    def casadi_residual(self) -> tuple[ca.Function, list]:
+        """The stacked residual as one CasADi Function ``(z, *data) -> r`` and the data values.
+
+        For solvers that build their own derivatives (IPOPT with a
+        Gauss-Newton Hessian); the data stay inputs of the graph.
+        """
+        z = ca.MX.sym("z", len(self.coordinates.names))
+        p_fixed = ca.MX.sym("p_fixed", len(PARAM_NAMES))
+        inputs, values, parts = [z, p_fixed], [None, self.params.vector()], []
+        for i, b in enumerate(self.blocks):
+            f = residual_function(*self._key(b))
+            syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(_IN_NAMES) if k >= 2]
+            parts.append(f(z, p_fixed, *syms)[0])
+            inputs += syms
+            values += [b.u, b.g, b.dt, b.y_data, b.w]
+        fun = ca.Function("ipmc_fit_stacked_residual", inputs, [ca.vertcat(*parts)])
+        return fun, values[1:]
