@@ -131,3 +131,13 @@ def test_ipmc_output_must_be_a_state(ipmc):
         IPMCPlant(ipmc, dt=0.01, output="current")
     with pytest.raises(InputError, match="output"):
         IPMCPlant(ipmc, dt=0.01, output="nonsense")
+
+
+def test_cancelled_integrator_is_not_a_marginal_pole(ipmc):
+    # PI with ki = 0 is a P controller: its integrator pole cancels against the zero at z = 1.
+    plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
+    assert np.allclose(plant.closed_loop_poles(PI(0.5, 0.0, 1.0)), [0.4])
+    num, den = PI(2.0, 0.0, 1.0).minimal_transfer_function()
+    assert np.allclose(num, [2.0]) and np.allclose(den, [1.0])
+    strip = IPMCPlant(ipmc, dt=0.01, voltage_limit=None)
+    assert strip.is_closed_loop_stable(PI(300.0, 0.0, 0.01))

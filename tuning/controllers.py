@@ -290,6 +290,41 @@ class Controller:
         """
         return z_from_q(self.numerators_q()[1], self._den)
 
+    def minimal_transfer_function(self, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+        """C_y with common pole/zero pairs cancelled (for stability analysis).
+
+        A PI with ``ki = 0`` is a P controller whose integrator pole is cancelled
+        by a zero at z = 1; the stability checks use this minimal form so the
+        cancelled mode is not reported as a marginal closed-loop pole.
+
+        Parameters
+        ----------
+        tol : float, optional
+            Distance below which a pole and a zero cancel.
+
+        Returns
+        -------
+        num, den : ndarray
+            Descending powers of z.
+        """
+        num, den = self.transfer_function()
+        num = np.trim_zeros(num, "f")
+        den = np.trim_zeros(den, "f")
+        if num.size == 0:
+            return np.zeros(1), den
+        zn = list(np.roots(num)) if num.size > 1 else []
+        zd = list(np.roots(den)) if den.size > 1 else []
+        keep_d = []
+        for p in zd:
+            match = [i for i, z in enumerate(zn) if abs(z - p) <= tol * (1 + abs(p))]
+            if match:
+                zn.pop(match[0])
+            else:
+                keep_d.append(p)
+        num_m = num[0] * np.real(np.poly(zn)) if zn else num[:1].copy()
+        den_m = den[0] * np.real(np.poly(keep_d)) if keep_d else den[:1].copy()
+        return num_m, den_m
+
     def transfer_functions(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """``{"C_r": (num, den), "C_y": (num, den)}`` in powers of z (u = C_r r - C_y y).
 

@@ -364,8 +364,8 @@ class DiscretePlant(_PlantBase):
         ndarray
             Complex closed-loop poles in the z-plane.
         """
-        ny = controller.numerators_q()[1]
-        char = q_add(q_mul(self.a, controller.denominator_q), q_mul(self.b, ny))
+        ny, dc = q_from_z(*controller.minimal_transfer_function(), name="controller")
+        char = q_add(q_mul(self.a, dc), q_mul(self.b, ny))
         return q_roots(char)
 
     def is_closed_loop_stable(self, controller: Controller) -> bool:
@@ -545,18 +545,19 @@ class IPMCPlant(_PlantBase):
             ``x+ = A x + B u``, ``y = C x`` for the output of this plant.
         """
         th = self.theta()
-        x = ca.SX.sym("x", self.n_state)
-        u = ca.SX.sym("u")
-        xn = self._step(x, u, th)
-        y = self._out(x, th)
-        f = ca.Function("lin", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(y, x)])
+        key = (th.tobytes(), float(voltage))
+        cache = self.__dict__.setdefault("_lin_cache", {})
+        if key in cache:
+            return cache[key]
+        f = _linearization_function(self._step, self._out)
         x0 = np.zeros(self.n_state)
         if voltage != 0.0:
             # March to the steady state of the discrete scheme (slow relaxation: many steps).
             for _ in range(20000):
                 x0 = np.asarray(self._step(x0, voltage, th)).ravel()
-        A, B, C = f(x0, voltage)
-        return np.asarray(A), np.asarray(B), np.asarray(C)
+        A, B, C = (np.asarray(m) for m in f(x0, voltage, th))
+        cache[key] = (A, B, C)
+        return A, B, C
 
     def closed_loop_poles(self, controller: Controller) -> np.ndarray:
         """Poles of the linearised sampled loop with the feedback part C_y.
@@ -570,7 +571,7 @@ class IPMCPlant(_PlantBase):
         ndarray
         """
         A, B, C = self.linearization()
-        num, den = controller.transfer_function()
+        num, den = controller.minimal_transfer_function()
         Ac, Bc, Cc, Dc = signal.tf2ss(num, den)
         # u = Cc xc + Dc e, e = -y = -C x; xc+ = Ac xc + Bc e.
         top = np.hstack([A - B @ (Dc @ C), B @ Cc])
@@ -589,6 +590,22 @@ class IPMCPlant(_PlantBase):
         bool
         """
         return bool(np.all(np.abs(self.closed_loop_poles(controller)) < 1.0))
+
+
+_LIN_CACHE: dict = {}
+
+
+def _linearization_function(step: ca.Function, out: ca.Function) -> ca.Function:
+    key = (id(step), id(out))
+    if key not in _LIN_CACHE:
+        x = ca.SX.sym("x", step.size1_in(0))
+        u = ca.SX.sym("u")
+        th = ca.SX.sym("theta", step.size1_in(2))
+        xn = step(x, u, th)
+        y = out(x, th)
+        _LIN_CACHE[key] = ca.Function("ipmc_linearization", [x, u, th],
+                                      [ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(y, x)])
+    return _LIN_CACHE[key]
 
 
 def _output_key(output):
