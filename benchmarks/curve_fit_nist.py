@@ -8,7 +8,9 @@ of significant digits shared with the certified values (LRE) and the time of
 each (best of ``--repeat`` runs, after a first call that traces the CasADi
 model; the one-off trace time is printed separately).
 
-Two diagnostic columns separate the causes of scipy's lost digits: scipy's
+The ``ipopt`` columns give digits and time of ``curve_fit(method="ipopt")``
+(IPOPT with a Gauss-Newton Hessian) on the same problems. Two diagnostic
+columns separate the causes of scipy's lost digits: scipy's
 MINPACK with tight tolerances (``xtol=ftol=1e-15``) but still finite
 differences, and with tight tolerances and our exact Jacobian (``Dfun``).
 
@@ -62,10 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     warnings.simplefilter("ignore")
     head = (f"{'problem':10s} {'start':>5s} | {'ours':>5s} {'scipy':>5s} | {'t_ours[ms]':>10s} {'t_scipy[ms]':>11s} {'ratio':>6s} | "
-            f"{'iters':>5s} {'trace[ms]':>9s} | {'sp_tight':>8s} {'sp_exactJ':>9s}")
+            f"{'iters':>5s} {'trace[ms]':>9s} | {'sp_tight':>8s} {'sp_exactJ':>9s} | {'ipopt':>5s} {'t_ipopt':>8s}")
     print(head)
     print("-" * len(head))
-    ratios, rows = [], []
+    ratios, rows, ip_digits = [], [], []
     for p in problems:
         f, fn = p.model("casadi"), p.model("numpy")
         k = 1 if p.x.ndim == 1 else p.x.shape[0]
@@ -85,19 +87,23 @@ def main(argv: list[str] | None = None) -> int:
                                                                    maxfev=100000), 1)
             _, exact = _best_time(lambda: scipy.optimize.curve_fit(fn, p.x, p.response, b0, method="lm", xtol=1e-15, ftol=1e-15,
                                                                    maxfev=100000, jac=jac), 1)
+            t_ip, ip = _best_time(lambda: curve_fit(f, p.x, p.response, b0, method="ipopt", tol=1e-12), args.repeat)
             d_ours, d_sp = _digits(ours, p.certified), _digits(sp, p.certified)
+            ip_digits.append(_digits(ip, p.certified))
             iters = ours[2]["result"].iterations if not isinstance(ours, Exception) else -1
             ratios.append(t_ours / t_sp)
             rows.append((p.name, s + 1, d_ours, d_sp))
             print(f"{p.name:10s} {s + 1:5d} | {d_ours:5.2f} {d_sp:5.2f} | {1e3 * t_ours:10.3f} {1e3 * t_sp:11.3f} {t_ours / t_sp:6.2f} | "
-                  f"{iters:5d} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f}")
+                  f"{iters:5d} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f} | "
+                  f"{ip_digits[-1]:5.2f} {1e3 * t_ip:8.2f}")
     ours_ge6 = sum(d >= 6 for _, _, d, _ in rows)
     sp_ge6 = sum(d >= 6 for _, _, _, d in rows)
     target = all(d_o >= 6 for _, _, d_o, d_s in rows if d_s >= 6)
     fewer = [(n, s, d_o, d_s) for n, s, d_o, d_s in rows if d_o < d_s]
     print("-" * len(head))
     print(f"cases: {len(rows)}; >= 6 digits: ours {ours_ge6}, scipy {sp_ge6}; target (ours >= 6 wherever scipy >= 6): {'met' if target else 'NOT met'}")
-    print(f"median digits: ours {np.median([r[2] for r in rows]):.2f}, scipy {np.median([r[3] for r in rows]):.2f}")
+    print(f"median digits: ours {np.median([r[2] for r in rows]):.2f}, scipy {np.median([r[3] for r in rows]):.2f}, "
+          f"ipopt-GN {np.median(ip_digits):.2f}; >= 6 digits with ipopt-GN: {sum(d >= 6 for d in ip_digits)}")
     print(f"time ratio ours/scipy (per fit, model traced): median {np.median(ratios):.2f}, range {min(ratios):.2f}..{max(ratios):.2f}")
     if fewer:
         print("ours fewer digits than scipy: " + ", ".join(f"{n} start {s} ({d_o:.2f} vs {d_s:.2f})" for n, s, d_o, d_s in fewer))

@@ -208,7 +208,8 @@ def curve_fit(
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs
         Passed to the solver: ``max_iterations`` (alias ``maxfev``; default
-        ``200 * (n + 1)``), ``ftol``, ``xtol``, ``gtol`` (default 1e-15 each),
+        ``200 * (n + 1)``), ``ftol`` (default 0: off), ``xtol``, ``gtol``
+        (default 1e-15 each),
         ``x_scale``, ``callback``, ``damping`` (lm); ``tol``, ``options``,
         ``print_level`` (ipopt).
 
@@ -307,10 +308,12 @@ def curve_fit(
             yy, jj = fun_model(x_dm, pv)
             return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
 
-        # Tolerances near machine precision: the exact Jacobian lets the solver run
-        # until no step improves the cost, which is what certified digits need.
-        for name in ("ftol", "xtol", "gtol"):
-            kwargs.setdefault(name, 1e-15)
+        # Run to machine precision: no cost test (it stops on rounding noise of the
+        # cost); the exact Jacobian lets the end game go on the gradient until the
+        # step or the gradient vanishes, which is what certified digits need.
+        kwargs.setdefault("ftol", 0.0)
+        kwargs.setdefault("xtol", 1e-15)
+        kwargs.setdefault("gtol", 1e-15)
         res = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, **kwargs)
 
     if res.status != "converged":

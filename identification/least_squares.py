@@ -8,7 +8,10 @@ factorisation of the stacked matrix (never the normal equations, which would
 square the condition number of Jacobians such as those of polynomial or
 multi-exponential models), with ``D`` the running maximum of the Jacobian's
 column norms (or ``1/x_scale``) and the damping updated from the ratio of actual
-to predicted reduction (Nielsen 1999). Bounds are handled by an active set
+to predicted reduction (Nielsen 1999). Near the end, when the cost changes
+are down to rounding noise, a rejected step is still taken if it reduces the
+scaled gradient, so with ``ftol=0`` the solve runs to the accuracy the exact
+Jacobian allows (10+ certified NIST digits). Bounds are handled by an active set
 (variables held at a bound when the gradient pushes them outwards) and by
 projecting the step onto the box.
 
@@ -45,6 +48,9 @@ __all__ = [
 ]
 
 _EPS = np.finfo(float).eps
+#: Relative cost changes below this count as rounding noise of the residuals (which
+#: carry the rounding of the data, |y| eps, against a much smaller |r|).
+_END_GAME_RTOL = 1e-10
 
 
 @dataclass
@@ -240,7 +246,9 @@ def levenberg_marquardt(
         Largest number of linearisations.
     ftol : float, optional
         Stop when both the actual and predicted relative reduction of the
-        cost in a step are below `ftol`.
+        cost in a step are below `ftol`. ``0`` switches the test off: the
+        solve then ends on `xtol`/`gtol`, with the end game (relative cost
+        changes below 1e-10) judged by the gradient instead of the cost.
     xtol : float, optional
         Stop when the scaled step is below ``xtol * (xtol + ||D x||)``.
     gtol : float, optional
@@ -373,18 +381,28 @@ def levenberg_marquardt(
             if accepted and J_new is None:
                 r_new, J_new = _call(fun, x_new, m, n)
                 njev += 1
-                if not np.isfinite(J_new).all():
-                    accepted = False
+                accepted = bool(np.isfinite(J_new).all())
             if accepted:
                 x, r, J, cost = x_new, r_new, J_new, cost_new
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
-            else:
-                lam *= nu
-                nu *= 2.0
             # MINPACK's test: the model predicts, and the trial shows, no relative progress left.
             if rel_act <= ftol and rel_pred <= ftol and rho <= 2.0 and np.isfinite(actred):
                 return done("converged", f"cost test: relative reduction below ftol={ftol:g}", iteration, active)
+            if not accepted and rel_pred <= _END_GAME_RTOL and rel_act <= _END_GAME_RTOL:
+                # End game: the cost changes are down to rounding noise of the residuals and
+                # comparing costs says nothing, while the gradient is still accurate. Take
+                # the step if it reduces the scaled gradient (Gauss-Newton converges here).
+                if J_new is None:
+                    r_new, J_new = _call(fun, x_new, m, n)
+                    njev += 1
+                if np.isfinite(J_new).all() and _norm((J_new.T @ r_new)[free] / D[free]) < _norm(g[free] / D[free]):
+                    x, r, J, cost = x_new, r_new, J_new, 0.5 * float(r_new @ r_new)
+                    accepted = True
+                    nu = 2.0
+            if not accepted:
+                lam *= nu
+                nu *= 2.0
             if accepted:
                 break
             if lam > 1e300 or nu > 1e300:
@@ -417,7 +435,8 @@ def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, 
     # IPOPT interface asks for the upper one and hands IPOPT its transpose (lower).
     hess = ca.Function("hess_lag_gn", [x, p, lam_f, lam_g], [ca.triu(lam_f * ca.mtimes(Jr.T, Jr))],
                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-    opts = {"hess_lag": hess, "print_time": False}
+    # Trial points where the residual overflows are normal in a line search: keep them quiet.
+    opts = {"hess_lag": hess, "print_time": False, "show_eval_warnings": False}
     opts.update(options)
     solver = ca.nlpsol("ls_ipopt_gn", "ipopt", {"x": x, "p": p, "f": f}, opts)
     rj = ca.Function("ls_rj", [x, p], [r, Jr])
@@ -494,19 +513,23 @@ def solve_ipopt_gauss_newton(
     r = np.array(r_dm).ravel()
     J = np.array(ca.densify(J_dm))
     rs = stats.get("return_status", "")
-    if rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+    active = np.where(xs <= lo, -1, np.where(xs >= hi, 1, 0))
+    optimality = _cosine_optimality(J, r, active == 0)
+    # IPOPT stops with a too-small search direction when it sits at the optimum to machine
+    # precision and cannot reach its own tol: a stationary point by the gradient test counts.
+    stalled_at_optimum = rs == "Search_Direction_Becomes_Too_Small" and optimality <= 1e-6
+    if rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level") or stalled_at_optimum:
         status = "converged"
     elif rs == "Maximum_Iterations_Exceeded":
         status = "max_iterations"
     else:
         status = "failed"
-    active = np.where(xs <= lo, -1, np.where(xs >= hi, 1, 0))
     nfev = int(stats.get("n_call_nlp_f", 0) or 0)
     return LeastSquaresResult(
         x=xs, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(stats.get("iter_count", 0)), n_evaluations=nfev,
         n_jacobians=int(stats.get("n_call_nlp_grad_f", 0) or 0),
         status=status, message=f"IPOPT: {rs}", success=status == "converged", seconds=time.perf_counter() - t_start,
-        optimality=_cosine_optimality(J, r, active == 0), active_mask=active, solver="ipopt-gn")
+        optimality=optimality, active_mask=active, solver="ipopt-gn")
 
 
 # ---------------------------------------------------------------- uncertainty

@@ -205,3 +205,18 @@ def test_nist_digits_at_least_where_scipy_reaches_six(name, start):
         assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits, scipy {scipy_digits:.2f}"
     # Stronger than the target: with exact derivatives every shared problem reaches 6 digits.
     assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits:.2f})"
+
+
+@needs_nist
+def test_nist_end_game_runs_to_machine_precision():
+    # With the cost test off (curve_fit's default) the gradient-judged end game
+    # reaches >= 9 digits everywhere; stopping on ftol=1e-10 leaves digits behind.
+    p = read_problem(NIST / "MGH17.dat")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = min_lre(curve_fit(p.model(), p.x, p.response, p.starts[1])[0], p.certified)
+        early = min_lre(curve_fit(p.model(), p.x, p.response, p.starts[1], ftol=1e-10, xtol=1e-10, gtol=1e-10)[0], p.certified)
+        assert full >= 10 and early < full
+        worst = min(min_lre(curve_fit(q.model(), q.x, q.response, q.starts[s])[0], q.certified)
+                    for q in load_problems(NIST) for s in (0, 1))
+    assert worst >= 9
