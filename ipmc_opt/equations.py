@@ -124,9 +124,11 @@ def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterati
     for _ in range(iterations):
         G, J = [], []
         for k in range(seg.n):
-            x = e[k] / seg.V_0
-            i_b = g_ion * (e[k] - v_known[k]) + seg.g_p * e[k] + seg.i_f * ca.sinh(x)
-            G_k = g_ion + seg.g_p + seg.i_f * ca.cosh(x) / seg.V_0
+            # sinh and cosh from one exponential: this loop is the simulator's hot path
+            ex = ca.exp(e[k] / seg.V_0)
+            inv = 1 / ex
+            i_b = g_ion * (e[k] - v_known[k]) + seg.g_p * e[k] + seg.i_f * (ex - inv) / 2
+            G_k = g_ion + seg.g_p + seg.i_f * (ex + inv) / (2 * seg.V_0)
             G.append(G_k)
             J.append(i_b - G_k * e[k])
         e_new, current = solve_ladder(V, G, J, seg.links)
@@ -138,12 +140,65 @@ def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterati
 # ---------------------------------------------------------------------------------
 # Beam
 # ---------------------------------------------------------------------------------
-def sinc(u):
-    """sin(u)/u, smooth and finite at 0 (series for |u| < 1)."""
-    u2 = u * u
-    series = 1 - u2 / 6 * (1 - u2 / 20 * (1 - u2 / 42 * (1 - u2 / 72 * (1 - u2 / 110))))
-    safe = ca.if_else(u2 < 1, 1, u)
-    return ca.if_else(u2 < 1, series, ca.sin(safe) / safe)
+def _arc_terms(u):
+    """(cos u, sin u, sin(u)/u, (1 - cos u)/u) without trigonometric calls.
+
+    Series for sin(a)/a and cos(a) at a = u/4, then two angle doublings:
+    exact to rounding for |u| <= 4 rad (a segment turning 229 deg), smooth
+    and finite at u = 0. Cheaper than sin/cos, which matters because the
+    beam is evaluated twice per time step.
+    """
+    a = u / 4
+    a2 = a * a
+    sinc_a = 1 - a2 / 6 * (1 - a2 / 20 * (1 - a2 / 42 * (1 - a2 / 72 * (1 - a2 / 110 * (1 - a2 / 156 * (1 - a2 / 210))))))
+    cos_a = 1 - a2 / 2 * (1 - a2 / 12 * (1 - a2 / 30 * (1 - a2 / 56 * (1 - a2 / 90 * (1 - a2 / 132 * (1 - a2 / 182))))))
+    sin_a = a * sinc_a
+    cos_2a = 1 - 2 * sin_a * sin_a
+    sin_2a = 2 * sin_a * cos_a
+    sinc_2a = sinc_a * cos_a
+    cos_u = 1 - 2 * sin_2a * sin_2a
+    sin_u = 2 * sin_2a * cos_2a
+    return cos_u, sin_u, sinc_2a * cos_2a, sin_2a * sinc_2a
+
+
+#: Largest segment turning angle |kappa Delta| [rad] for which `_arc_terms` is exact.
+MAX_SEGMENT_ANGLE = 4.0
+
+
+def arc_chain(kappa: list, seg: Segments, s_points: tuple = ()):
+    """Walk the chain of circular arcs from the clamp.
+
+    Each segment k is an arc of curvature kappa_k; with c + i s = exp(i theta)
+    at its start, an arc of length l adds ``l exp(i theta) (sin(u)/u + i (1 -
+    cos u)/u)`` with u = kappa l (exact integration of x' = cos theta,
+    y' = sin theta), and turns the tangent by u.
+
+    Returns
+    -------
+    tip : tuple
+        (L - x_L, y_L, theta_L): shortening is summed per arc so that small
+        deflections keep full precision.
+    points : list
+        (x, y) at each arclength in ``s_points`` (partial arcs, symbolic s allowed).
+    """
+    c, sn = 1, 0
+    theta = 0
+    short, y_L = 0, 0
+    pts = [[0, 0] for _ in s_points]
+    for k in range(seg.n):
+        u = kappa[k] * seg.delta
+        cos_u, sin_u, S, Cm = _arc_terms(u)
+        # chord of the full arc, rotated by the start tangent
+        short += seg.delta * (1 - (c * S - sn * Cm))
+        y_L += seg.delta * (sn * S + c * Cm)
+        for j, s in enumerate(s_points):
+            ell = ca.fmin(ca.fmax(s - k * seg.delta, 0), seg.delta)
+            _, _, S_l, Cm_l = _arc_terms(kappa[k] * ell)
+            pts[j][0] += ell * (c * S_l - sn * Cm_l)
+            pts[j][1] += ell * (sn * S_l + c * Cm_l)
+        c, sn = c * cos_u - sn * sin_u, sn * cos_u + c * sin_u
+        theta = theta + u
+    return (short, y_L, theta), [tuple(pt) for pt in pts]
 
 
 def curvature(q: list, r: list, seg: Segments) -> list:
@@ -151,37 +206,22 @@ def curvature(q: list, r: list, seg: Segments) -> list:
     return [seg.curv_per_charge * (q[k] - seg.beta * r[k]) for k in range(seg.n)]
 
 
-def arc_point(kappa: list, seg: Segments, s):
-    """Position (x, y) and angle at arclength ``s`` of the arc chain (exact arcs)."""
-    x = 0
-    y = 0
-    theta = 0
-    for k in range(seg.n):
-        ell = ca.fmin(ca.fmax(s - k * seg.delta, 0), seg.delta)
-        half = kappa[k] * ell / 2
-        sc = sinc(half)
-        x += ell * ca.cos(theta + half) * sc
-        y += ell * ca.sin(theta + half) * sc
-        theta = theta + kappa[k] * ell
-    return x, y, theta
+def quasi_static_outputs(kappa: list, seg: Segments, laser_at_tip: bool = False):
+    """[y(s_m), L - x_L, y_L, theta_L]: quasi-static deflections the first mode filters.
+
+    ``laser_at_tip=True`` is a structural promise that s_m = L, which spares the
+    partial-arc walk to the laser point.
+    """
+    if laser_at_tip:
+        (short, y_L, theta_L), _ = arc_chain(kappa, seg)
+        return [y_L, short, y_L, theta_L]
+    (short, y_L, theta_L), [(_, y_m)] = arc_chain(kappa, seg, (seg.s_m,))
+    return [y_m, short, y_L, theta_L]
 
 
-def tip_shortening(kappa: list, seg: Segments):
-    """L - x_L [m], summed per arc so small deflections keep their precision."""
-    out = 0
-    theta = 0
-    for k in range(seg.n):
-        half = kappa[k] * seg.delta / 2
-        out += seg.delta * (1 - ca.cos(theta + half) * sinc(half))
-        theta = theta + kappa[k] * seg.delta
-    return out
-
-
-def quasi_static_outputs(kappa: list, seg: Segments):
-    """[y(s_m), L - x_L, y_L, theta_L]: quasi-static deflections the first mode filters."""
-    _, y_m, _ = arc_point(kappa, seg, seg.s_m)
-    _, y_L, theta_L = arc_point(kappa, seg, seg.length)
-    return [y_m, tip_shortening(kappa, seg), y_L, theta_L]
+def max_segment_angle(kappa: list, seg: Segments):
+    """Largest |kappa_k Delta| [rad]: `arc_chain` is exact while this stays <= MAX_SEGMENT_ANGLE."""
+    return ca.mmax(ca.fabs(ca.vertcat(*kappa))) * seg.delta
 
 
 def free_deflection_small(kappa: list, seg: Segments, s):

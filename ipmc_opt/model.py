@@ -15,6 +15,7 @@ discrete scheme.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping, Sequence
@@ -31,6 +32,8 @@ from .parameters import PARAM_NAMES, Parameters
 
 #: Rows of the simulator's output matrix.
 OUTPUTS = ("current", "displacement", "tip_x", "tip_y", "tip_angle", "blocked_force")
+#: Diagnostic rows that follow `OUTPUTS` in the simulator output.
+DIAGNOSTICS = ("newton_update", "segment_angle")
 #: Filtered (first-mode) channels, in the order of the mechanical states.
 _MODE_CHANNELS = ("displacement", "tip_shortening", "tip_y", "tip_angle")
 #: SDIRK2 (Alexander): gamma = 1 - 1/sqrt(2).
@@ -94,11 +97,18 @@ class IPMCModel:
     n_segments : int, optional
         Number of equal segments n (default 20).
     newton_iterations : int, optional
-        Newton steps per implicit stage (default 3, warm-started; the
-        ``newton_update`` diagnostic reports convergence).
+        Newton steps per implicit stage (default 2; the solve at each sample
+        instant, which absorbs input jumps, takes two more). Warm-started, Newton
+        converges quadratically: the ``newton_update`` diagnostic is the last
+        correction, and the remaining error is of the order of its square.
+    jit : bool, optional
+        Compile the per-sample step to machine code with the system C compiler
+        (CasADi's JIT; about 1-2 s of compilation per graph, then several times
+        faster than CasADi's virtual machine). Default False: no compiler needed.
     """
 
-    def __init__(self, geometry: Geometry | None = None, n_segments: int = 20, newton_iterations: int = 3) -> None:
+    def __init__(self, geometry: Geometry | None = None, n_segments: int = 20, newton_iterations: int = 2,
+                 jit: bool = False) -> None:
         if geometry is None:
             geometry = Geometry.reference()
         if not isinstance(geometry, Geometry):
@@ -110,7 +120,8 @@ class IPMCModel:
         self.geometry = geometry
         self.n = int(n_segments)
         self.newton_iterations = int(newton_iterations)
-        self._sims: dict[tuple[int, bool], ca.Function] = {}
+        self.jit = bool(jit)
+        self._sims: dict[tuple, ca.Function] = {}
 
     # ---- sizes -------------------------------------------------------------------
     @property
@@ -121,41 +132,92 @@ class IPMCModel:
     def __repr__(self) -> str:
         return f"IPMCModel({self.geometry!r}, n_segments={self.n})"
 
+    @property
+    def carry_size(self) -> int:
+        """Size of the vector `step_function` carries from sample to sample (3n + 13)."""
+        return _carry_size(self.n)
+
+    def laser_at_tip(self, geometry: Geometry | None = None) -> bool:
+        """Whether the laser point of ``geometry`` (default: the model's) is the tip."""
+        geometry = geometry or self.geometry
+        return geometry.laser_position == geometry.length
+
     # ---- one sampling interval ---------------------------------------------------------
-    def step_function(self, segments: bool = False) -> ca.Function:
+    def step_function(self, segments: bool = False, laser_at_tip: bool = False) -> ca.Function:
         """CasADi function of one sampling interval.
 
-        ``(x[n_states + n], u, p[13], g[5], dt) -> (x_next, y)``. The first
-        ``n_states`` entries of ``x`` are the physical state
-        ``[v (n), r (n), modes (8)]``; the last n carry the node voltages as a
-        Newton warm start. ``y`` holds `OUTPUTS` at the start of the interval
-        (with the new voltage applied), then the Newton diagnostic, then with
-        ``segments=True`` the n charges and n curvatures.
+        ``(carry[3n + 13], u, p[13], g[5], dt) -> (carry_next, y)``. The carry
+        starts with the physical state ``[v (n), r (n), modes (8)]``
+        (`n_states`), then holds warm starts and the beam's last quasi-static
+        output; build the first one with `initial_carry` (zeros are right for a
+        strip at rest). ``y`` holds `OUTPUTS` at the start of the interval with
+        the new voltage ``u`` applied, then the `DIAGNOSTICS`, then with
+        ``segments=True`` the n charges and n curvatures. The displacement
+        outputs are states, so they do not depend on ``u`` at the same instant:
+        a feedback controller may read them and then choose ``u``.
+        ``laser_at_tip=True`` promises s_m = L for every geometry the function
+        will be called with, which makes the graph smaller; the default is exact
+        for any laser position.
         """
-        return _step_function(self.n, self.newton_iterations, bool(segments))
+        tip = bool(laser_at_tip)
+        return _step_function(self.n, self.newton_iterations, bool(segments), tip, self.jit)
+
+    def initial_carry(self, x0: np.ndarray | None = None, params: Parameters | Mapping[str, float] | None = None,
+                      geometry: Geometry | None = None) -> np.ndarray:
+        """First carried vector of `step_function` for physical state ``x0`` (default rest)."""
+        geometry = geometry or self.geometry
+        x0 = self._check_x0(x0)
+        out = _initial_carry(self.n, self.laser_at_tip(geometry))(x0, as_parameter_vector(params), geometry.vector())
+        return np.asarray(out, dtype=float).ravel()
 
     def output_names(self, segments: bool = False) -> tuple[str, ...]:
         """Names of the rows of the simulator output ``y``."""
-        names = OUTPUTS + ("newton_update",)
+        names = OUTPUTS + DIAGNOSTICS
         if segments:
             names += tuple(f"charge_{k}" for k in range(self.n)) + tuple(f"curvature_{k}" for k in range(self.n))
         return names
 
-    def simulator(self, n_samples: int, segments: bool = False) -> ca.Function:
+    def simulator(self, n_samples: int, segments: bool = False, laser_at_tip: bool = False) -> ca.Function:
         """CasADi function simulating ``n_samples`` samples.
 
         ``ipmc_sim(u[1 x N], p[13], g[5], dt, x0[n_states]) -> (y[rows x N], x_final)``.
-        Rows of ``y`` are `output_names`. Differentiable in every input (use
-        ``jacobian``, ``forward`` or ``reverse`` on the result). Built once per
-        ``(N, segments)`` and cached.
+        Rows of ``y`` are `output_names`; ``laser_at_tip`` as in `step_function`.
+        Differentiable in every input (use
+        ``jacobian``, ``forward`` or ``reverse`` on the result; for Jacobians
+        w.r.t. parameters or geometry `sensitivity_function` is much faster).
+        Built once per ``(N, segments, laser_at_tip)`` and cached.
         """
-        key = (int(n_samples), bool(segments))
+        tip = bool(laser_at_tip)
+        key = ("sim", int(n_samples), bool(segments), tip)
         if key not in self._sims:
-            self._sims[key] = _simulator(self.n, self.newton_iterations, key[0], key[1])
+            self._sims[key] = _simulator(self.n, self.newton_iterations, key[1], key[2], tip, self.jit)
+        return self._sims[key]
+
+    def sensitivity_function(self, n_samples: int, wrt: str = "p", outputs: Sequence[str] = ("displacement",),
+                             laser_at_tip: bool = False) -> ca.Function:
+        """Forward-sensitivity simulator: outputs and their exact Jacobian.
+
+        ``(u[1 x N], p, g, dt, x0) -> (y[n_out x N], dy[n_out*n_w x N])`` with
+        ``dy[i*n_w + j, k] = d y_i(t_k) / d w_j`` for ``w`` = ``"p"`` (the 13
+        parameters) or ``"g"`` (geometry). The sensitivities of the carried
+        state are propagated alongside it in one ``mapaccum`` pass (forward
+        mode inside one SX step), which is far cheaper than differentiating the
+        record graph afterwards.
+        """
+        if wrt not in ("p", "g"):
+            raise InputError(f"wrt = {wrt!r}; sensitivity_function supports 'p' and 'g' (use simulator() with ca.jacobian for 'u' and 'x0')")
+        bad = [o for o in outputs if o not in OUTPUTS]
+        if bad or not outputs:
+            raise InputError(f"outputs = {list(outputs)!r}; choose from {', '.join(OUTPUTS)}")
+        tip = bool(laser_at_tip)
+        key = ("sens", int(n_samples), wrt, tuple(outputs), tip)
+        if key not in self._sims:
+            self._sims[key] = _sensitivity_simulator(self.n, self.newton_iterations, int(n_samples), wrt,
+                                                     tuple(OUTPUTS.index(o) for o in outputs), tip, self.jit)
         return self._sims[key]
 
     def sensitivity(self, n_samples: int, wrt: str = "p", output: str = "displacement") -> ca.Function:
-        """CasADi function ``(u, p, g, dt, x0) -> (y_row[N], dy/d(wrt) [N x dim])``.
+        """CasADi function ``(u, p, g, dt, x0) -> (y_row[N], dy/d(wrt) [N x dim])`` for one output.
 
         ``wrt`` is one of ``"p"`` (parameters), ``"g"`` (geometry), ``"u"``
         (input sequence) or ``"x0"``; ``output`` one of `OUTPUTS`.
@@ -164,17 +226,28 @@ class IPMCModel:
             raise InputError(f"wrt = {wrt!r}; choose one of 'p', 'g', 'u', 'x0'")
         if output not in OUTPUTS:
             raise InputError(f"output = {output!r}; choose one of {', '.join(OUTPUTS)}")
-        sim = self.simulator(n_samples)
         u = ca.MX.sym("u", 1, n_samples)
         p = ca.MX.sym("p", len(PARAM_NAMES))
         g = ca.MX.sym("g", 5)
         dt = ca.MX.sym("dt")
         x0 = ca.MX.sym("x0", self.n_states)
-        y, _ = sim(u, p, g, dt, x0)
-        row = y[OUTPUTS.index(output), :].T
-        var = {"p": p, "g": g, "u": u, "x0": x0}[wrt]
-        return ca.Function(f"ipmc_d{output}_d{wrt}", [u, p, g, dt, x0], [row, ca.jacobian(row, var)],
+        if wrt in ("p", "g"):
+            y, dy = self.sensitivity_function(n_samples, wrt, (output,))(u, p, g, dt, x0)
+            row, jac = y.T, dy.T
+        else:
+            y, _ = self.simulator(n_samples)(u, p, g, dt, x0)
+            row = y[OUTPUTS.index(output), :].T
+            jac = ca.jacobian(row, {"u": u, "x0": x0}[wrt])
+        return ca.Function(f"ipmc_d{output}_d{wrt}", [u, p, g, dt, x0], [row, jac],
                            ["u", "p", "g", "dt", "x0"], [output, f"d{output}_d{wrt}"])
+
+    def _check_x0(self, x0) -> np.ndarray:
+        if x0 is None:
+            return np.zeros(self.n_states)
+        x0 = np.asarray(x0, dtype=float).ravel()
+        if x0.shape != (self.n_states,) or not np.all(np.isfinite(x0)):
+            raise InputError(f"x0 must be {self.n_states} finite values (2n + 8 for n = {self.n}); got shape {x0.shape}")
+        return x0
 
     # ---- steady state and linearisation ---------------------------------------------
     def steady_state(self, voltage: float, params: Parameters | Mapping[str, float] | None = None,
@@ -226,19 +299,20 @@ class IPMCModel:
         """
         t, u, dt = check_time_and_input(t, voltage)
         p = as_parameter_vector(params)
-        g = (geometry or self.geometry).vector()
-        if x0 is None:
-            x0 = np.zeros(self.n_states)
-        x0 = np.asarray(x0, dtype=float).ravel()
-        if x0.shape != (self.n_states,) or not np.all(np.isfinite(x0)):
-            raise InputError(f"x0 must be {self.n_states} finite values (2n + 8 for n = {self.n}); got shape {x0.shape}")
-        y, xf = self.simulator(len(t), segments)(u[None, :], p, g, dt, x0)
+        geometry = geometry or self.geometry
+        x0 = self._check_x0(x0)
+        sim = self.simulator(len(t), segments, self.laser_at_tip(geometry))
+        y, xf = sim(u[None, :], p, geometry.vector(), dt, x0)
         y = np.asarray(y)
         fields = {name: y[i] for i, name in enumerate(OUTPUTS)}
         res = SimulationResult(t=t, voltage=u, final_state=np.asarray(xf).ravel(),
                                newton_update=float(np.max(y[len(OUTPUTS)])), **fields)
+        angle = float(np.max(y[len(OUTPUTS) + 1]))
+        if angle > eq.MAX_SEGMENT_ANGLE:
+            warnings.warn(f"a segment turned {angle:.3g} rad in one step of the arc chain (exact up to "
+                          f"{eq.MAX_SEGMENT_ANGLE:g} rad); increase n_segments", RuntimeWarning, stacklevel=2)
         if segments:
-            base = len(OUTPUTS) + 1
+            base = len(OUTPUTS) + len(DIAGNOSTICS)
             res.charge = y[base:base + self.n].T.copy()
             res.curvature = y[base + self.n:base + 2 * self.n].T.copy()
         return res
@@ -302,73 +376,210 @@ def as_parameter_vector(params) -> np.ndarray:
 # ---------------------------------------------------------------------------------
 # Graph construction (cached per structural size; numbers are inputs)
 # ---------------------------------------------------------------------------------
-def _mode_stage(y_known, w_known, y_qs, hg, omega, zeta):
-    """Implicit stage of y'' + 2 zeta omega y' + omega^2 y = omega^2 y_qs (closed form)."""
-    w = (w_known + hg * omega**2 * (y_qs - y_known)) / (1 + 2 * zeta * omega * hg + (hg * omega) ** 2)
-    return y_known + hg * w, w
+def _carry_layout(n: int) -> dict[str, slice]:
+    """Where each part sits in the carried vector of the step function."""
+    nx = 2 * n + 8
+    return {"x": slice(0, nx), "e": slice(nx, nx + n), "u": slice(nx + n, nx + n + 1),
+            "y_qs": slice(nx + n + 1, nx + n + 5)}
 
 
-def _stage(xk, u, seg: eq.Segments, hg, e_guess, iterations):
-    """One implicit SDIRK stage from the known part ``xk`` (list of state entries)."""
+def _carry_size(n: int) -> int:
+    return 3 * n + 13
+
+
+def _modes_trapezoid(m: list, y_qs0: list, y_qs1: list, h, omega, zeta) -> list:
+    """Trapezoidal step of y'' + 2 zeta omega y' + omega^2 y = omega^2 y_qs, per channel.
+
+    The quasi-static input is known at both ends of the interval, so the beam is
+    evaluated once per sample; the rule is A-stable and keeps the light damping
+    of the first mode (no numerical damping).
+    """
+    out = []
+    a = h / 2
+    for j in range(len(_MODE_CHANNELS)):
+        y0, w0 = m[2 * j], m[2 * j + 1]
+        acc0 = omega**2 * (y_qs0[j] - y0) - 2 * zeta * omega * w0
+        w1 = (w0 + a * (acc0 + omega**2 * (y_qs1[j] - y0 - a * w0))) / (1 + 2 * zeta * omega * a + (omega * a) ** 2)
+        out += [y0 + a * (w0 + w1), w1]
+    return out
+
+
+def _stage(v_known: list, r_known: list, u, seg: eq.Segments, hg, e_guess, iterations):
+    """One implicit SDIRK stage of the circuit and the relaxation states."""
     n = seg.n
-    v_known, r_known, m_known = xk[:n], xk[n:2 * n], xk[2 * n:]
     c = hg * seg.g_c / seg.cap
     e, _, update = eq.solve_circuit(u, seg.g_c / (1 + c), v_known, seg, e_guess, iterations)
     v = [(v_known[k] + c * e[k]) / (1 + c) for k in range(n)]
-    q = [seg.c_A * vk for vk in v]
     a = hg / seg.tau
-    r = [(r_known[k] + a * q[k]) / (1 + a) for k in range(n)]
-    y_qs = eq.quasi_static_outputs(eq.curvature(q, r, seg), seg)
-    m = []
-    for j in range(len(_MODE_CHANNELS)):
-        y, w = _mode_stage(m_known[2 * j], m_known[2 * j + 1], y_qs[j], hg, seg.omega_1, seg.zeta)
-        m += [y, w]
-    return v + r + m, e, update
+    r = [(r_known[k] + a * seg.c_A * v[k]) / (1 + a) for k in range(n)]
+    return v, r, e, update
 
 
-@lru_cache(maxsize=None)
-def _step_function(n: int, iterations: int, segments: bool) -> ca.Function:
+def _beam(v: list, r: list, seg: eq.Segments, laser_at_tip: bool):
+    """Curvatures and quasi-static [y(s_m), L - x_L, y_L, theta_L] for capacitor voltages v."""
+    kappa = eq.curvature([seg.c_A * vk for vk in v], r, seg)
+    return kappa, eq.quasi_static_outputs(kappa, seg, laser_at_tip)
+
+
+def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip: bool, e_fixed=None):
+    """Symbolic sampling interval: ``(carry_next, outputs, diagnostics, kappa, q, (e0, e1, e2))``.
+
+    With ``e_fixed = (e0, e1, e2)`` each node-voltage solve is one Newton step
+    from those values instead of the warm-started iteration. At converged
+    values this gives the same result, and because a Newton map has zero
+    derivative at its root, differentiating that single step (with
+    ``e_fixed`` held constant) gives the exact implicit-function derivative:
+    the sensitivity pass uses this to skip the tangents of the iterations.
+    """
+    lay = _carry_layout(n)
     nx = 2 * n + 8
-    acc = ca.SX.sym("x", nx + n)
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", len(PARAM_NAMES))
-    g = ca.SX.sym("g", 5)
-    dt = ca.SX.sym("dt")
     seg = eq.unpack(p, g, n)
-    x = [acc[i] for i in range(nx)]
-    e_guess = [acc[nx + i] for i in range(n)]
+    x = [carry[i] for i in range(nx)]
     v, r, m = x[:n], x[n:2 * n], x[2 * n:]
+    y_qs0 = [carry[i] for i in range(lay["y_qs"].start, lay["y_qs"].stop)]
+    if e_fixed is None:
+        # Warm start: the last node voltages shifted by the voltage change, since right
+        # after a jump the capacitors hold their charge and the nodes follow the drive.
+        du = u - carry[lay["u"].start]
+        guesses = [[carry[lay["e"].start + i] + du for i in range(n)], None, None]
+        # Two extra Newton steps at the sample instant: this solve absorbs the input
+        # jumps and warm-starts both stages.
+        counts = [iterations + 2, iterations, iterations]
+    else:
+        guesses = [list(e_fixed[0]), list(e_fixed[1]), list(e_fixed[2])]
+        counts = [1, 1, 1]
 
     # Outputs at the sample instant, with the new voltage applied (right limit).
-    e0, current, upd0 = eq.solve_circuit(u, seg.g_c, v, seg, e_guess, iterations)
+    e0, current, upd0 = eq.solve_circuit(u, seg.g_c, v, seg, guesses[0], counts[0])
     q = [seg.c_A * vk for vk in v]
     kappa = eq.curvature(q, r, seg)
     outputs = [current, m[0], seg.length - m[2], m[4], m[6], eq.blocked_force(kappa, seg)]
 
-    # SDIRK2 over the interval, voltage held.
+    # SDIRK2 (Alexander) for the circuit and relaxation over the interval, voltage held:
+    # k_i = (X_i - known_i)/(gamma h); the second stage is the new state (stiffly accurate).
     hg = _GAMMA * dt
-    X1, e1, upd1 = _stage(x, u, seg, hg, e0, iterations)
-    k1 = [(X1[i] - x[i]) / hg for i in range(nx)]
-    xk2 = [x[i] + (1 - _GAMMA) * dt * k1[i] for i in range(nx)]
-    X2, e2, upd2 = _stage(xk2, u, seg, hg, e1, iterations)
+    v1, r1, e1, upd1 = _stage(v, r, u, seg, hg, guesses[1] or e0, counts[1])
+    w = (1 - _GAMMA) / _GAMMA
+    v2k = [v[k] + w * (v1[k] - v[k]) for k in range(n)]
+    r2k = [r[k] + w * (r1[k] - r[k]) for k in range(n)]
+    v2, r2, e2, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2] or e1, counts[2])
+    kappa2, y_qs1 = _beam(v2, r2, seg, laser_at_tip)
+    m2 = _modes_trapezoid(m, y_qs0, y_qs1, dt, seg.omega_1, seg.zeta)
 
-    y = outputs + [ca.fmax(upd0, ca.fmax(upd1, upd2))]
-    if segments:
-        y += q + kappa
-    return ca.Function("ipmc_step", [acc, u, p, g, dt], [ca.vertcat(*X2, *e2), ca.vertcat(*y)],
-                       ["x", "u", "p", "g", "dt"], ["x_next", "y"])
+    diagnostics = [ca.fmax(upd0, ca.fmax(upd1, upd2)), eq.max_segment_angle(kappa2, seg)]
+    carry_next = ca.vertcat(*v2, *r2, *m2, *e2, u, *y_qs1)
+    return carry_next, outputs, diagnostics, kappa, q, (e0, e1, e2)
 
 
-def _simulator(n: int, iterations: int, n_samples: int, segments: bool) -> ca.Function:
-    step = _step_function(n, iterations, segments)
+@lru_cache(maxsize=None)
+def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: bool = False) -> ca.Function:
+    carry = ca.SX.sym("carry", _carry_size(n))
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    dt = ca.SX.sym("dt")
+    carry_next, outputs, diagnostics, kappa, q, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip)
+    y = outputs + diagnostics + (q + kappa if segments else [])
+    return ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
+                       ["carry", "u", "p", "g", "dt"], ["carry_next", "y"], _jit_options(jit))
+
+
+def _jit_options(jit: bool) -> dict:
+    """CasADi options compiling a function with the system C compiler (IEEE-safe flags)."""
+    if not jit:
+        return {}
+    return {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
+            "jit_options": {"flags": ["-O2"], "verbose": False}}
+
+
+@lru_cache(maxsize=None)
+def _initial_carry(n: int, laser_at_tip: bool) -> ca.Function:
+    """``(x0, p, g) -> carry``: the physical state plus its warm starts."""
+    x0 = ca.SX.sym("x0", 2 * n + 8)
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    seg = eq.unpack(p, g, n)
+    _, y_qs = _beam([x0[k] for k in range(n)], [x0[n + k] for k in range(n)], seg, laser_at_tip)
+    return ca.Function("ipmc_initial_carry", [x0, p, g], [ca.vertcat(x0, ca.SX.zeros(n + 1), *y_qs)],
+                       ["x0", "p", "g"], ["carry"])
+
+
+def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: bool) -> ca.Function:
+    step = _step_function(n, iterations, segments, laser_at_tip, jit)
     nx = 2 * n + 8
-    acc = step.mapaccum("ipmc_record", n_samples)
+    # base 100: fewer, longer unrolled loops than the default 10 (measured faster).
+    acc = step.mapaccum("ipmc_record", n_samples, {"base": 100})
     u = ca.MX.sym("u", 1, n_samples)
     p = ca.MX.sym("p", len(PARAM_NAMES))
     g = ca.MX.sym("g", 5)
     dt = ca.MX.sym("dt")
     x0 = ca.MX.sym("x0", nx)
-    # Warm start of the first Newton solve: the voltage itself at the clamp side.
-    start = ca.vertcat(x0, ca.MX.zeros(n))
-    X, Y = acc(start, u, p, g, dt)
+    X, Y = acc(_initial_carry(n, laser_at_tip)(x0, p, g), u, p, g, dt)
     return ca.Function("ipmc_sim", [u, p, g, dt, x0], [Y, X[:nx, -1]], ["u", "p", "g", "dt", "x0"], ["y", "x_final"])
+
+
+def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, rows: tuple, laser_at_tip: bool,
+                           jit: bool) -> ca.Function:
+    nc = _carry_size(n)
+    nw = len(PARAM_NAMES) if wrt == "p" else 5
+    carry = ca.SX.sym("carry", nc)
+    S = ca.SX.sym("S", nc, nw)
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    dt = ca.SX.sym("dt")
+    w = p if wrt == "p" else g
+
+    # Primal step with its full Newton iterations ...
+    carry_next, outputs, _, _, _, e_star = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip)
+    # ... and its tangent through single Newton steps from the converged node voltages,
+    # which are constants of the tangent (see _step_expressions).
+    e_syms = [ca.SX.sym(f"e{i}", n) for i in range(3)]
+    t_next, t_out, _, _, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
+                                                  e_fixed=[[es[k] for k in range(n)] for es in e_syms])
+    both = ca.vertcat(t_next, *[t_out[i] for i in rows])
+    d_both = ca.jtimes(both, ca.vertcat(carry, w), ca.vertcat(S, ca.SX.eye(nw)))
+    tangent = ca.Function("ipmc_tangent", [carry, S, u, p, g, dt, *e_syms], [d_both[:nc, :], d_both[nc:, :]])
+    S_next, dy = tangent(carry, S, u, p, g, dt, *[ca.vertcat(*e) for e in e_star])
+    y = ca.vertcat(*[outputs[i] for i in rows])
+    sens_step = ca.Function("ipmc_sens_step", [ca.vertcat(carry, ca.vec(S)), u, p, g, dt],
+                            [ca.vertcat(carry_next, ca.vec(S_next)), ca.vertcat(y, ca.vec(dy.T))], _jit_options(jit))
+    x0s = ca.SX.sym("x0", 2 * n + 8)
+    c0 = _initial_carry(n, laser_at_tip)(x0s, p, g)
+    init = ca.Function("ipmc_sens_init", [x0s, p, g], [ca.vertcat(c0, ca.vec(ca.jacobian(c0, w)))])
+
+    uM = ca.MX.sym("u", 1, n_samples)
+    pM = ca.MX.sym("p", len(PARAM_NAMES))
+    gM = ca.MX.sym("g", 5)
+    dtM = ca.MX.sym("dt")
+    x0M = ca.MX.sym("x0", 2 * n + 8)
+    Y = _blocked_record(sens_step, n_samples, init(x0M, pM, gM), uM, pM, gM, dtM)
+    n_out = len(rows)
+    return ca.Function("ipmc_sensitivity", [uM, pM, gM, dtM, x0M], [Y[:n_out, :], Y[n_out:, :]],
+                       ["u", "p", "g", "dt", "x0"], ["y", "dy"])
+
+
+#: Steps per block of `_blocked_record`.
+_BLOCK = 64
+
+
+def _blocked_record(step: ca.Function, n_samples: int, carry0, u, p, g, dt):
+    """Outputs of ``step`` repeated over the record, keeping only block-end carries.
+
+    ``mapaccum`` stacks the carried vector of every step; for the sensitivity
+    pass that vector holds the whole state-sensitivity matrix, so the record
+    is cut into blocks of `_BLOCK` steps and only block ends are stacked. The
+    input is padded with its last value to whole blocks; padded outputs are
+    dropped.
+    """
+    blocks = -(-n_samples // _BLOCK)
+    pad = blocks * _BLOCK - n_samples
+    inner = step.mapaccum("ipmc_block", _BLOCK)
+    c = ca.MX.sym("c", step.size1_in(0))
+    ub = ca.MX.sym("ub", 1, _BLOCK)
+    ps, gs, dts = ca.MX.sym("p", step.size1_in(2)), ca.MX.sym("g", 5), ca.MX.sym("dt")
+    X, Yb = inner(c, ub, ps, gs, dts)
+    block = ca.Function("ipmc_block_end", [c, ub, ps, gs, dts], [X[:, -1], Yb])
+    u_pad = ca.horzcat(u, ca.repmat(u[:, -1], 1, pad)) if pad else u
+    _, Y = block.mapaccum("ipmc_blocks", blocks)(carry0, u_pad, p, g, dt)
+    return Y[:, :n_samples]

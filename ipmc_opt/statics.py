@@ -77,12 +77,11 @@ def steady_expressions(V, p, g, n: int, iterations: int = STEADY_ITERATIONS) -> 
     e, current, update = eq.solve_circuit(V, 0, zeros, seg, zeros, iterations)
     q = [seg.c_A * ek for ek in e]
     kappa = eq.curvature(q, q, seg)  # r = q at steady state
-    _, y_m, _ = eq.arc_point(kappa, seg, seg.s_m)
-    x_L, y_L, theta_L = eq.arc_point(kappa, seg, seg.length)
+    y_m, short, y_L, theta_L = eq.quasi_static_outputs(kappa, seg)
     y_free = eq.free_deflection_small(kappa, seg, seg.s_f)
     return {
         "charge": ca.vertcat(*q), "curvature": ca.vertcat(*kappa), "displacement": y_m,
-        "tip_x": seg.length - eq.tip_shortening(kappa, seg), "tip_y": y_L, "tip_angle": theta_L,
+        "tip_x": seg.length - short, "tip_y": y_L, "tip_angle": theta_L,
         "y_free": y_free, "k_b": seg.stiffness_force, "blocked_force": seg.stiffness_force * y_free,
         "current": current, "newton_update": update,
     }
