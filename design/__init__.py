@@ -5,3 +5,7 @@ from .micromanipulator import ManipulatorDesign, ManipulatorPerformance, Microma
 from .micropump import Micropump, PumpDesign, PumpPerformance, membrane_stiffness, swept_volume
 from .optimize import DesignProblem, DesignResult, optimize, solve_derivative_free
 from .specs import Spec, load_spec
+from .microgripper import GripperDesign, Microgripper, design_for_band
+from .finger_joint import FingerEquilibrium, FingerJoint, FingerResponse
+from .stepper_motor import StepperFigures, StepperMotor, SteppingResponse
+from .surgical_tool import CuttingResponse, StrainGauge, SurgicalTool, Tissue
