@@ -30,7 +30,6 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-import ipmc_opt
 from ipmc_opt import Geometry, InputError
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input

@@ -220,3 +220,16 @@ def test_nist_end_game_runs_to_machine_precision():
         worst = min(min_lre(curve_fit(q.model(), q.x, q.response, q.starts[s])[0], q.certified)
                     for q in load_problems(NIST) for s in (0, 1))
     assert worst >= 9
+
+
+@needs_nist
+def test_ipopt_stalled_at_the_optimum_counts_as_converged_and_divergence_fails():
+    p = read_problem(NIST / "Gauss1.dat")
+    popt, _, info, mesg, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], method="ipopt", tol=1e-14, full_output=True)
+    assert "Search_Direction_Becomes_Too_Small" in mesg and info["result"].success
+    assert min_lre(popt, p.certified) >= 9
+    # IPOPT with the Gauss-Newton Hessian diverges from Nelson's start 1; LM does not.
+    n = read_problem(NIST / "Nelson.dat")
+    with pytest.raises(RuntimeError, match="Optimal parameters not found"):
+        curve_fit(n.model(), n.x, n.response, n.starts[0], method="ipopt")
+    assert min_lre(curve_fit(n.model(), n.x, n.response, n.starts[0])[0], n.certified) >= 9
