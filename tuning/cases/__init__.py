@@ -87,9 +87,13 @@ class CaseResult:
         Plant (rig) experiments the tuning used.
     closed_loop_stable : bool
         The tuned controller gives a stable loop on the nominal model.
+    applied_stable : bool
+        Every controller the tuning ran on the rig gives a stable loop on the
+        nominal model (the safeguards never let an unstable one through).
     rejected_iterations, unstable_iterations : int
-        Iterations whose proposed step the safeguards rejected (any reason) /
-        rejected because the loop would be unstable on the model.
+        Iterations in which the safeguards rejected a proposed step (any
+        reason) / rejected it because the loop would be unstable on the
+        model; a rejected step is halved and never reaches the rig.
     saturated : bool
         Some tuning experiment hit the +-3 V drive limit (the IFT identities
         then do not hold; such iterations are flagged).
@@ -117,6 +121,7 @@ class CaseResult:
     criterion_final: float
     experiments: int
     closed_loop_stable: bool
+    applied_stable: bool
     rejected_iterations: int
     unstable_iterations: int
     saturated: bool
@@ -136,8 +141,8 @@ class CaseResult:
 
     @property
     def stable(self) -> bool:
-        """Stable on the model and no iteration rejected as unstable."""
-        return bool(self.closed_loop_stable and self.unstable_iterations == 0)
+        """The tuned loop and every loop run during tuning are stable on the model."""
+        return bool(self.closed_loop_stable and self.applied_stable)
 
     def to_dict(self) -> dict:
         """JSON-ready dict (traces excluded)."""
@@ -148,6 +153,7 @@ class CaseResult:
                           "improvement_ratio": self.improvement, "unit": self.units.get("criterion", "")},
             "experiments": self.experiments,
             "stability": {"closed_loop_stable_on_model": self.closed_loop_stable,
+                          "applied_controllers_stable_on_model": self.applied_stable,
                           "rejected_iterations": self.rejected_iterations,
                           "unstable_iterations": self.unstable_iterations,
                           "no_rejected_or_unstable_iterations": self.rejected_iterations == 0
@@ -169,7 +175,7 @@ class CaseResult:
         lines = [f"case {self.case} ({self.size}, seed {self.seed}): {CASES.get(self.case, ('', ''))[1]}",
                  f"  criterion   {self.criterion_initial:.4g} -> {self.criterion_final:.4g} "
                  f"(x{self.improvement:.3g} better) {self.units.get('criterion', '')}",
-                 f"  experiments {self.experiments}; stable on model: {self.closed_loop_stable}; rejected steps: "
+                 f"  experiments {self.experiments}; stable on model: {self.stable}; rejected steps: "
                  f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
                  "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items()),
                  f"  {self.seconds:.1f} s"]
@@ -190,7 +196,7 @@ def tuner_summary(tuner, model) -> dict:
     -------
     dict
         Keys ``criterion_initial``, ``criterion_final``, ``experiments``,
-        ``closed_loop_stable``, ``rejected_iterations``, ``unstable_iterations``,
+        ``closed_loop_stable``, ``applied_stable``, ``rejected_iterations``, ``unstable_iterations``,
         ``saturated``, ``saturated_iterations``, ``controller_initial``,
         ``controller_final``, ``history`` (the `CaseResult` fields).
     """
@@ -204,6 +210,8 @@ def tuner_summary(tuner, model) -> dict:
         "criterion_final": float(tuner.criterion_),
         "experiments": int(tuner.experiments_),
         "closed_loop_stable": bool(model.is_closed_loop_stable(tuner.controller_)),
+        "applied_stable": all(bool(model.is_closed_loop_stable(tuner.controller.with_parameters(h.parameters)))
+                              for h in hist),
         "rejected_iterations": len(rejected),
         "unstable_iterations": len(unstable),
         "saturated": bool(sat),

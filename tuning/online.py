@@ -1,0 +1,357 @@
+"""Online IFT on a periodic reference: consecutive periods as the IFT experiments.
+
+A device that runs a periodic task (the micropump's membrane strokes) can be
+tuned while it works: the loop never stops, and one gain update uses three
+consecutive periods of the running loop (controller rho_i throughout)
+
+1. **normal** period A: reference r -> y_A, u_A (J_i is measured here);
+2. **gradient** period B: reference r + (r - y_A) -> y_B, u_B: the periodic
+   task continues with the IFT excitation ``r - y_A`` superposed;
+3. **normal** period C: reference r -> y_C, u_C.
+
+For a linear loop in periodic steady state, ``y_B - y_C`` is exactly the
+response of the loop to ``r - y_A`` (the periodic response to r cancels), i.e.
+the classical gradient experiment; C's noise is independent of A's, so the
+estimate ``(1/C)(dC/drho) (y_B - y_C)`` stays unbiased. (Subtracting A
+instead would correlate the noise of the estimate with that of the error and
+bias it.) The step is the box- and trust-region-constrained Gauss-Newton
+step of `tuning.ift.constrained_step`, checked for minimum phase and
+closed-loop stability on the model before the new gains take over at the
+period boundary. The controller's memory is kept across the gain change
+(bumpless: only its coefficients change), and the plant state carries on
+from period to period, so a slowly drifting plant (a drying strip) is
+tracked as it drifts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from ipmc_opt import InputError
+
+from .controllers import Controller, q_filter, q_from_z
+from .criterion import CriterionSettings, criterion, criterion_gradient
+from .ift import constrained_step
+from .plants import check_reference, check_same_dt
+
+__all__ = ["OnlineIFT", "OnlineRecord"]
+
+
+@dataclass
+class OnlineRecord:
+    """One online gain update (three periods at fixed gains).
+
+    Attributes
+    ----------
+    update : int
+        0-based update number.
+    time : float
+        Plant clock at the start of the update [s] (periods run so far times the period).
+    parameters : ndarray
+        Controller parameters during the three periods.
+    criterion : float
+        J of the first normal period (A).
+    criterion_repeat : float
+        J of the second normal period (C).
+    gradient : ndarray or None
+        IFT gradient estimate (None when the update was a backtrack).
+    step : ndarray
+        Parameter change applied after the update.
+    gamma : float
+        Step size used.
+    periods_total : int
+        Periods run so far (including warm-up).
+    flags : list of str
+        ``"saturated"``, ``"backtracked"``, ``"rejected_unstable"``,
+        ``"rejected_nonminimum_phase"``, ``"step_rejected"``.
+    """
+
+    update: int
+    time: float
+    parameters: np.ndarray
+    criterion: float
+    criterion_repeat: float
+    gradient: np.ndarray | None
+    step: np.ndarray
+    gamma: float
+    periods_total: int
+    flags: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict."""
+        return {"update": self.update, "time_s": self.time, "parameters": np.asarray(self.parameters).tolist(),
+                "criterion": self.criterion, "criterion_repeat": self.criterion_repeat,
+                "gradient": None if self.gradient is None else np.asarray(self.gradient).tolist(),
+                "step": np.asarray(self.step).tolist(), "gamma": self.gamma,
+                "periods_total": self.periods_total, "flags": list(self.flags)}
+
+
+class _Running:
+    """A controller whose runner persists across periods and gain changes (bumpless)."""
+
+    def __init__(self, controller: Controller) -> None:
+        self.dt = controller.dt
+        self.controller = controller
+        self.runner = controller.start()
+
+    def start(self):
+        return self.runner
+
+    def retune(self, controller: Controller) -> None:
+        # Same structure (fixed denominator): only the numerator coefficients change,
+        # the past r, y, u the runner holds carry over.
+        self.runner.nr, self.runner.ny = controller.numerators_q()
+        self.controller = controller
+
+
+class OnlineIFT:
+    """Online Iterative Feedback Tuning of a 1-DOF controller on a periodic reference.
+
+    Parameters
+    ----------
+    plant : IPMCPlant-like
+        Needs ``dt`` and ``run(reference, controller, rng=None, experiment=..., initial_state=...)``
+        returning `ExperimentData` with ``final_state`` (`IPMCPlant`, `VirtualRig`).
+    controller : Controller
+        Starting 1-DOF controller (minimum phase, stabilising).
+    period_reference : array_like
+        One period of the reference (N samples); it repeats.
+    reference_model : (num, den), optional
+        Desired loop T_d in powers of z; y_d is its periodic steady-state
+        response to the reference (filtered over a few periods). None: y_d = r.
+    weight_u : float, optional
+        Input weight lambda.
+    window : optional
+        Samples of a period the criterion sums over (see `tuning.criterion.window_mask`).
+    step_size : float, optional
+        gamma (default 0.5: half Gauss-Newton steps, a cautious choice while running).
+    bounds : dict, optional
+        ``{name: (lo, hi)}`` parameter bounds.
+    trust_region : float, optional
+        Largest relative parameter change per update (default 0.3).
+    model : object, optional
+        Model with ``is_closed_loop_stable(controller)`` for the stability check.
+    warmup_periods : int, optional
+        Periods at the starting gains before the first update (default 1).
+    backtracking : bool, optional
+        Halve gamma and return to the previous gains when J of the first period
+        at the new gains exceeds, by more than ``backtrack_tolerance``
+        (relative), J of the last period at the previous gains (default True).
+        Comparing adjacent periods keeps plant drift from triggering it.
+    backtrack_tolerance : float, optional
+        Relative rise of J tolerated before backtracking (default 0.1: the plant drifts).
+    seed : int, optional
+        Noise seed.
+
+    Attributes
+    ----------
+    controller_ : Controller
+        Gains at the end.
+    history_ : list of OnlineRecord
+    periods_ : int
+        Periods run (plant experiments).
+    criterion_trace_ : ndarray
+        J of every period run at a normal reference, in order.
+    """
+
+    def __init__(self, plant, controller: Controller, period_reference: Sequence[float], reference_model=None,
+                 weight_u: float = 0.0, window=None, step_size: float = 0.5, bounds: dict | None = None,
+                 trust_region: float = 0.3, model=None, warmup_periods: int = 1, backtracking: bool = True,
+                 backtrack_tolerance: float = 0.1, seed=None) -> None:
+        self.plant = plant
+        self.controller = controller
+        self.period_reference = period_reference
+        self.reference_model = reference_model
+        self.weight_u = weight_u
+        self.window = window
+        self.step_size = step_size
+        self.bounds = bounds
+        self.trust_region = trust_region
+        self.model = model
+        self.warmup_periods = warmup_periods
+        self.backtracking = backtracking
+        self.backtrack_tolerance = backtrack_tolerance
+        self.seed = seed
+        self._validate()
+
+    def _validate(self) -> None:
+        if not isinstance(self.controller, Controller) or self.controller.two_dof:
+            raise InputError("online IFT tunes a 1-DOF controller (PI, PID, LinearController); "
+                             f"got {type(self.controller).__name__}")
+        check_same_dt(self.plant, self.controller)
+        self._r = check_reference(self.period_reference, "period_reference")
+        self._settings = CriterionSettings(self.weight_u, None, None, self.window)
+        if self.reference_model is None:
+            self._yd = self._r.copy()
+        else:
+            b, a = q_from_z(*self.reference_model, name="reference_model")
+            # Periodic steady state of T_d: filter several periods, keep the last.
+            reps = 6
+            self._yd = q_filter(b, a, np.tile(self._r, reps))[-self._r.size:]
+        try:
+            gamma = float(self.step_size)
+        except (TypeError, ValueError):
+            raise InputError(f"step_size = {self.step_size!r} is not a number") from None
+        if not 0 < gamma < np.inf:
+            raise InputError(f"step_size = {self.step_size!r} must be finite and > 0")
+        if not (isinstance(self.trust_region, (int, float)) and 0 < self.trust_region < np.inf):
+            raise InputError(f"trust_region = {self.trust_region!r} must be a positive relative step limit")
+        if not isinstance(self.warmup_periods, (int, np.integer)) or self.warmup_periods < 0:
+            raise InputError(f"warmup_periods = {self.warmup_periods!r} must be an integer >= 0")
+        names = self.controller.parameter_names
+        n = len(names)
+        self._lo, self._hi = np.full(n, -np.inf), np.full(n, np.inf)
+        for k, (lo, hi) in (self.bounds or {}).items():
+            if k not in names:
+                raise InputError(f"bounds name {k!r} is not a parameter; choose from {names}")
+            self._lo[names.index(k)], self._hi[names.index(k)] = float(lo), float(hi)
+        rho0 = self.controller.parameters
+        if np.any(rho0 < self._lo) or np.any(rho0 > self._hi):
+            raise InputError(f"the starting parameters {dict(zip(names, rho0))} lie outside the bounds")
+
+    # ---- running -----------------------------------------------------------------------
+    def _period(self, reference, kind: str):
+        e = self.plant.run(reference, self._loop, rng=self._rng, experiment=kind, initial_state=self._state)
+        self._state = e.final_state
+        self.periods_ += 1
+        for name in ("y", "u"):
+            a = np.asarray(getattr(e, name), float)
+            if not np.all(np.isfinite(a)):
+                raise InputError(f"measured data of period {self.periods_} has non-finite {name}; check the sensor")
+        return e
+
+    @property
+    def y_desired(self) -> np.ndarray:
+        """Desired output over one period (periodic steady state of T_d, or r)."""
+        return self._yd.copy()
+
+    def _J(self, e) -> float:
+        return criterion(e.y, e.u, self._yd, settings=self._settings)
+
+    def _admissible(self, ctrl: Controller) -> str | None:
+        if not ctrl.is_minimum_phase():
+            return "rejected_nonminimum_phase"
+        if self.model is not None and not self.model.is_closed_loop_stable(ctrl):
+            return "rejected_unstable"
+        return None
+
+    def _propose(self, rho, grad, R, gamma, flags):
+        lim = self.trust_region * np.maximum(np.abs(rho), np.abs(self.controller.parameters))
+        lim = np.where(lim > 0, lim, np.inf)
+        lo = np.maximum(self._lo - rho, -lim)
+        hi = np.minimum(self._hi - rho, lim)
+        for _ in range(8):
+            d = constrained_step(grad, R, gamma, lo, hi)
+            cand = self.controller.with_parameters(rho + d)
+            why = self._admissible(cand)
+            if why is None:
+                return cand, d
+            if why not in flags:
+                flags.append(why)
+            gamma *= 0.5
+        flags.append("step_rejected")
+        return self.controller.with_parameters(rho), np.zeros_like(rho)
+
+    def fit(self, updates: int = 5) -> "OnlineIFT":
+        """Run the loop for ``updates`` gain updates (3 periods each) after the warm-up.
+
+        Parameters
+        ----------
+        updates : int, optional
+            Number of gain updates (>= 0).
+
+        Returns
+        -------
+        OnlineIFT
+            self, with ``controller_``, ``history_``, ``periods_``, ``criterion_trace_``.
+        """
+        if not isinstance(updates, (int, np.integer)) or updates < 0:
+            raise InputError(f"updates = {updates!r} must be an integer >= 0")
+        self._validate()
+        self._rng = np.random.default_rng(self.seed)
+        self._state = None
+        self.periods_ = 0
+        ctrl = self.controller
+        if not ctrl.is_minimum_phase():
+            raise InputError(f"the starting controller {ctrl!r} is not minimum phase; the IFT filters would be unstable")
+        if self.model is not None and not self.model.is_closed_loop_stable(ctrl):
+            raise InputError(f"the starting controller {ctrl!r} gives an unstable loop on the model")
+        self._loop = _Running(ctrl)
+        trace = []
+        t0 = float(getattr(self.plant, "clock", 0.0))
+        for _ in range(self.warmup_periods):
+            trace.append(self._J(self._period(self._r, "normal")))
+        history: list[OnlineRecord] = []
+        prev = None  # (rho, J, grad, R) of the last accepted update
+        gamma = float(self.step_size)
+        period_s = self._r.size * self.plant.dt
+        for it in range(updates):
+            flags: list[str] = []
+            rho = ctrl.parameters
+            start = t0 + self.periods_ * period_s
+            eA = self._period(self._r, "normal")
+            eB = self._period(self._r + (self._r - eA.y), "gradient")
+            eC = self._period(self._r, "normal")
+            JA, JC = self._J(eA), self._J(eC)
+            trace += [JA, JC]
+            if eA.saturated or eB.saturated or eC.saturated:
+                flags.append("saturated")
+            if self.backtracking and prev is not None and JA > (1 + self.backtrack_tolerance) * prev[1]:
+                flags.append("backtracked")
+                gamma *= 0.5
+                p_rho, p_J, p_grad, p_R = prev
+                ctrl, d = self._propose(p_rho, p_grad, p_R, gamma, flags)
+                d = ctrl.parameters - rho
+                history.append(OnlineRecord(it, start, rho, JA, JC, None, d, gamma, self.periods_, flags))
+                self._loop.retune(ctrl)
+                continue
+            filters = ctrl.gradient_filters_q()["C_y"]
+            y2 = eB.y - eC.y
+            u2 = eB.u - eC.u
+            dy = np.column_stack([q_filter(b, a, y2) for b, a in filters])
+            du = np.column_stack([q_filter(b, a, u2) for b, a in filters])
+            cg = criterion_gradient(eA.y, eA.u, self._yd, dy, du, settings=self._settings)
+            # Backtracking compares the next update's first period with C, the latest
+            # period at these gains: adjacent in time, so a drifting plant does not
+            # pass for a bad step.
+            prev = (rho, JC, cg.gradient, cg.gauss_newton)
+            gamma = float(self.step_size)
+            ctrl, d = self._propose(rho, cg.gradient, cg.gauss_newton, gamma, flags)
+            history.append(OnlineRecord(it, start, rho, JA, JC, cg.gradient, d, gamma, self.periods_, flags))
+            self._loop.retune(ctrl)
+        # One more normal period at the final gains: the criterion the tuning ends with.
+        final = self._period(self._r, "normal")
+        self.final_period_ = final
+        trace.append(self._J(final))
+        self.controller_ = ctrl
+        self.history_ = history
+        self.criterion_ = trace[-1]
+        self.initial_criterion_ = history[0].criterion if history else trace[-1]
+        self.criterion_trace_ = np.asarray(trace)
+        return self
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary of the run."""
+        if not hasattr(self, "history_"):
+            raise InputError("OnlineIFT has not run yet; call fit(updates) first")
+        return {"initial_criterion": self.initial_criterion_, "final_criterion": self.criterion_,
+                "periods": self.periods_, "controller": self.controller_.to_dict(),
+                "criterion_trace": self.criterion_trace_.tolist(), "history": [h.to_dict() for h in self.history_]}
+
+    def to_json(self, indent: int = 2) -> str:
+        """`to_dict` as JSON."""
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def __str__(self) -> str:
+        if not hasattr(self, "history_"):
+            return "OnlineIFT (not run)"
+        names = self.controller.parameter_names
+        lines = [f"online IFT: {len(self.history_)} updates, {self.periods_} periods",
+                 f"  criterion {self.initial_criterion_:.4g} -> {self.criterion_:.4g}"]
+        for n, a, b in zip(names, self.controller.parameters, self.controller_.parameters):
+            lines.append(f"  {n:<4} {a:12.5g} -> {b:12.5g}")
+        return "\n".join(lines)
