@@ -229,3 +229,22 @@ def test_ipmc_position_loop_is_improved_by_both_routes(ipmc_plant):
         out[gradient] = t
     assert out["algorithmic"].experiments_ < out["classical"].experiments_
     assert out["algorithmic"].criterion_ == pytest.approx(out["classical"].criterion_, rel=0.05)
+
+
+def test_disturbance_rejection_2dof_gradient_identity_and_tuning():
+    # y_d = 0, r = 0: an output step and an input step load in the normal experiments only.
+    d = np.zeros(100)
+    d[10:] = 1.0
+    du = np.zeros(100)
+    du[40:] = 0.5
+    plant = DiscretePlant([0.05, 0.04], [1.0, -1.6, 0.7, 0.0], dt=1.0, disturbance=d, input_disturbance=du)
+    ctrl = PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5)
+    out = gradient_triplet(plant, ctrl, np.zeros(100), None, 0.01)
+    assert out["rel_diff_ift_vs_ad"] < 1e-10 and out["rel_diff_ad_vs_fd"] < 1e-6
+    tuned = {}
+    for gradient in ("classical", "algorithmic"):
+        t = IFTTuner(plant, ctrl, np.zeros(100), None, weight_u=0.01, gradient=gradient,
+                     free=["kp", "ki", "kd"]).fit(4)
+        assert t.criterion_ < 0.9 * t.initial_criterion_
+        tuned[gradient] = t.controller_.parameters
+    assert np.allclose(tuned["classical"], tuned["algorithmic"], rtol=1e-8)

@@ -99,7 +99,9 @@ def gradient_triplet(plant, ctrl: Controller, r: np.ndarray, y_d: np.ndarray | N
     """
     rng = np.random.default_rng(0)
     g_ift = ift_gradient(ctrl, _experiments(plant, ctrl, r, rng), y_d, weight_u=weight_u).gradient
-    res = closed_loop(plant, ctrl, r.size).simulate(ctrl.parameters, r, sensitivities=True)
+    res = closed_loop(plant, ctrl, r.size).simulate(ctrl.parameters, r, v=getattr(plant, "disturbance", None),
+                                                    d=getattr(plant, "input_disturbance", None),
+                                                    sensitivities=True)
     g_ad = criterion_gradient(res.y, res.u, y_d, res.dy, res.du, weight_u=weight_u).gradient
     rho = ctrl.parameters
     g_fd = np.zeros_like(rho)
