@@ -82,7 +82,8 @@ class Experiment:
         (at the laser point), ``force_N`` [N] (at the contact point).
     metadata : dict
         Remaining metadata (``sample`` and any other ``# key: value`` lines;
-        free comment lines under ``comments``).
+        free comment lines under ``comments``). Values read from CSV are
+        strings; geometry keys go into `geometry`, not here.
     source : str
         File the record was read from ("" when built in memory).
     """
