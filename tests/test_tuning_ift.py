@@ -248,3 +248,17 @@ def test_disturbance_rejection_2dof_gradient_identity_and_tuning():
         assert t.criterion_ < 0.9 * t.initial_criterion_
         tuned[gradient] = t.controller_.parameters
     assert np.allclose(tuned["classical"], tuned["algorithmic"], rtol=1e-8)
+
+
+def test_interfaces_md_example_reaches_the_reference_model_controller():
+    # T_d = 0.6/(z - 0.4), G = 0.5/(z - 0.9): C = T_d / (G (1 - T_d)) = 1.2 (z - 0.9)/(z - 1), by hand.
+    plant = DiscretePlant(num=[0.5], den=[1.0, -0.9], dt=1.0)
+    r = np.ones(100)
+    tuner = IFTTuner(plant, PI(kp=0.5, ki=0.05, dt=1.0), reference=r, reference_model=([0.6], [1.0, -0.4]))
+    tuner.fit(iterations=10)
+    num, den = tuner.controller_.transfer_function()
+    assert np.allclose(num, [1.2, -1.08], atol=1e-8) and np.allclose(den, [1.0, -1.0])
+    lin = IFTTuner(plant, LinearController(num=[0.5, -0.4], den=[1, -1], dt=1.0), reference=r,
+                   reference_model=([0.6], [1.0, -0.4]), gradient="algorithmic").fit(10)
+    assert np.allclose(lin.controller_.transfer_function()[0], [1.2, -1.08], atol=1e-8)
+    assert len(tuner.history_) == 11 and tuner.history_[0].experiments_used == 2
