@@ -53,6 +53,10 @@ def _check_data(e: ExperimentData, what: str) -> None:
                              f"{a[bad[0]]!r}: NaN/inf in measured data; check the sensor record")
 
 
+def _first_not_none(*values):
+    return next((v for v in values if v is not None), None)
+
+
 def experiments_per_iteration(controller: Controller) -> int:
     """Plant experiments one classical IFT iteration needs (2 for 1-DOF, 3 for 2-DOF).
 
@@ -518,8 +522,10 @@ class IFTTuner:
         if model_route:
             sm = self._sim_model()
             self._loop = closed_loop(sm, ctrl, self._r.size)
-            self._v_det = getattr(sm, "disturbance", None)
-            self._d_det = getattr(sm, "input_disturbance", None)
+            # Deterministic loads: the model's own, else the plant's (the engineer applies them on the rig).
+            self._v_det = _first_not_none(getattr(sm, "disturbance", None), getattr(self.plant, "disturbance", None))
+            self._d_det = _first_not_none(getattr(sm, "input_disturbance", None),
+                                          getattr(self.plant, "input_disturbance", None))
         measure = (not model_route) or self.gradient == "hybrid" or self.measure_on_plant
         history: list[IterationRecord] = []
         prev = None  # (rho, J, grad, R) of the last accepted iterate
