@@ -298,10 +298,10 @@ def test_stepper_step_angle_and_torques_by_hand(strip):
 
 
 def test_stepper_open_loop_stepping(strip):
-    m = StepperMotor(strip)
+    m = StepperMotor(strip, retract_voltage=1.5)
     t = np.arange(0, 2.5, 2e-3)
     u = m.voltage_sequence(t, 2.0, 1.5)
-    u[t >= 2.0] = 0.0
+    u[t >= 2.0] = -1.5
     res = m.simulate(t, u)
     assert np.all(np.diff(res.angle) >= 0)  # holding pawl
     # four commanded steps; the first stroke adds the over-travel (0.2 step) and a little coasting
@@ -321,6 +321,16 @@ def test_stepper_rate_limit_from_charging(strip):
     assert 0 < fig.charge_time < fig.max_step_rate**-1
     ratio = m.step_rate_sweep([0.5 * fig.max_step_rate, 2.5 * fig.max_step_rate], amplitude=1.5, n_steps=4)
     assert ratio[0] > 1.0 and ratio[1] < 0.8
+
+
+def test_stepper_running_torque_is_the_stall_load(strip):
+    tau_run = StepperMotor(strip).figures(1.5).running_torque
+    t = np.arange(0, 2.0, 2e-3)
+    made = []
+    for frac in (0.9, 1.1):
+        m = StepperMotor(strip, load_torque=frac * tau_run, retract_voltage=1.5)
+        made.append(m.simulate(t, m.voltage_sequence(t, 2.0, 1.5)).steps[-1])
+    assert made[0] > 3.9 and made[1] < 2.0
 
 
 def test_stepper_many_strips(strip):
