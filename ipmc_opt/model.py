@@ -98,7 +98,7 @@ class IPMCModel:
         Number of equal segments n (default 20).
     newton_iterations : int, optional
         Newton steps per implicit stage (default 2; the solve at each sample
-        instant, which absorbs input jumps, takes two more). Warm-started, Newton
+        instant, which absorbs input jumps, takes four more). Warm-started, Newton
         converges quadratically: the ``newton_update`` diagnostic is the last
         correction, and the remaining error is of the order of its square.
     jit : bool, optional
@@ -442,9 +442,9 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
         # after a jump the capacitors hold their charge and the nodes follow the drive.
         du = u - carry[lay["u"].start]
         guesses = [[carry[lay["e"].start + i] + du for i in range(n)], None, None]
-        # Two extra Newton steps at the sample instant: this solve absorbs the input
+        # Four extra Newton steps at the sample instant: this solve absorbs the input
         # jumps and warm-starts both stages.
-        counts = [iterations + 2, iterations, iterations]
+        counts = [iterations + 4, iterations, iterations]
     else:
         guesses = [list(e_fixed[0]), list(e_fixed[1]), list(e_fixed[2])]
         counts = [1, 1, 1]
