@@ -384,7 +384,11 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
              "hessian_approximation": problem.hessian}
     opti.solver("ipopt", {"expand": problem.expand, "print_time": False}, ipopt)
     t0 = time.perf_counter()
-    sol = opti.solve_limited()
+    try:
+        sol = opti.solve_limited()
+    except RuntimeError:
+        # IPOPT gave up (e.g. Infeasible_Problem_Detected): read the last iterate.
+        sol = opti.debug
     seconds = time.perf_counter() - t0
     stats = opti.stats()
     zv = np.clip(np.asarray(sol.value(z), dtype=float).ravel(), 0.0, 1.0)
@@ -521,11 +525,19 @@ def write_atomic(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
+        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _default_mode() -> int:
+    # mkstemp creates 0600 files; give the result the mode an ordinary open() would.
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def _jsonable(obj):
@@ -550,6 +562,7 @@ def save_figure(fig, path: str | Path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120)
+        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
