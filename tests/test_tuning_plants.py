@@ -6,7 +6,7 @@ from scipy import signal
 
 import ipmc_opt
 from ipmc_opt import InputError
-from tuning import PI, DiscretePlant, IPMCPlant, LinearController, closed_loop
+from tuning import PI, PID, DiscretePlant, IPMCPlant, LinearController, closed_loop
 
 
 def _dlsim(num, den, x):
@@ -100,7 +100,7 @@ def ipmc():
 
 
 def test_ipmc_plant_output_is_the_model_response_to_the_applied_voltage(ipmc):
-    plant = IPMCPlant(ipmc, dt=0.01, noise_std=0.0)
+    plant = IPMCPlant(ipmc, dt=0.01, noise_std=0.0, fast=False)
     r = 1e-3 * np.ones(150)
     e = plant.run(r, PI(100.0, 1000.0, 0.01))
     t = np.arange(r.size) * 0.01
@@ -109,6 +109,23 @@ def test_ipmc_plant_output_is_the_model_response_to_the_applied_voltage(ipmc):
     assert abs(e.y[-1] - 1e-3) < 1e-4  # the PI tracks the 1 mm step
     res = closed_loop(plant, PI(100.0, 1000.0, 0.01), r.size).simulate([100.0, 1000.0], r)
     assert np.allclose(res.y, e.y, rtol=1e-9, atol=1e-14)
+
+
+def test_ipmc_fast_and_sample_by_sample_paths_agree(ipmc):
+    r = 1e-3 * np.ones(120)
+    r[60:] = -2e-2  # saturates: the limit is applied identically
+    out = []
+    for fast in (True, False):
+        plant = IPMCPlant(ipmc, dt=0.01, noise_std=1e-5, fast=fast, input_disturbance=0.1 * np.ones(120))
+        e = plant.run(r, PID(100.0, 1000.0, 0.5, 0.01), rng=5)
+        first = plant.run(r[:60], PID(100.0, 1000.0, 0.5, 0.01), rng=6)
+        assert first.final_state.shape == (plant.n_state,)
+        out.append((e, first))
+    (a, fa), (b, fb) = out
+    assert a.saturated and b.saturated and a.n_saturated == b.n_saturated
+    for name in ("y", "y_true", "u", "u_applied", "final_state"):
+        assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-13), name
+    assert np.allclose(fa.final_state, fb.final_state, rtol=1e-9, atol=1e-13)
 
 
 def test_ipmc_plant_saturates_at_three_volts(ipmc):

@@ -37,12 +37,15 @@ class ClosedLoopResult:
         Measured output (incl. the given v) and controller output, length N.
     dy, du : ndarray or None
         dy/drho and du/drho, shape (N, n_rho).
+    final_state : ndarray or None
+        Plant state after the last sample.
     """
 
     y: np.ndarray
     u: np.ndarray
     dy: np.ndarray | None = None
     du: np.ndarray | None = None
+    final_state: np.ndarray | None = None
 
 
 def _build(pm: PlantModel, ctrl: Controller, n: int):
@@ -68,8 +71,9 @@ def _build(pm: PlantModel, ctrl: Controller, n: int):
     rm = ca.MX.sym("rho", nrho)
     tm = ca.MX.sym("theta", nth)
     x0 = ca.MX.sym("x0", nxp + nxc)
-    _, Y = acc(x0, Wm, rm, tm)
-    sim = ca.Function("cl_sim", [rm, Wm, tm, x0], [Y], ["rho", "w", "theta", "x0"], ["yu"])
+    Xs, Y = acc(x0, Wm, rm, tm)
+    sim = ca.Function("cl_sim", [rm, Wm, tm, x0], [Y, Xs[:nxp, -1]], ["rho", "w", "theta", "x0"],
+                      ["yu", "x_final"])
     yu = ca.vec(Y.T)  # [y_0..y_{N-1}, u_0..u_{N-1}]
     jac = ca.Function("cl_jac", [rm, Wm, tm, x0], [yu, ca.jacobian(yu, rm)], ["rho", "w", "theta", "x0"],
                       ["yu", "dyu_drho"])
@@ -101,7 +105,7 @@ class ClosedLoop:
             _GRAPH_CACHE[key] = _build(plant_model, controller, self.n)
         self._sim, self._jac, self._nxc = _GRAPH_CACHE[key]
 
-    def _inputs(self, reference, v, d):
+    def _inputs(self, reference, v, d, x0=None):
         r = check_reference(reference)
         if r.size != self.n:
             raise InputError(f"reference has {r.size} samples; this closed loop was built for {self.n}")
@@ -113,11 +117,13 @@ class ClosedLoop:
                 if s.size < self.n or not np.all(np.isfinite(s[:self.n])):
                     raise InputError(f"{name} must hold at least {self.n} finite samples")
                 W[i] = s[:self.n]
-        x0 = np.concatenate([self.plant_model.x0, np.zeros(self._nxc)])
-        return W, x0
+        xp = self.plant_model.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+        if xp.shape != self.plant_model.x0.shape:
+            raise InputError(f"x0 has {xp.size} values; the plant state has {self.plant_model.x0.size}")
+        return W, np.concatenate([xp, np.zeros(self._nxc)])
 
     def simulate(self, rho, reference, v=None, d=None, sensitivities: bool = False,
-                 theta: np.ndarray | None = None) -> ClosedLoopResult:
+                 theta: np.ndarray | None = None, x0: np.ndarray | None = None) -> ClosedLoopResult:
         """Simulate the loop from rest.
 
         Parameters
@@ -132,12 +138,14 @@ class ClosedLoop:
             Also return dy/drho and du/drho (exact, forward AD).
         theta : ndarray, optional
             Plant data (default: the plant model's).
+        x0 : ndarray, optional
+            Initial plant state (default: rest); the controller starts at rest.
 
         Returns
         -------
         ClosedLoopResult
         """
-        W, x0 = self._inputs(reference, v, d)
+        W, x0 = self._inputs(reference, v, d, x0)
         th = self.plant_model.theta if theta is None else np.asarray(theta, float)
         rho = np.asarray(rho, dtype=float).ravel()
         if sensitivities:
@@ -145,8 +153,9 @@ class ClosedLoop:
             yu = np.asarray(yu).ravel()
             J = np.asarray(J)
             return ClosedLoopResult(y=yu[:self.n], u=yu[self.n:], dy=J[:self.n], du=J[self.n:])
-        Y = np.asarray(self._sim(rho, W, th, x0))
-        return ClosedLoopResult(y=Y[0], u=Y[1])
+        Y, xf = self._sim(rho, W, th, x0)
+        Y = np.asarray(Y)
+        return ClosedLoopResult(y=Y[0], u=Y[1], final_state=np.asarray(xf).ravel())
 
 
 def closed_loop(plant, controller: Controller, n_samples: int) -> ClosedLoop:

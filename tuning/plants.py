@@ -262,8 +262,7 @@ class _PlantBase:
         else:
             du = np.zeros(n)
         self.experiments += 1
-        runner = controller.start()
-        y, yt, u, ua, xf = self._simulate(r, v, du, runner, initial_state)
+        y, yt, u, ua, xf = self._simulate(r, v, du, controller, initial_state)
         lim = self.input_limit
         nsat = 0 if lim is None else int(np.count_nonzero(np.abs(u) > lim))
         return ExperimentData(r=r, y=y, u=u, u_applied=ua, saturated=nsat > 0, n_saturated=nsat, y_true=yt,
@@ -318,7 +317,8 @@ class DiscretePlant(_PlantBase):
         """Input delay in samples (leading zeros of b(q^-1))."""
         return int(np.flatnonzero(self.b)[0]) if np.any(self.b) else len(self.b)
 
-    def _simulate(self, r, v, du, runner, initial_state):
+    def _simulate(self, r, v, du, controller, initial_state):
+        runner = controller.start()
         b, a = self.b, self.a
         nb, na = b.size, a.size
         up = np.zeros(nb) if initial_state is None else np.asarray(initial_state, float)[:nb].copy()
@@ -441,6 +441,11 @@ class IPMCPlant(_PlantBase):
         experiments.
     seed : int or numpy.random.Generator, optional
         Seed of the plant's own noise generator.
+    fast : bool, optional
+        Run experiments with the tuning controllers as one compiled CasADi
+        closed loop (`tuning.closed_loop`, the same sample sequence, ~20x
+        faster) when the parameters are constant over the experiment; False
+        (or any other controller object) steps the loop in Python.
 
     Notes
     -----
@@ -453,7 +458,7 @@ class IPMCPlant(_PlantBase):
     def __init__(self, model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters | None = None, dt: float = 0.01,
                  output: str | Callable = "displacement", noise_std: float = 0.0, voltage_limit: float | None = 3.0,
                  geometry: ipmc_opt.Geometry | None = None, disturbance=None, input_disturbance=None,
-                 seed=None) -> None:
+                 seed=None, fast: bool = True) -> None:
         if not isinstance(model, ipmc_opt.IPMCModel):
             raise InputError(f"model must be an ipmc_opt.IPMCModel, got {type(model).__name__}")
         super().__init__(dt, noise_std, voltage_limit, disturbance, input_disturbance, seed)
@@ -465,6 +470,7 @@ class IPMCPlant(_PlantBase):
         if not isinstance(self.geometry, ipmc_opt.Geometry):
             raise InputError(f"geometry must be an ipmc_opt.Geometry, got {type(self.geometry).__name__}")
         self.output = output
+        self.fast = bool(fast)
         self.voltage_limit = self.input_limit
         self.clock = 0.0
         self._step, self._out = _ipmc_functions(model, output)
@@ -498,15 +504,21 @@ class IPMCPlant(_PlantBase):
         p = self.params.vector() if params is None else np.asarray(params, float)
         return np.concatenate([p, self.geometry.vector(), [self.dt]])
 
-    def _simulate(self, r, v, du, runner, initial_state):
+    def _simulate(self, r, v, du, controller, initial_state):
         n = r.size
         pv = np.asarray(self.parameter_vector(self.experiments), dtype=float)
-        if pv.ndim == 1:
-            pv = np.repeat(pv[:, None], n, axis=1)
-        if pv.shape != (len(ipmc_opt.PARAM_NAMES), n):
+        npar = len(ipmc_opt.PARAM_NAMES)
+        if pv.shape not in ((npar,), (npar, n)):
             raise InputError(f"parameter_vector returned shape {pv.shape}; expected (13,) or (13, {n})")
         g = self.geometry.vector()
-        x = np.zeros(self.n_state) if initial_state is None else np.asarray(initial_state, float).copy()
+        x = np.zeros(self.n_state) if initial_state is None else np.asarray(initial_state, float).ravel().copy()
+        if x.shape != (self.n_state,):
+            raise InputError(f"initial_state has {x.size} values; this plant's state has {self.n_state}")
+        if self.fast and pv.ndim == 1 and isinstance(controller, Controller):
+            return self._simulate_graph(r, v, du, controller, x, pv)
+        if pv.ndim == 1:
+            pv = np.repeat(pv[:, None], n, axis=1)
+        runner = controller.start()
         y, yt, u, ua = (np.empty(n) for _ in range(4))
         for k in range(n):
             th = np.concatenate([pv[:, k], g, [self.dt]])
@@ -516,11 +528,27 @@ class IPMCPlant(_PlantBase):
             uak = self._clip(uk) + du[k]
             x = np.asarray(self._step(x, uak, th)).ravel()
             y[k], yt[k], u[k], ua[k] = yk, ytk, uk, uak
-        self.clock += n * self.dt
+        return self._finish(y, yt, u, ua, x)
+
+    def _finish(self, y, yt, u, ua, x):
+        self.clock += y.size * self.dt
         if not np.all(np.isfinite(yt)):
             raise InputError("the IPMC simulation diverged (non-finite output); check the controller gains "
                              "and the parameters")
         return y, yt, u, ua, x
+
+    def _simulate_graph(self, r, v, du, controller, x, pv):
+        # Same loop as the sample-by-sample path, as one compiled CasADi call (tuning.closed_loop).
+        from .closed_loop import ClosedLoop
+
+        loop = ClosedLoop(self.closed_loop_model(), controller, r.size)
+        res = loop.simulate(controller.parameters, r, v=v, d=du, theta=self.theta(pv), x0=x)
+        ua = self._clip_array(res.u) + du
+        return self._finish(res.y, res.y - v, res.u, ua, res.final_state)
+
+    def _clip_array(self, u):
+        lim = self.input_limit
+        return u if lim is None else np.clip(u, -lim, lim)
 
     def closed_loop_model(self) -> PlantModel:
         """The strip as CasADi step/output functions, ``theta = [p, g, dt]``."""
