@@ -7,15 +7,18 @@ each jaw presses with the strip's force-displacement law
 
     F = k_b (y_free(V) - d)        (rigid object, y_free > d; else 0)
 
-and, for an object of stiffness k_o (both jaws squeeze it, so each side sees
-2 k_o in series with the strip), ``F = k_b k_m x / (k_b + k_m)`` with
-``x = y_free - d`` and ``k_m = 2 k_o`` (`ipmc_opt.equations.contact_force`).
+Compliance in series with the strip -- an object of stiffness k_o (both jaws
+squeeze it, so each side sees 2 k_o) and/or a compliant tool tip (a flexure of
+stiffness k_t between strip and jaw) -- enters through the model's contact law
+(`ipmc_opt.equations.contact_force`): ``F = k_b k_m x / (k_b + k_m)`` with
+``x = y_free - d`` and ``1/k_m = 1/k_t + 1/(2 k_o)``.
 
-`design_for_band` sizes the strip width and the gap so the grip force stays in
-a safe band (soft cells: a few uN) over a working voltage range and a range
-of object sizes: the force is linear in k_b (proportional to the width) and in
-the gap, so the two worst corners fix both; a Newton solve on the exact
-CasADi chain then absorbs the small width dependence of the electrode drop.
+`design_for_band` sizes the gap and either the strip width or the tool-tip
+stiffness so the grip force stays in a safe band (soft cells: a few uN) over
+a working voltage range and a range of object sizes: the force is linear in
+the jaw stiffness and in the gap, so the two worst corners fix both; a Newton
+solve on the exact CasADi chain then absorbs what is not linear (the small
+width dependence of the electrode drop).
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ class GripperDesign:
     ----------
     width : float
         Strip width W [m].
+    tip_stiffness : float or None
+        Tool-tip flexure stiffness k_t [N/m] (None: rigid tip).
     gap : float
         Initial tip gap g_0 [m].
     k_b : float
@@ -66,6 +71,7 @@ class GripperDesign:
     """
 
     width: float
+    tip_stiffness: float | None
     gap: float
     k_b: float
     force_band: tuple
@@ -91,6 +97,7 @@ class GripperDesign:
         return "\n".join([
             f"Microgripper design ({'feasible' if self.feasible else 'INFEASIBLE: ' + self.message})",
             f"  strip width W      = {1e3 * self.width:.4g} mm",
+            f"  tool-tip stiffness = " + ("rigid" if self.tip_stiffness is None else f"{self.tip_stiffness:.4g} N/m"),
             f"  initial gap g_0    = {1e6 * self.gap:.4g} um",
             f"  tip stiffness k_b  = {self.k_b:.4g} N/m",
             f"  safe band          = [{1e6 * lo:.3g}, {1e6 * hi:.3g}] uN over V in "
@@ -111,24 +118,31 @@ class Microgripper:
         Initial gap g_0 between the tool tips at 0 V [m].
     object_stiffness : float, optional
         Stiffness k_o of the object [N/m]; None (default) for a rigid object.
+    tip_stiffness : float, optional
+        Stiffness k_t of a compliant tool tip between strip and jaw [N/m];
+        None (default) for a rigid tip.
     """
 
-    def __init__(self, strip: StripActuator, gap: float, object_stiffness: float | None = None) -> None:
+    def __init__(self, strip: StripActuator, gap: float, object_stiffness: float | None = None,
+                 tip_stiffness: float | None = None) -> None:
         if not isinstance(strip, StripActuator):
             raise InputError(f"strip must be a design.StripActuator, got {type(strip).__name__}")
         self.strip = strip
         self.gap = check_positive("gap", gap, "m")
         self.object_stiffness = None if object_stiffness is None else check_positive("object_stiffness", object_stiffness, "N/m")
+        self.tip_stiffness = None if tip_stiffness is None else check_positive("tip_stiffness", tip_stiffness, "N/m")
 
     def __repr__(self) -> str:
-        return f"Microgripper(gap={self.gap!r}, object_stiffness={self.object_stiffness!r})"
+        return (f"Microgripper(gap={self.gap!r}, object_stiffness={self.object_stiffness!r}, "
+                f"tip_stiffness={self.tip_stiffness!r})")
 
     def grip_function(self) -> ca.Function:
-        """CasADi Function ``(V, s, g_0, k_o, p, g) -> (F, d)`` of one jaw.
+        """CasADi Function ``(V, s, g_0, k_o, k_t, p, g) -> (F, d)`` of one jaw.
 
         ``F`` grip force [N] (0 without contact), ``d = (g_0 - s)/2`` the tip
-        travel to contact [m]. ``k_o`` <= 0 means a rigid object. Differentiable
-        in every input away from the contact onset y_free = d.
+        travel to contact [m]. ``k_o`` <= 0 means a rigid object, ``k_t`` <= 0
+        a rigid tool tip. Differentiable in every input away from the contact
+        onset y_free = d.
         """
         return _grip_function(self.strip.n_segments)
 
@@ -149,7 +163,8 @@ class Microgripper:
         v, s = np.broadcast_arrays(v, s)
         f = self.grip_function().map(max(v.size, 1))
         k_o = -1.0 if self.object_stiffness is None else self.object_stiffness
-        F, _ = f(v.reshape(1, -1), s.reshape(1, -1), self.gap, k_o, self.strip.p_vector, self.strip.g_vector)
+        k_t = -1.0 if self.tip_stiffness is None else self.tip_stiffness
+        F, _ = f(v.reshape(1, -1), s.reshape(1, -1), self.gap, k_o, k_t, self.strip.p_vector, self.strip.g_vector)
         out = np.asarray(F).reshape(v.shape)
         return float(out) if out.ndim == 0 else out
 
@@ -160,10 +175,13 @@ class Microgripper:
 
 
 def design_for_band(strip: StripActuator, force_band: tuple[float, float], voltage_range: tuple[float, float],
-                    size_range: tuple[float, float], margin: float = 0.1, iterations: int = 20) -> tuple[Microgripper, GripperDesign]:
+                    size_range: tuple[float, float], margin: float = 0.1, vary: str = "width",
+                    iterations: int = 20) -> tuple[Microgripper, GripperDesign]:
     """Size a microgripper whose grip force stays in a safe band.
 
-    The width W of ``strip`` and the gap g_0 are chosen so that the two worst
+    The gap g_0 and either the width W of ``strip`` (``vary="width"``) or the
+    stiffness k_t of a compliant tool tip (``vary="tip_stiffness"``: the strip
+    stays as given, a flexure softens the jaw) are chosen so that the two worst
     corners sit just inside the band: the weakest grip (lowest voltage,
     smallest object) at ``F_min (1 + margin)`` and the strongest (highest
     voltage, largest object) at ``F_max (1 - margin)``. Force is monotonic in
@@ -175,7 +193,8 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
     Parameters
     ----------
     strip : StripActuator
-        Strip whose length, thickness and material are kept; its width is the sizing variable.
+        Strip whose length, thickness and material are kept (and its width,
+        unless ``vary="width"``).
     force_band : (float, float)
         Safe grip force per jaw (F_min, F_max) [N], 0 < F_min < F_max.
     voltage_range : (float, float)
@@ -184,6 +203,8 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
         Object sizes (s_min, s_max) [m], 0 <= s_min <= s_max.
     margin : float
         Relative distance of the corners from the band edges, in [0, 0.5).
+    vary : str
+        ``"width"`` or ``"tip_stiffness"``: what sets the jaw stiffness.
     iterations : int
         Newton steps.
 
@@ -209,26 +230,43 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
         raise InputError(f"margin = {margin!r} leaves no room inside force_band = {force_band!r}; "
                          "use a smaller margin or a wider band")
 
-    # Closed-form start: y_free does not depend on the width in the ideal model.
+    if vary not in ("width", "tip_stiffness"):
+        raise InputError(f"vary = {vary!r}; choose 'width' or 'tip_stiffness'")
+
+    # Closed-form start: y_free does not depend on the width in the ideal model, and the
+    # two corners are linear in the jaw stiffness k and in k g_0.
     st = strip.static_response(np.array([V_lo, V_hi]))
     y_lo, y_hi = st.y_free
-    k_b = (F_hi - F_lo) / (y_hi - y_lo + (s_max - s_min) / 2)
-    gap = s_min + 2 * (y_lo - F_lo / k_b)
-    width = strip.geometry.width * k_b / st.k_b
+    k_jaw = (F_hi - F_lo) / (y_hi - y_lo + (s_max - s_min) / 2)
+    gap = s_min + 2 * (y_lo - F_lo / k_jaw)
+    if vary == "width":
+        start = strip.geometry.width * k_jaw / st.k_b
+    else:
+        if k_jaw >= st.k_b:
+            raise InputError(f"the band needs a jaw stiffness {k_jaw:.3g} N/m above the strip's own "
+                             f"k_b = {st.k_b:.3g} N/m; a compliant tip can only soften it: use vary='width'")
+        start = 1.0 / (1.0 / k_jaw - 1.0 / st.k_b)
 
-    # Newton on the exact chain in z = (log W, g_0).
+    # Newton on the exact chain in z = (log of the sized stiffness variable, g_0).
     grip = _grip_function(strip.n_segments)
     z = ca.MX.sym("z", 2)
-    gvec = ca.vertcat(strip.g_vector[0], ca.exp(z[0]), *strip.g_vector[2:])
-    r = ca.vertcat(grip(V_lo, s_min, z[1], -1.0, strip.p_vector, gvec)[0] - F_lo,
-                   grip(V_hi, s_max, z[1], -1.0, strip.p_vector, gvec)[0] - F_hi)
+    if vary == "width":
+        gvec, k_t = ca.vertcat(strip.g_vector[0], ca.exp(z[0]), *strip.g_vector[2:]), -1.0
+    else:
+        gvec, k_t = strip.g_vector, ca.exp(z[0])
+    r = ca.vertcat(grip(V_lo, s_min, z[1], -1.0, k_t, strip.p_vector, gvec)[0] - F_lo,
+                   grip(V_hi, s_max, z[1], -1.0, k_t, strip.p_vector, gvec)[0] - F_hi)
     res_jac = ca.Function("band_newton", [z], [r, ca.jacobian(r, z)])
-    zk = np.array([math.log(width), gap])
+    zk = np.array([math.log(start), gap])
     for _ in range(iterations):
         rk, Jk = (np.asarray(a, float) for a in res_jac(zk))
         zk = zk - np.linalg.solve(Jk, rk.ravel())
     residual = float(np.max(np.abs(np.asarray(res_jac(zk)[0], float))))
-    width, gap = float(math.exp(zk[0])), float(zk[1])
+    gap = float(zk[1])
+    if vary == "width":
+        width, tip = float(math.exp(zk[0])), None
+    else:
+        width, tip = strip.geometry.width, float(math.exp(zk[0]))
 
     new_strip = StripActuator(strip.geometry.replace(width=width), strip.params, strip.n_segments)
     message = "ok"
@@ -236,8 +274,8 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
     if gap <= s_max:
         feasible, message = False, (f"gap g_0 = {gap:.4g} m does not clear the largest object s_max = {s_max:.4g} m "
                                     "at 0 V: the band is too wide for this voltage range (lower F_max/F_min or V_hi/V_lo)")
-        gap = max(gap, 1e-12)
-    gripper = Microgripper(new_strip, gap)
+    # An infeasible gap is kept in the record; the gripper object gets the smallest valid one.
+    gripper = Microgripper(new_strip, max(gap, 1e-12), tip_stiffness=tip)
     corners = {}
     for V in (V_lo, V_hi):
         for tag, s in (("min", s_min), ("max", s_max)):
@@ -247,7 +285,7 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
     lo, hi = float(np.min(grid)), float(np.max(grid))
     if feasible and not (lo >= F_min * (1 - 1e-9) and hi <= F_max * (1 + 1e-9)):
         feasible, message = False, f"grip force range [{lo:.3g}, {hi:.3g}] N leaves the band"
-    design = GripperDesign(width=width, gap=gap, k_b=new_strip.k_b, force_band=(F_min, F_max),
+    design = GripperDesign(width=width, tip_stiffness=tip, gap=gap, k_b=new_strip.k_b, force_band=(F_min, F_max),
                            voltage_range=(V_lo, V_hi), size_range=(s_min, s_max), corner_forces=corners,
                            min_force=lo, max_force=hi, feasible=feasible, message=message,
                            newton_residual=residual)
@@ -265,13 +303,15 @@ _GRIP_CACHE: dict[int, ca.Function] = {}
 def _build_grip(n: int) -> ca.Function:
     from .strip import static_function
 
-    V, s, g0, k_o = (ca.SX.sym(name) for name in ("V", "s", "g_0", "k_o"))
+    V, s, g0, k_o, k_t = (ca.SX.sym(name) for name in ("V", "s", "g_0", "k_o", "k_t"))
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     out = static_function(n).call({"V": V, "p": p, "g": g})
     d = (g0 - s) / 2
     excess = ca.fmax(out["y_free"] - d, 0)
-    # k_o <= 0 encodes a rigid object; the soft one goes through the model's contact law.
-    _, F_soft = eq.contact_force(excess, out["k_b"], 2 * ca.fmax(k_o, 1e-300))
-    F = ca.if_else(k_o > 0, F_soft, out["k_b"] * excess)
-    return ca.Function("gripper", [V, s, g0, k_o, p, g], [F, d], ["V", "s", "g_0", "k_o", "p", "g"], ["F", "d"])
+    # k <= 0 encodes rigid; compliances in series add, then the model's contact law.
+    compliance = ca.if_else(k_o > 0, 1 / (2 * ca.fmax(k_o, 1e-300)), 0) + ca.if_else(k_t > 0, 1 / ca.fmax(k_t, 1e-300), 0)
+    _, F_soft = eq.contact_force(excess, out["k_b"], 1 / ca.fmax(compliance, 1e-300))
+    F = ca.if_else(compliance > 0, F_soft, out["k_b"] * excess)
+    return ca.Function("gripper", [V, s, g0, k_o, k_t, p, g], [F, d], ["V", "s", "g_0", "k_o", "k_t", "p", "g"],
+                       ["F", "d"])

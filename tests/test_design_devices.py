@@ -154,6 +154,10 @@ def test_gripper_force_by_hand(small_strip):
     k_m = 0.4
     x = st.y_free - d
     assert soft.grip_force(2.0, s) == pytest.approx(st.k_b * k_m * x / (st.k_b + k_m), rel=1e-12)
+    # a compliant tool tip in series with a soft object: compliances add
+    both = Microgripper(small_strip, gap=300e-6, object_stiffness=0.2, tip_stiffness=0.1)
+    k_m = 1 / (1 / 0.4 + 1 / 0.1)
+    assert both.grip_force(2.0, s) == pytest.approx(st.k_b * k_m * x / (st.k_b + k_m), rel=1e-12)
 
 
 def test_gripper_monotonic_in_voltage_and_size(small_strip):
@@ -172,6 +176,10 @@ def test_gripper_band_design(small_strip):
     assert 2e-6 <= d.min_force and d.max_force <= 10e-6
     assert d.gap > 80e-6
     assert "Microgripper design" in str(d) and d.to_dict()["feasible"] is True
+    # the same band met with the strip as given and a compliant tool tip
+    g2, d2 = design_for_band(small_strip, (2e-6, 10e-6), (1.5, 3.0), (40e-6, 80e-6), vary="tip_stiffness")
+    assert d2.feasible and d2.width == small_strip.geometry.width and 0 < d2.tip_stiffness < small_strip.k_b
+    assert g2.grip_force(3.0, 80e-6) == pytest.approx(9e-6, rel=1e-9)
     # A band too narrow for the voltage range cannot keep the object insertable.
     _, bad = design_for_band(small_strip, (5e-6, 6e-6), (1.0, 3.0), (40e-6, 80e-6), margin=0.02)
     assert not bad.feasible and "gap" in bad.message
@@ -181,7 +189,7 @@ def test_gripper_gradient_vs_finite_differences(small_strip):
     grip = Microgripper(small_strip, gap=200e-6).grip_function()
     z = ca.MX.sym("z", 4)  # V, s, g_0, W
     g = ca.vertcat(small_strip.g_vector[0], z[3], *small_strip.g_vector[2:])
-    F = grip(z[0], z[1], z[2], -1.0, small_strip.p_vector, g)[0]
+    F = grip(z[0], z[1], z[2], -1.0, -1.0, small_strip.p_vector, g)[0]
     f = ca.Function("f", [z], [F, ca.gradient(F, z)])
     x0 = np.array([2.0, 100e-6, 200e-6, 0.5e-3])
     exact = np.asarray(f(x0)[1]).ravel()
