@@ -169,7 +169,10 @@ def identify_main(args: argparse.Namespace) -> int:
     sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
     base = Parameters.from_json(args.start) if args.start else Parameters.reference()
     for name, value in fixed.items():
-        base.entries[name].check(value)
+        try:
+            base.entries[name].check(value)
+        except InputError as exc:
+            raise InputError(f"--fix {name}={value:g}: {exc}") from None
     experiments = _read_all(args.data)
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
                          n_jobs=args.jobs, max_iterations=args.max_iterations, n_segments=args.n_segments,

@@ -1,0 +1,172 @@
+"""IPMC identification on the shipped example set: our engine vs scipy least_squares with finite differences.
+
+All solvers get the SAME residual (``identification.residuals.ResidualProblem``
+on ``examples/data/*.csv``: noise-weighted, internal log/linear coordinates, all
+13 parameters free), the same start (the reference strip) and the same bounds,
+in one run:
+
+* ``lm``: `identification.least_squares.levenberg_marquardt` with the exact
+  Jacobian from the model's forward sensitivities (the default engine);
+* ``ipopt-gn``: IPOPT with a Gauss-Newton Hessian
+  (`identification.least_squares.solve_ipopt_gauss_newton`) on the CasADi
+  residual graph;
+* ``scipy-fd``: ``scipy.optimize.least_squares`` (``trf``, default tolerances)
+  with its ``2-point`` finite-difference Jacobian of the same residual.
+
+For each: wall time, time until the cost first came within ``1e-6`` (relative)
+of the best cost any solver found ("time to optimum"), iterations, residual
+evaluations, final cost, and the ratio against scipy. ``--starts K`` adds a
+robustness run of LM and IPOPT from K random starts (log-uniform within a
+factor 3 of the reference): how many reach the best optimum, and their time.
+
+Run from the repository root: ``python benchmarks/identify.py [--starts 4]``.
+Graph construction is done once before timing (it is shared by all solvers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.optimize
+
+import ipmc_opt
+from identification.data import read_experiment
+from identification.least_squares import levenberg_marquardt, solve_ipopt_gauss_newton
+from identification.residuals import ResidualProblem
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class _Tracker:
+    """Record the cost and time of every residual evaluation."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.trace: list[tuple[float, float]] = []
+
+    def note(self, r: np.ndarray) -> None:
+        c = 0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("inf")
+        self.trace.append((time.perf_counter() - self.t0, c))
+
+    def time_to(self, target: float) -> float:
+        for t, c in self.trace:
+            if c <= target:
+                return t
+        return float("nan")
+
+
+def run_lm(problem: ResidualProblem, z0, bounds, max_iterations=200):
+    tr = _Tracker()
+
+    def fun(z):
+        r, J = problem.residual_and_jacobian(z)
+        tr.note(r)
+        return r, J
+
+    res = levenberg_marquardt(fun, z0, bounds=bounds, max_iterations=max_iterations, ftol=1e-8, xtol=1e-8, gtol=1e-8)
+    return {"name": "lm (exact J)", "seconds": res.seconds, "iterations": res.iterations, "nfev": res.n_evaluations,
+            "cost": res.cost, "status": res.status, "tracker": tr, "x": res.x}
+
+
+def run_ipopt(problem: ResidualProblem, z0, bounds, fun_values, max_iterations=200):
+    fun, values = fun_values
+    t0 = time.perf_counter()
+    res = solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=1e-8)
+    tr = _Tracker()
+    tr.trace = [(time.perf_counter() - t0, res.cost)]  # IPOPT hides its iterates: final point only
+    return {"name": "ipopt-gn (exact J)", "seconds": res.seconds, "iterations": res.iterations, "nfev": res.n_evaluations,
+            "cost": res.cost, "status": res.status, "tracker": tr, "x": res.x}
+
+
+def run_scipy(problem: ResidualProblem, z0, bounds):
+    tr = _Tracker()
+
+    def fun(z):
+        r = problem.residual(z)
+        tr.note(r)
+        return r
+
+    t0 = time.perf_counter()
+    lo, hi = bounds
+    res = scipy.optimize.least_squares(fun, z0, jac="2-point", bounds=(lo, hi), method="trf")
+    sec = time.perf_counter() - t0
+    return {"name": "scipy least_squares (2-point FD)", "seconds": sec, "iterations": int(res.njev), "nfev": int(res.nfev),
+            "cost": float(res.cost), "status": f"status {res.status}", "tracker": tr, "x": res.x}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT / "examples" / "data"), help="folder with the example CSV files")
+    ap.add_argument("--n-segments", type=int, default=10)
+    ap.add_argument("--starts", type=int, default=0, help="random starts for the LM vs IPOPT robustness run")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+
+    files = sorted(glob.glob(str(Path(args.data) / "*.csv")))
+    exps = [read_experiment(f) for f in files]
+    start = ipmc_opt.Parameters.reference()
+    problem = ResidualProblem(exps, start, list(ipmc_opt.PARAM_NAMES), n_segments=args.n_segments)
+    z0 = problem.x0()
+    bounds = problem.bounds(100.0)
+    print(f"{len(files)} files, {problem.n_data} residuals, {len(z0)} free parameters, n_segments = {args.n_segments}")
+
+    # Build (trace) every graph once so that no solver pays for it inside its timing.
+    t0 = time.perf_counter()
+    problem.residual_and_jacobian(z0)
+    problem.residual(z0)
+    fun_values = problem.casadi_residual()
+    print(f"graph construction (once): {time.perf_counter() - t0:.2f} s")
+    t0 = time.perf_counter()
+    for _ in range(3):
+        problem.residual(z0)
+    t_r = (time.perf_counter() - t0) / 3
+    t0 = time.perf_counter()
+    for _ in range(3):
+        problem.residual_and_jacobian(z0)
+    t_j = (time.perf_counter() - t0) / 3
+    print(f"one residual {1e3 * t_r:.1f} ms, residual + exact Jacobian {1e3 * t_j:.1f} ms "
+          f"(= {t_j / t_r:.1f} residuals; a 2-point FD Jacobian costs {len(z0)} residuals)")
+
+    runs = [run_lm(problem, z0, bounds), run_ipopt(problem, z0, bounds, fun_values), run_scipy(problem, z0, bounds)]
+    best = min(r["cost"] for r in runs)
+    target = best * (1 + 1e-6)
+    scipy_run = runs[-1]
+    print(f"\nbest cost {best:.8g}; 'to optimum' = first evaluation with cost <= {target:.8g}")
+    print(f"{'solver':<34} {'status':<16} {'iter':>5} {'nfev':>5} {'final cost':>14} {'seconds':>8} {'to opt s':>9} {'speed-up vs scipy':>18}")
+    for r in runs:
+        t_opt = r["tracker"].time_to(target)
+        s_opt = scipy_run["tracker"].time_to(target)
+        if np.isfinite(t_opt) and np.isfinite(s_opt):
+            ratio = f"{s_opt / t_opt:.1f}x (to opt)"
+        else:
+            ratio = f"{scipy_run['seconds'] / r['seconds']:.1f}x (total)"
+        print(f"{r['name']:<34} {r['status']:<16} {r['iterations']:>5} {r['nfev']:>5} {r['cost']:>14.8g} {r['seconds']:>8.2f} "
+              f"{t_opt:>9.2f} {ratio:>18}")
+    worst = max(abs(a - b) for a, b in zip(runs[0]["x"], scipy_run["x"]))
+    print(f"largest difference LM vs scipy in internal coordinates: {worst:.3g}")
+
+    if args.starts > 0:
+        rng = np.random.default_rng(args.seed)
+        print(f"\nrobustness: {args.starts} random starts (each log-parameter x/÷ up to 3, beta uniform in [0, 0.5])")
+        lo, hi = bounds
+        starts = []
+        for _ in range(args.starts):
+            z = z0.copy()
+            for i, lg in enumerate(problem.coordinates.log):
+                z[i] = z0[i] + rng.uniform(-np.log(3), np.log(3)) if lg else rng.uniform(0.0, 0.5)
+            starts.append(np.clip(z, lo, hi))
+        for label, fn in (("lm", lambda z: run_lm(problem, z, bounds)), ("ipopt-gn", lambda z: run_ipopt(problem, z, bounds, fun_values))):
+            rs = [fn(z) for z in starts]
+            ok = [r for r in rs if r["cost"] <= target]
+            print(f"{label:<9} reached the optimum from {len(ok)}/{len(rs)} starts; time mean {np.mean([r['seconds'] for r in rs]):.2f} s, "
+                  f"iterations mean {np.mean([r['iterations'] for r in rs]):.1f}; final costs "
+                  + ", ".join(f"{r['cost']:.6g}" for r in rs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
