@@ -1,0 +1,224 @@
+"""Case `manipulator`: one axis of the micromanipulator, 2-DOF PID against 1-DOF.
+
+Mechanics (from `design.micromanipulator` and its specification): a push-pull
+strip pair (the spec's start design: 30 x 5 x 0.2 mm strips, lever arm
+r = 10 mm, flexure hinge k_j = 1 uN m/rad) turns the axis to the angle beta
+solving ``2 r cos(beta) k_b (y_0 - r sin(beta)) = k_j beta``
+(`design.micromanipulator.lever_angle`), with y_0 the strips' free
+large-deflection tip position from the strip model (the lever is
+quasi-static: its mode is far above the loop bandwidth). The encoder reads
+beta at 50 Hz with 0.1 mrad noise. The disturbance is an input disturbance:
+a -0.3 V step on the drive (an external torque on the tool).
+
+Procedure (tuning.md, micromanipulator):
+
+1. **DR**: the feedback part C_y (kp, ki, kd of `PID2DOF`) by classical
+   2-DOF IFT (3 experiments per iteration) for disturbance rejection: r = 0,
+   y_d = 0, the input disturbance in the normal experiments;
+2. **SP**: then the set-point weights (b, c) for tracking a 5 deg step
+   against a first-order reference model, C_y held;
+3. **1-DOF**: a PID tuned by classical IFT on the *same* criterion, i.e. on a
+   record that holds both tasks (the step, then the disturbance), starting
+   from the same gains.
+
+Both controllers are finally evaluated on that combined record.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import ipmc_opt
+from ipmc_opt import OUTPUTS
+from ipmc_opt import equations as eq
+
+from ..controllers import PID, PID2DOF, q_filter, q_from_z
+from ..criterion import criterion
+from ..ift import IFTTuner
+from ..rig import StaticLoad, VirtualRig
+from . import CaseResult, tuner_summary
+
+DT = 0.02                   # sampling period [s] (50 Hz)
+NOISE = 1e-4                # encoder noise [rad]
+STEP = np.radians(5.0)      # set-point step [rad]
+DISTURBANCE = -0.3          # input disturbance step [V]
+TAU_D = 0.2                 # desired set-point response time constant [s]
+START = (0.5, 2.0, 0.02)    # starting PID: kp [V/rad], ki [V/(rad s)], kd [V s/rad]
+BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 500.0), "kd": (0.0, 2.0), "b": (0.0, 3.0), "c": (-2.0, 3.0)}
+TF = 0.1                    # derivative filter [s]
+SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
+         "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
+
+
+def axis_load():
+    """The axis angle beta [rad] as the measured output of the strip (push-pull lever).
+
+    Returns
+    -------
+    StaticLoad
+    """
+    from design.micromanipulator import ManipulatorDesign, lever_angle
+    from design.specs import load_spec
+
+    spec = load_spec("manipulator")
+    start = {k: v["start"] for k, v in spec["variables"].items()}
+    r = float(start["lever_arm"])
+    kj = float(spec["mechanism"]["hinge_stiffness"])
+
+    def measure(y, p, g):
+        k_b = eq.unpack(p, g, 1).stiffness_force
+        beta, _ = lever_angle(y[OUTPUTS.index("tip_y")], k_b, r, kj)
+        return beta
+
+    load = StaticLoad("axis_angle", "rad", measure, key=("manipulator_axis", r, kj))
+    load.lever_arm, load.hinge_stiffness = r, kj
+    load.design = ManipulatorDesign(**start) if set(start) >= {"strip_length", "strip_width", "lever_arm",
+                                                               "tool_length"} else None
+    return load
+
+
+def make_rig(seed: int, segments: int = 6, input_disturbance=None) -> VirtualRig:
+    """The axis rig: the spec's start design, 50 Hz, 0.1 mrad encoder noise.
+
+    Parameters
+    ----------
+    seed : int
+    segments : int, optional
+    input_disturbance : array_like, optional
+        Input disturbance [V] in the normal experiments.
+
+    Returns
+    -------
+    VirtualRig
+    """
+    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=axis_load(), noise_std=NOISE,
+                      seed=seed, input_disturbance=input_disturbance)
+
+
+def _n(seconds):
+    return int(round(seconds / DT))
+
+
+def step(height: float, at: float, seconds: float) -> np.ndarray:
+    """``height`` from time ``at`` [s] on, ``seconds`` long at `DT`."""
+    t = np.arange(_n(seconds)) * DT
+    return np.where(t >= at, float(height), 0.0)
+
+
+def reference_model(dt: float = DT, tau: float = TAU_D):
+    """First-order desired set-point response, powers of z."""
+    a = float(np.exp(-dt / tau))
+    return [1.0 - a], [1.0, -a]
+
+
+def combined(seconds: float):
+    """The combined record: the set-point step at 0.1 s, the disturbance at the middle.
+
+    Returns
+    -------
+    r, d_u : ndarray
+        Reference [rad] and input disturbance [V], ``2 * seconds`` long.
+    """
+    r = step(STEP, 0.1, 2 * seconds)
+    d = step(DISTURBANCE, seconds, 2 * seconds)
+    return r, d
+
+
+def run(size: str = "ci", seed: int = 0) -> CaseResult:
+    """DR then SP tuning of the 2-DOF PID, the 1-DOF PID on the same criterion, and the comparison.
+
+    Parameters
+    ----------
+    size : {"ci", "full"}
+    seed : int
+
+    Returns
+    -------
+    CaseResult
+        Criterion: the combined-record criterion of the 2-DOF controller
+        (starting gains -> tuned), each measured on the rig; the 1-DOF result
+        and the DR / SP stages are in ``details``.
+    """
+    cfg = SIZES[size]
+    T = cfg["seconds"]
+    rig = make_rig(seed, cfg["segments"])
+    nominal = rig.nominal_plant()
+    it = cfg["iterations"]
+    common = dict(step_size=1.0, trust_region=1.0, bounds=None, model=nominal)
+
+    # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments.
+    rig.input_disturbance = step(DISTURBANCE, 0.2, T)
+    c0 = PID2DOF(*START, b=1.0, c=0.0, dt=DT, tf=TF)
+    dr = IFTTuner(rig, c0, np.zeros(_n(T)), reference_model=None, free=("kp", "ki", "kd"), seed=seed,
+                  **{**common, "bounds": BOUNDS}).fit(it)
+    # 2. Set point: (b, c) for the step, no disturbance.
+    rig.input_disturbance = None
+    sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T), reference_model=reference_model(), free=("b", "c"),
+                  seed=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
+    two = sp.controller_
+    # 3. The 1-DOF PID on the combined criterion.
+    r, d = combined(T)
+    rig.input_disturbance = d
+    one_tuner = IFTTuner(rig, PID(*START, dt=DT, tf=TF), r, reference_model=reference_model(), seed=seed + 2,
+                         **{**common, "bounds": {k: BOUNDS[k] for k in ("kp", "ki", "kd")}}).fit(it)
+    one = one_tuner.controller_
+
+    # Evaluation on the combined record (both tasks), on the rig.
+    yd = q_filter(*q_from_z(*reference_model()), r)
+    half = np.arange(r.size) >= _n(T)
+    evals = {}
+    for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one)):
+        e = rig.run(r, ctrl)
+        evals[label] = {"J": criterion(e.y, e.u, yd), "J_set_point": criterion(e.y, e.u, yd, window=~half),
+                        "J_disturbance": criterion(e.y, e.u, yd, window=half),
+                        "peak_disturbance_deviation_rad": float(np.max(np.abs(e.y - yd)[half])),
+                        "saturated": bool(e.saturated), "y": e.y, "u": e.u}
+    rig.input_disturbance = None
+    s_dr, s_sp, s_one = (tuner_summary(t, nominal) for t in (dr, sp, one_tuner))
+    history = ([{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]])
+    for i, h in enumerate(history):
+        h["iteration"] = i
+    t = np.arange(r.size) * DT
+    traces = {
+        "axis angle, set-point step then input disturbance [deg]": {
+            "t": t, "ylabel": "beta [deg]",
+            "series": {"reference": np.degrees(r), "desired": np.degrees(yd),
+                       "2-DOF tuned": np.degrees(evals["2-DOF tuned"]["y"]),
+                       "1-DOF tuned": np.degrees(evals["1-DOF tuned"]["y"]),
+                       "2-DOF start": np.degrees(evals["2-DOF start"]["y"])}},
+        "drive voltage [V]": {"t": t, "ylabel": "u [V]",
+                              "series": {"2-DOF tuned": evals["2-DOF tuned"]["u"],
+                                         "1-DOF tuned": evals["1-DOF tuned"]["u"]}},
+    }
+    strip = lambda e: {k: v for k, v in e.items() if k not in ("y", "u")}  # noqa: E731
+    load = rig.mechanism
+    details = {
+        "mechanics": {"lever_arm_m": load.lever_arm, "hinge_stiffness_N_m_per_rad": load.hinge_stiffness,
+                      "strip": rig.geometry.to_dict()},
+        "dt_s": DT, "noise_std_rad": NOISE, "set_point_step_rad": STEP, "input_disturbance_V": DISTURBANCE,
+        "desired_time_constant_s": TAU_D,
+        "stages": {
+            "disturbance_rejection": {"free": ["kp", "ki", "kd"], "criterion_initial": s_dr["criterion_initial"],
+                                      "criterion_final": s_dr["criterion_final"], "experiments": s_dr["experiments"]},
+            "set_point": {"free": ["b", "c"], "criterion_initial": s_sp["criterion_initial"],
+                          "criterion_final": s_sp["criterion_final"], "experiments": s_sp["experiments"]},
+            "one_dof": {"criterion_initial": s_one["criterion_initial"], "criterion_final": s_one["criterion_final"],
+                        "experiments": s_one["experiments"], "controller": s_one["controller_final"],
+                        "closed_loop_stable": s_one["closed_loop_stable"]}},
+        "evaluation_combined_record": {k: strip(v) for k, v in evals.items()},
+        "one_dof_over_two_dof": evals["1-DOF tuned"]["J"] / evals["2-DOF tuned"]["J"],
+        "evaluation_experiments": 3,
+    }
+    summaries = (s_dr, s_sp, s_one)
+    sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
+    return CaseResult(case="manipulator", size=size, seed=seed,
+                      criterion_initial=evals["2-DOF start"]["J"], criterion_final=evals["2-DOF tuned"]["J"],
+                      experiments=s_dr["experiments"] + s_sp["experiments"],
+                      closed_loop_stable=bool(nominal.is_closed_loop_stable(two)),
+                      applied_stable=all(s["applied_stable"] for s in summaries),
+                      rejected_iterations=sum(s["rejected_iterations"] for s in summaries),
+                      unstable_iterations=sum(s["unstable_iterations"] for s in summaries),
+                      saturated=bool(sat) or any(s["saturated"] for s in summaries), saturated_iterations=sat,
+                      controller_initial=c0.to_dict(), controller_final=two.to_dict(), history=history,
+                      details=details, traces=traces,
+                      units={"output": "rad", "criterion": "rad^2 (combined set-point + disturbance record)"})
