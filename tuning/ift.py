@@ -297,6 +297,8 @@ class IFTTuner:
         Halvings of a rejected step before it is dropped (default 8).
     seed : int or numpy.random.Generator, optional
         Noise source passed to the plant's experiments.
+    rng : numpy.random.Generator, optional
+        Generator to use instead of ``seed`` (shared across tuners).
 
     Attributes
     ----------
@@ -315,7 +317,7 @@ class IFTTuner:
                  L_y=None, L_u=None, window=None, step_size: float = 1.0, gradient: str = "classical",
                  bounds=None, trust_region=None, backtracking: bool = True, model=None,
                  free: Sequence[str] | None = None, measure_on_plant: bool = True, max_halvings: int = 8,
-                 seed=None) -> None:
+                 seed=None, rng=None) -> None:
         self.plant = plant
         self.controller = controller
         self.reference = reference
@@ -334,6 +336,7 @@ class IFTTuner:
         self.measure_on_plant = measure_on_plant
         self.max_halvings = max_halvings
         self.seed = seed
+        self.rng = rng
         self._validate()
 
     # ---- configuration checks ---------------------------------------------------------
@@ -365,6 +368,8 @@ class IFTTuner:
             raise InputError(f"step_size = {self.step_size!r} is not a number") from None
         if not 0.0 < gamma < np.inf:
             raise InputError(f"step_size = {self.step_size!r} is out of range; gamma must be finite and > 0")
+        if not isinstance(self.max_halvings, (int, np.integer)) or self.max_halvings < 0:
+            raise InputError(f"max_halvings = {self.max_halvings!r} must be an integer >= 0")
         names = self.controller.parameter_names
         if self.free is None:
             self._free = list(range(len(names)))
@@ -507,7 +512,7 @@ class IFTTuner:
         if not isinstance(iterations, (int, np.integer)) or iterations < 0:
             raise InputError(f"iterations = {iterations!r} must be an integer >= 0")
         self._validate()
-        self._rng = as_rng(self.seed)
+        self._rng = as_rng(self.rng if self.rng is not None else self.seed)
         self._count = 0
         ctrl = self.controller
         if self.gradient == "classical" and not ctrl.is_minimum_phase():

@@ -443,9 +443,9 @@ class IPMCPlant(_PlantBase):
         Seed of the plant's own noise generator.
     fast : bool, optional
         Run experiments with the tuning controllers as one compiled CasADi
-        closed loop (`tuning.closed_loop`, the same sample sequence, ~20x
-        faster) when the parameters are constant over the experiment; False
-        (or any other controller object) steps the loop in Python.
+        closed loop (`tuning.closed_loop`, the same sample sequence) when the
+        parameters are constant over the experiment; False (or any other
+        controller object) steps the loop in Python.
 
     Notes
     -----
