@@ -90,6 +90,8 @@ def test_casadi_closed_loop_equals_sample_by_sample_loop():
     r = np.ones(60)
     e = plant.run(r, c)
     res = closed_loop(plant, c, r.size).simulate(c.parameters, r)
+    res2 = plant.casadi_closed_loop(c, r.size).simulate(c.parameters, r)
+    assert np.array_equal(res.y, res2.y)
     assert e.saturated
     assert np.allclose(res.y, e.y, atol=1e-13) and np.allclose(res.u, e.u, atol=1e-13)
 

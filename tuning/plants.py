@@ -268,6 +268,24 @@ class _PlantBase:
         return ExperimentData(r=r, y=y, u=u, u_applied=ua, saturated=nsat > 0, n_saturated=nsat, y_true=yt,
                               experiment=experiment, index=self.experiments, final_state=xf)
 
+    def casadi_closed_loop(self, controller: Controller, n_samples: int):
+        """The noise-free closed loop with this plant as a CasADi graph (`tuning.closed_loop.ClosedLoop`).
+
+        Parameters
+        ----------
+        controller : Controller
+            Fixes the controller structure (parameters are an input).
+        n_samples : int
+            Record length.
+
+        Returns
+        -------
+        ClosedLoop
+        """
+        from .closed_loop import ClosedLoop
+
+        return ClosedLoop(self.closed_loop_model(), controller, n_samples)
+
     def _clip(self, u: float) -> float:
         lim = self.input_limit
         return u if lim is None else min(max(u, -lim), lim)
