@@ -19,11 +19,9 @@ that names the file, the line (CSV) or variable, and what is wrong.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -33,6 +31,7 @@ import numpy as np
 from ipmc_opt import Geometry, InputError
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input
+from ipmc_opt.fileio import COLUMNS, OUTPUT_CHANNELS, UNITS, atomic_write, csv_table_text, parse_column, write_text_atomic
 
 __all__ = [
     "Experiment",
@@ -48,18 +47,6 @@ __all__ = [
     "parse_column",
 ]
 
-#: Canonical (SI) column name of each quantity.
-COLUMNS = {"time": "time_s", "voltage": "voltage_V", "current": "current_A", "displacement": "displacement_m", "force": "force_N"}
-#: Measured output channels, in the order files are written.
-OUTPUT_CHANNELS = ("current_A", "displacement_m", "force_N")
-#: Accepted unit suffixes and their factor to SI, per quantity.
-UNITS: dict[str, dict[str, float]] = {
-    "time": {"s": 1.0, "ms": 1e-3},
-    "voltage": {"V": 1.0, "mV": 1e-3},
-    "current": {"A": 1.0, "mA": 1e-3, "uA": 1e-6},
-    "displacement": {"m": 1.0, "mm": 1e-3, "um": 1e-6},
-    "force": {"N": 1.0, "mN": 1e-3, "uN": 1e-6},
-}
 #: Length units accepted in geometry metadata keys.
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
 SUFFIXES = (".csv", ".h5", ".hdf5", ".mat")
@@ -148,40 +135,6 @@ class Experiment:
 
 
 # ---------------------------------------------------------------- names and units
-
-def parse_column(name: str) -> tuple[str, str, float]:
-    """Split a column name into quantity, unit and factor to SI.
-
-    Parameters
-    ----------
-    name : str
-        Column name such as ``"current_mA"``.
-
-    Returns
-    -------
-    (quantity, unit, factor) : tuple
-        e.g. ``("current", "mA", 1e-3)``; the canonical SI name is
-        ``COLUMNS[quantity]``.
-
-    Raises
-    ------
-    ipmc_opt.InputError
-        Unknown quantity (``unknown column``) or unit (``unknown unit``);
-        the message has no file name (callers add it).
-    """
-    quantity, sep, unit = name.strip().rpartition("_")
-    if not sep:
-        quantity, unit = name.strip(), ""
-    quantity = quantity.lower()
-    if quantity not in UNITS:
-        raise InputError(f"unknown column {name!r}; allowed columns are time, voltage, current, displacement, force "
-                         f"with a unit suffix (e.g. {', '.join(COLUMNS.values())})")
-    unit = unit.replace("\u00b5", "u").replace("\u03bc", "u")
-    if unit not in UNITS[quantity]:
-        why = "has no unit suffix" if not unit else f"has unknown unit {unit!r}"
-        raise InputError(f"unknown unit: column {name!r} {why}; allowed for {quantity}: {', '.join(UNITS[quantity])}")
-    return quantity, unit, UNITS[quantity][unit]
-
 
 def _geometry_key(key: str) -> tuple[str, float] | None:
     """``("length", factor)`` for geometry metadata keys, None for other keys."""
@@ -404,23 +357,6 @@ def read_csv(path: str | os.PathLike) -> Experiment:
     return _build(source, columns, meta, where, names)
 
 
-def _atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: str) -> None:
-    """Write via a temporary file in the target folder, then rename over the target."""
-    target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix + ".tmp", dir=folder)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _metadata_items(experiment: Experiment) -> list[tuple[str, Any]]:
     items: list[tuple[str, Any]] = []
     for k, v in experiment.metadata.items():
@@ -456,30 +392,9 @@ def write_csv(experiment: Experiment, path: str | os.PathLike, precision: int = 
     precision : int, optional
         Significant digits of the numbers (17 reproduces floats exactly).
     """
-    if not 1 <= int(precision) <= 17:
-        raise InputError(f"precision = {precision!r} must be between 1 and 17 significant digits")
-    buf = io.StringIO()
-    for c in experiment.metadata.get("comments", []) or []:
-        buf.write(f"# {_one_line(c)}\n")
-    for k, v in _metadata_items(experiment):
-        value = repr(float(v)) if isinstance(v, (float, np.floating)) else _one_line(v)
-        buf.write(f"# {_one_line(k)}: {value}\n")
-    cols = _columns_si(experiment)
-    buf.write(",".join(cols) + "\n")
-    np.savetxt(buf, np.column_stack(list(cols.values())), fmt=f"%.{int(precision)}g", delimiter=",")
-    text = buf.getvalue()
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    _atomic_write(path, write, ".csv")
-
-
-def _one_line(value: Any) -> str:
-    return " ".join(str(value).splitlines())
+    text = csv_table_text(_columns_si(experiment), _metadata_items(experiment),
+                          experiment.metadata.get("comments", []) or [], precision)
+    write_text_atomic(path, text)
 
 
 # ---------------------------------------------------------------- HDF5
@@ -607,7 +522,7 @@ def write_hdf5(experiment: Experiment, path: str | os.PathLike) -> None:
             if experiment.metadata.get("comments"):
                 fh.attrs["comments"] = "\n".join(str(c) for c in experiment.metadata["comments"])
 
-    _atomic_write(path, write, ".h5")
+    atomic_write(path, write, ".h5")
 
 
 # ---------------------------------------------------------------- MATLAB
@@ -710,11 +625,11 @@ def write_mat(experiment: Experiment, path: str | os.PathLike, version: str = "7
                     # MATLAB stores column-major: an N x 1 column appears as (1, N) in HDF5.
                     ds = fh.create_dataset(name, data=np.atleast_2d(np.asarray(value, dtype=float)).T)
                     ds.attrs["MATLAB_class"] = np.bytes_("double")
-        header = (f"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: ipmc-opt HDF5 schema 1.00 .").encode().ljust(116)
+        header = ("MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: ipmc-opt HDF5 schema 1.00 .").encode().ljust(116)
         with open(tmp, "r+b") as raw:
             raw.write(header + b"\x00" * 8 + b"\x00\x02" + b"IM" + b"\x00" * (512 - 128))
 
-    _atomic_write(path, write73 if version == "7.3" else write7, ".mat")
+    atomic_write(path, write73 if version == "7.3" else write7, ".mat")
 
 
 # ---------------------------------------------------------------- dispatch

@@ -1,0 +1,153 @@
+"""``ipmc simulate``: drive the strip model with a waveform and write the response.
+
+Output: a CSV in the measured-data layout of interfaces.md (labelled
+``simulated``), so the result can be fed straight back to ``ipmc identify``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, check_positive
+from .fileio import csv_table_text, read_waveform_csv, write_text_atomic
+from .geometry import Geometry
+from .model import IPMCModel, SimulationResult
+from .parameters import PARAM_NAMES, Parameters
+
+WAVEFORMS = ("step", "sine", "square", "csv")
+#: Above this a real strip electrolyses and dries out (ipmc-model.md).
+SAFE_VOLTAGE = 3.0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` subcommand to the ``ipmc`` parser."""
+    p = subparsers.add_parser(
+        "simulate", help="simulate the strip for a voltage waveform",
+        description="Simulate an IPMC strip driven by a step, sine, square wave or a CSV of voltages; "
+                    "write time, voltage, current, displacement and blocked force as CSV.")
+    p.add_argument("waveform", choices=WAVEFORMS, help="input waveform")
+    p.add_argument("--amplitude", type=float, default=1.0, help="amplitude [V] (step height for 'step'; default 1)")
+    p.add_argument("--offset", type=float, default=0.0, help="offset added to the waveform [V] (default 0)")
+    p.add_argument("--frequency", type=float, default=0.5, help="frequency of sine/square [Hz] (default 0.5)")
+    p.add_argument("--duration", type=float, default=10.0, help="duration [s] (default 10)")
+    p.add_argument("--rate", type=float, default=1000.0, help="sampling rate [Hz] (default 1000)")
+    p.add_argument("--delay", type=float, default=0.0, help="time before the step or wave starts [s] (default 0)")
+    p.add_argument("--input", metavar="FILE.csv", help="for 'csv': file with time_s and voltage_V columns")
+    p.add_argument("--length", type=float, default=30e-3, help="free length [m] (default 0.030)")
+    p.add_argument("--width", type=float, default=5e-3, help="width [m] (default 0.005)")
+    p.add_argument("--thickness", type=float, default=0.2e-3, help="thickness [m] (default 0.0002)")
+    p.add_argument("--laser-position", type=float, default=None, help="laser arclength [m] (default: the tip)")
+    p.add_argument("--force-position", type=float, default=None, help="force contact arclength [m] (default: the tip)")
+    p.add_argument("--params", metavar="FILE.json", help="parameter file (Parameters.to_json or an identify result)")
+    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], help="override one parameter [SI]")
+    p.add_argument("--n-segments", type=int, default=20, help="segments n (default 20)")
+    p.add_argument("--out", required=True, metavar="RESULT.csv", help="output CSV")
+    p.add_argument("--plot", metavar="FIG.png", help="also write a figure of voltage, current and displacement")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.add_argument("--allow-high-voltage", action="store_true", help=f"allow drives above +-{SAFE_VOLTAGE:g} V")
+    p.set_defaults(func=run)
+
+
+def waveform(kind: str, amplitude: float, frequency: float, duration: float, rate: float,
+             offset: float = 0.0, delay: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform time grid [s] and voltage [V] of a step, sine or square wave.
+
+    The square wave starts positive; both periodic waves start at ``delay``.
+    """
+    duration = check_positive("duration", duration, "s")
+    rate = check_positive("rate", rate, "Hz")
+    n = int(round(duration * rate)) + 1
+    if n < 2:
+        raise InputError(f"duration {duration:g} s at rate {rate:g} Hz gives fewer than 2 samples")
+    t = np.arange(n) / rate
+    on = t >= delay
+    if kind == "step":
+        v = np.where(on, amplitude, 0.0)
+    else:
+        frequency = check_positive("frequency", frequency, "Hz")
+        phase = 2 * np.pi * frequency * (t - delay)
+        if kind == "sine":
+            v = np.where(on, amplitude * np.sin(phase), 0.0)
+        elif kind == "square":
+            v = np.where(on, amplitude * np.where(np.sin(phase) >= 0, 1.0, -1.0), 0.0)
+            v[on & (np.mod(frequency * (t - delay), 1.0) < 1e-12)] = amplitude
+        else:
+            raise InputError(f"waveform {kind!r}; choose one of {', '.join(WAVEFORMS[:-1])}")
+    return t, v + offset
+
+
+def _parameters(args: argparse.Namespace) -> Parameters:
+    params = Parameters.from_json(args.params) if args.params else Parameters.reference()
+    changes = {}
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        if not sep or name not in PARAM_NAMES:
+            raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {', '.join(PARAM_NAMES)}")
+        try:
+            changes[name] = float(value)
+        except ValueError:
+            raise InputError(f"--set {item!r}: {value!r} is not a number") from None
+    return params.replace(**changes)
+
+
+def write_simulation_csv(path: str | Path, result: SimulationResult, geometry: Geometry) -> None:
+    """Write a simulation in the measured-data CSV layout (atomically)."""
+    columns = {"time_s": result.t, "voltage_V": result.voltage, "current_A": result.current,
+               "displacement_m": result.displacement, "force_N": result.blocked_force}
+    meta = [("sample", "simulated by ipmc-opt (force_N is the blocked force at force_position_m)")]
+    meta += list(geometry.to_dict().items())
+    write_text_atomic(path, csv_table_text(columns, meta))
+
+
+def plot_simulation(path: str | Path, result: SimulationResult) -> None:
+    """Figure of voltage, current and displacement against time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6.5))
+    axes[0].plot(result.t, result.voltage, color="k")
+    axes[0].set_ylabel("voltage [V]")
+    axes[1].plot(result.t, 1e3 * result.current, color="tab:blue")
+    axes[1].set_ylabel("current [mA]")
+    axes[2].plot(result.t, 1e3 * result.displacement, color="tab:red")
+    axes[2].set_ylabel("displacement [mm]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle("IPMC strip simulation (ipmc-opt)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``ipmc simulate``; returns the exit status."""
+    outputs = [Path(args.out)] + ([Path(args.plot)] if args.plot else [])
+    for path in outputs:
+        if path.exists() and not args.force:
+            raise InputError(f"{path} exists; use --force to overwrite it")
+    if args.waveform == "csv":
+        if not args.input:
+            raise InputError("waveform 'csv' needs --input FILE.csv with time_s and voltage_V columns")
+        t, v = read_waveform_csv(args.input)
+    else:
+        t, v = waveform(args.waveform, args.amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+    peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")
+    if peak > SAFE_VOLTAGE and not args.allow_high_voltage:
+        raise InputError(f"the drive reaches {peak:g} V; real strips electrolyse above +-{SAFE_VOLTAGE:g} V "
+                         "(use --allow-high-voltage to simulate it anyway)")
+    geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
+    params = _parameters(args)
+    model = IPMCModel(geometry, n_segments=args.n_segments)
+    result = model.simulate(t, v, params)
+    write_simulation_csv(args.out, result, geometry)
+    if args.plot:
+        plot_simulation(args.plot, result)
+    print(f"simulated {t.size} samples ({t[-1] - t[0]:g} s): peak current {1e3 * np.max(np.abs(result.current)):.3g} mA, "
+          f"peak displacement {1e3 * np.max(np.abs(result.displacement)):.3g} mm -> {args.out}")
+    return 0
