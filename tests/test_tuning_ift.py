@@ -180,7 +180,8 @@ def test_bounds_and_trust_region_constrain_the_steps():
     assert t.controller_.parameters[0] <= 0.15 + 1e-9
     assert t.controller_.parameters[0] == pytest.approx(0.15, abs=1e-6)
     for h in t.history_[:-1]:
-        assert np.all(np.abs(h.step) <= 0.3 * np.maximum(np.abs(h.parameters), [0.1, 0.01]) + 1e-9)
+        if "backtracked" not in h.flags:
+            assert np.all(np.abs(h.step) <= 0.3 * np.maximum(np.abs(h.parameters), [0.1, 0.01]) + 1e-9)
     # with kp at its bound, ki is the constrained optimum: dJ/dki = 0 there
     res = IFTTuner(plant, t.controller_, np.ones(100), reference_model=ORACLE_MODEL, gradient="algorithmic",
                    measure_on_plant=False).fit(1)

@@ -210,7 +210,9 @@ class IterationRecord:
     gauss_newton : ndarray or None
         Gauss-Newton matrix R.
     step : ndarray or None
-        Step taken (all parameters; zeros for fixed ones).
+        Change of the parameters to the next iterate (all parameters; zeros
+        for fixed ones). After ``"backtracked"`` it is the move from the
+        rejected point to the retry (a halved step from the last accepted one).
     gamma : float
         Step size used.
     experiments_used : int
@@ -565,9 +567,10 @@ class IFTTuner:
                     break
                 gamma *= 0.5
                 p_rho, _, p_grad, p_R = prev
-                ctrl, d, gamma = self._propose(p_rho, p_grad, p_R, gamma, flags)
-                history.append(IterationRecord(it, rho, J, None, None, d, gamma, self._count - before,
-                                               self._count, flags, model_J))
+                ctrl, _, gamma = self._propose(p_rho, p_grad, p_R, gamma, flags)
+                # The step recorded is the move from this (rejected) point to the retry.
+                history.append(IterationRecord(it, rho, J, None, None, ctrl.parameters - rho, gamma,
+                                               self._count - before, self._count, flags, model_J))
                 continue
             if final:
                 history.append(IterationRecord(it, rho, J, None, None, None, gamma, self._count - before,
