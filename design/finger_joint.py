@@ -181,9 +181,17 @@ class FingerJoint:
             m[FINGER_FIELDS.index("tip_force")] = float(tip_force)
         f = self.equilibrium_function()
         V = ca.SX.sym("V")
-        phi, F, yd, _ = f(V, m, self.strip.p_vector, self.strip.g_vector)
+        phi, F, yd, _ = f(V, m, self.strip.p_vector, self.strip.g_vector)  # _ : torque residual
         gain_f = ca.Function("g", [V], [phi, ca.jacobian(phi, V), F, yd]).map(max(v.size, 1))
         out = [np.asarray(o).reshape(v.shape) for o in gain_f(v.reshape(1, -1))]
+        res = np.asarray(ca.Function("r", [V], [_]).map(max(v.size, 1))(v.reshape(1, -1))).ravel()
+        scale = self.strip.k_b * self.lever_arm * np.maximum(np.abs(np.ravel(out[3])), self.lever_arm)
+        bad = ~np.isfinite(res) | (np.abs(res) > 1e-9 * scale) | (np.abs(np.ravel(out[0])) > math.pi / 2 - 1e-3)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise InputError(f"no static equilibrium of the finger found at voltage {np.ravel(v)[k]:g} V "
+                             f"(torque residual {res[k]:.3g} N m): the lever arm {self.lever_arm:g} m may be "
+                             "too short for the strip's travel; lengthen it or lower the voltage")
         conv = (lambda a: float(a)) if v.ndim == 0 else (lambda a: a)
         return FingerEquilibrium(voltage=conv(v), angle=conv(out[0]), gain=conv(out[1]),
                                  contact_force=conv(out[2]), y_drive=conv(out[3]))
@@ -218,6 +226,26 @@ class FingerJoint:
         """
         return _finger_step(self.strip.n_segments, self.strip.model.newton_iterations, self.large_deflection)
 
+    @property
+    def natural_frequency(self) -> float:
+        """Small-angle natural frequency of the finger on the strip, sqrt((k_b r_j^2 + k_j)/J_f) [rad/s]."""
+        return math.sqrt((self.strip.k_b * self.lever_arm**2 + self.joint_stiffness) / self.inertia)
+
+    def check_step(self, dt: float) -> None:
+        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the finger's sub-steps.
+
+        The finger is integrated with `SUBSTEPS` semi-implicit Euler steps per
+        sample, accurate while ``omega dt / SUBSTEPS`` stays below about 1.
+        """
+        ratio = self.natural_frequency * dt / SUBSTEPS
+        if ratio > 1.0:
+            raise InputError(f"dt = {dt:g} s is too long for the finger dynamics (natural frequency "
+                             f"{self.natural_frequency:.3g} rad/s); use dt <= {SUBSTEPS / self.natural_frequency:.3g} s")
+
+    def output_function(self) -> ca.Function:
+        """Measured output of the plant state, ``(x, m, p, g) -> [phi, phi', F]`` (no step taken)."""
+        return _finger_output(self.strip.n_segments, self.strip.model.newton_iterations, self.large_deflection)
+
     def simulate(self, t, voltage, x0: np.ndarray | None = None) -> FingerResponse:
         """Open-loop time response to a sampled voltage (zero-order hold).
 
@@ -231,6 +259,7 @@ class FingerJoint:
             Initial plant state (default rest).
         """
         t, u, dt = check_time_and_input(t, voltage)
+        self.check_step(dt)
         x0 = self.initial_state() if x0 is None else np.asarray(x0, float).ravel()
         if x0.shape != (self.n_states,):
             raise InputError(f"x0 must have {self.n_states} entries, got shape {x0.shape}")
@@ -268,7 +297,8 @@ def _equilibrium_function(n: int, large: bool) -> ca.Function:
         tq, _ = _torque(phi, y_drive, k_b, m)
         # d(torque)/d(phi) < 0 on the stable branch
         dtq = k_b * r * (-r * ca.cos(phi) ** 2 - (y_drive - r * ca.sin(phi)) * ca.sin(phi)) - k_j
-        phi = phi - tq / dtq
+        # The lever works within +-90 deg (at 90 deg it is at its dead point, cos(phi) = 0).
+        phi = ca.fmin(ca.fmax(phi - tq / dtq, -ca.pi / 2 + 1e-6), ca.pi / 2 - 1e-6)
     res, F = _torque(phi, y_drive, k_b, m)
     return ca.Function("finger_equilibrium", [V, m, p, g], [phi, F, y_drive, res],
                        ["V", "m", "p", "g"], ["phi", "F", "y_drive", "residual"])
@@ -301,3 +331,16 @@ def _finger_step(n: int, iterations: int, large: bool) -> ca.Function:
     return ca.Function("finger_step", [x, u, m, p, g, dt],
                        [ca.vertcat(xs_next, phi, w), ca.vertcat(x[ns], x[ns + 1], F0, current)],
                        ["x", "u", "m", "p", "g", "dt"], ["x_next", "y"])
+
+
+@lru_cache(maxsize=None)
+def _finger_output(n: int, iterations: int, large: bool) -> ca.Function:
+    step = _finger_step(n, iterations, large)
+    x = ca.SX.sym("x", step.size1_in(0))
+    m = ca.SX.sym("m", len(FINGER_FIELDS))
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    # The outputs at the sample instant depend on the state only; the SX graph keeps
+    # just what they need, so this costs far less than a step.
+    _, y = step(x, 0, m, p, g, 1.0)
+    return ca.Function("finger_output", [x, m, p, g], [y[:3]], ["x", "m", "p", "g"], ["y"])

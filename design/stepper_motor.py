@@ -336,6 +336,17 @@ class StepperMotor:
         """
         return _stepper_step(self.strip.n_segments, self.strip.model.newton_iterations, self.n_strips)
 
+    @property
+    def natural_frequency(self) -> float:
+        """Wheel on an engaged pawl, sqrt(k_eff R_w^2 / J) [rad/s]."""
+        return math.sqrt(self.k_eff * self.wheel_radius**2 / self.inertia)
+
+    def check_step(self, dt: float) -> None:
+        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the wheel's sub-steps."""
+        if self.natural_frequency * dt / SUBSTEPS > 1.0:
+            raise InputError(f"dt = {dt:g} s is too long for the wheel dynamics (natural frequency "
+                             f"{self.natural_frequency:.3g} rad/s); use dt <= {SUBSTEPS / self.natural_frequency:.3g} s")
+
     def voltage_sequence(self, t, step_rate: float, amplitude: float = 1.5, duty: float | None = None) -> np.ndarray:
         """Firing sequence: strip ``j mod n_a`` is driven during step j.
 
@@ -385,6 +396,7 @@ class StepperMotor:
         if u.ndim != 2 or u.shape[1] != self.n_strips:
             raise InputError(f"voltage must have shape (N, n_strips={self.n_strips}); got {u.shape}")
         t, _, dt = check_time_and_input(t, u[:, 0])
+        self.check_step(dt)
         _voltage_array(u, "voltage")
         x0 = self.initial_state() if x0 is None else np.asarray(x0, float).ravel()
         if x0.shape != (self.n_states,):

@@ -282,6 +282,27 @@ class SurgicalTool:
         """
         return _tool_step(self.strip.n_segments, self.strip.model.newton_iterations)
 
+    @property
+    def natural_frequency(self) -> float:
+        """Highest blade frequency: strip plus the tissue's tangent stiffness at the strip's 3 V blocked force [rad/s]."""
+        seg = eq.unpack(self.strip.p_vector, self.strip.g_vector, self.strip.n_segments)
+        k_b = self.strip.k_b
+        mass = k_b / float(seg.omega_1) ** 2 + self.blade_mass  # modal mass, as in the step
+        F_max = float(abs(self.strip.static_response(3.0).blocked_force))
+        k_t = self.tissue.k_0 + 2 * self.tissue.k_2 * float(self.tissue.indentation(F_max))
+        return math.sqrt((k_b + k_t) / mass)
+
+    def check_step(self, dt: float) -> None:
+        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the blade's sub-steps."""
+        w = self.natural_frequency
+        if w * dt / SUBSTEPS > 1.0:
+            raise InputError(f"dt = {dt:g} s is too long for the blade dynamics (natural frequency {w:.3g} rad/s "
+                             f"on the stiffest tissue); use dt <= {SUBSTEPS / w:.3g} s")
+
+    def output_function(self) -> ca.Function:
+        """Measured output of the plant state, ``(x, tissue, tool, p, g) -> [F_meas, F, depth, cut depth]`` (no step)."""
+        return _tool_output(self.strip.n_segments, self.strip.model.newton_iterations)
+
     def closed_loop_function(self, n_samples: int) -> ca.Function:
         """Force-controlled cutting over ``n_samples`` samples, as one CasADi Function.
 
@@ -312,6 +333,7 @@ class SurgicalTool:
             Source of gauge noise (if the gauge has ``noise_std`` > 0).
         """
         t, u, dt = check_time_and_input(t, voltage)
+        self.check_step(dt)
         x0 = self._x0(x0)
         acc = _accumulated(self.step_function(), t.size)
         _, Y = acc(x0, u[None, :], self.tissue.vector(), self.tool_vector, self.strip.p_vector, self.strip.g_vector, dt)
@@ -368,6 +390,7 @@ class SurgicalTool:
             Gauge noise source.
         """
         t, r, dt = check_time_and_input(t, reference)
+        self.check_step(dt)
         vmax = check_range("voltage_limit", voltage_limit, 0.0, 3.0, unit="V")
         if kp is None or ki is None:
             kp_s, ki_s = self.scheduled_gains(r)
@@ -484,3 +507,16 @@ def _closed_loop(n: int, iterations: int, N: int) -> ca.Function:
     Xs, Y = acc(ca.vertcat(X0, 0), R, KP, KI, NZ, TIS, TOOL, P, G, DT, VM)
     return ca.Function("cut_closed_loop", [X0, R, KP, KI, NZ, TIS, TOOL, P, G, DT, VM], [Y, Xs[:nx, -1]],
                        ["x0", "r", "kp", "ki", "noise", "tissue", "tool", "p", "g", "dt", "v_max"], ["y", "x_final"])
+
+
+@lru_cache(maxsize=None)
+def _tool_output(n: int, iterations: int) -> ca.Function:
+    step = _tool_step(n, iterations)
+    x = ca.SX.sym("x", step.size1_in(0))
+    tis = ca.SX.sym("tissue", len(TISSUE_FIELDS))
+    tool = ca.SX.sym("tool", len(TOOL_FIELDS))
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    # State-only outputs: the SX graph keeps just their dependencies.
+    _, y = step(x, 0, tis, tool, p, g, 1.0)
+    return ca.Function("tool_output", [x, tis, tool, p, g], [y[:4]], ["x", "tissue", "tool", "p", "g"], ["y"])

@@ -470,3 +470,35 @@ def test_tool_open_loop_and_noise(strip):
         Tissue(cut_force=0.0)
     with pytest.raises(ipmc_opt.InputError, match="voltage_limit"):
         tool.force_control(t, np.full(t.size, 1e-4), voltage_limit=4.0)
+
+
+def test_output_functions_match_step_outputs(strip):
+    f = FingerJoint(strip)
+    x = np.asarray(f.simulate(np.arange(0, 0.3, 0.01), np.full(30, 1.0)).angle)  # warm the graphs
+    assert x[-1] > 0
+    xs = np.random.default_rng(1).normal(0, 1e-3, f.n_states)
+    _, y = f.step_function()(xs, 0.7, f.m_vector, strip.p_vector, strip.g_vector, 0.01)
+    y_out = f.output_function()(xs, f.m_vector, strip.p_vector, strip.g_vector)
+    np.testing.assert_allclose(np.asarray(y_out).ravel(), np.asarray(y).ravel()[:3], rtol=1e-12, atol=1e-20)
+    tool = SurgicalTool(strip)
+    xs = np.abs(np.random.default_rng(2).normal(0, 1e-4, tool.n_states))
+    _, y = tool.step_function()(xs, 0.7, tool.tissue.vector(), tool.tool_vector, strip.p_vector, strip.g_vector, 0.005)
+    y_out = tool.output_function()(xs, tool.tissue.vector(), tool.tool_vector, strip.p_vector, strip.g_vector)
+    np.testing.assert_allclose(np.asarray(y_out).ravel(), np.asarray(y).ravel()[:4], rtol=1e-12, atol=1e-20)
+
+
+def test_too_long_sampling_steps_are_refused(strip):
+    with pytest.raises(ipmc_opt.InputError, match="dt"):
+        FingerJoint(strip, inertia=1e-12).simulate(np.arange(10) * 0.01, np.ones(10))
+    with pytest.raises(ipmc_opt.InputError, match="dt"):
+        m = StepperMotor(strip, inertia=1e-13)
+        m.simulate(np.arange(10) * 0.01, np.ones((10, 2)))
+    with pytest.raises(ipmc_opt.InputError, match="dt"):
+        SurgicalTool(strip).simulate(np.arange(10) * 0.1, np.ones(10))
+
+
+def test_finger_without_equilibrium_is_reported(strip):
+    # a 1 mm lever cannot follow a 5 mm tip travel without a stiff joint spring to balance it
+    f = FingerJoint(strip, lever_arm=1e-3, joint_stiffness=0.0)
+    with pytest.raises(ipmc_opt.InputError, match="equilibrium"):
+        f.equilibrium(3.0)
