@@ -335,19 +335,19 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
         raise InputError(f"voltage has shape {u.shape} but t has shape {t.shape}; they must match")
     if not np.all(np.isfinite(t)):
         k = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise InputError(f"t[{k}] = {t[k]!r} is not finite")
+        raise InputError(f"t[{k}] = {float(t[k])!r} is not finite")
     bad = np.flatnonzero(~np.isfinite(u))
     if bad.size:
-        raise InputError(f"voltage[{bad[0]}] = {u[bad[0]]!r} is not finite; voltages must be finite numbers [V]")
+        raise InputError(f"voltage[{bad[0]}] = {float(u[bad[0]])!r} is not finite; voltages must be finite numbers [V]")
     steps = np.diff(t)
     if np.any(steps <= 0):
         k = int(np.flatnonzero(steps <= 0)[0])
-        raise InputError(f"t is not increasing: t[{k + 1}] = {t[k + 1]!r} <= t[{k}] = {t[k]!r}")
+        raise InputError(f"t is not increasing: t[{k + 1}] = {float(t[k + 1])!r} <= t[{k}] = {float(t[k])!r}")
     dt = float((t[-1] - t[0]) / (t.size - 1))
     worst = float(np.max(np.abs(steps - dt)) / dt)
     if worst > UNIFORM_RTOL:
         k = int(np.argmax(np.abs(steps - dt)))
-        raise InputError(f"t is not uniform: step {k} is {steps[k]!r} s against the mean {dt!r} s "
+        raise InputError(f"t is not uniform: step {k} is {float(steps[k])!r} s against the mean {dt!r} s "
                          f"({100 * worst:.2g} % off; allowed {100 * UNIFORM_RTOL:g} %)")
     return t, u, dt
 
