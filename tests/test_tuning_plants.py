@@ -160,3 +160,16 @@ def test_cancelled_integrator_is_not_a_marginal_pole(ipmc):
     assert np.allclose(num, [2.0]) and np.allclose(den, [1.0])
     strip = IPMCPlant(ipmc, dt=0.01, voltage_limit=None)
     assert strip.is_closed_loop_stable(PI(300.0, 0.0, 0.01))
+
+
+def test_ipmc_output_can_be_a_function_of_the_strip_outputs(ipmc):
+    lever = 0.01  # [m]: a joint angle read through a lever, phi = tip_y / lever
+    r = 0.05 * np.ones(80)
+    angle = IPMCPlant(ipmc, dt=0.01, output=lambda y: y[3] / lever)
+    tip = IPMCPlant(ipmc, dt=0.01, output="tip_y")
+    c_angle, c_tip = PI(1.0, 10.0, 0.01), PI(1.0 / lever, 10.0 / lever, 0.01)
+    e1 = angle.run(r, c_angle)
+    e2 = tip.run(r * lever, c_tip)
+    assert np.allclose(e1.y, e2.y / lever, rtol=1e-9, atol=1e-15)
+    res = closed_loop(angle, c_angle, r.size).simulate(c_angle.parameters, r)
+    assert np.allclose(res.y, e1.y, rtol=1e-9, atol=1e-15)

@@ -102,8 +102,9 @@ class ClosedLoop:
         key = (plant_model.key, plant_model.input_limit, type(controller), controller._structure_key(),
                controller.state_size, self.n)
         if key not in _GRAPH_CACHE:
-            _GRAPH_CACHE[key] = _build(plant_model, controller, self.n)
-        self._sim, self._jac, self._nxc = _GRAPH_CACHE[key]
+            # plant_model is stored with the graph: it keeps the functions whose ids are in the key alive.
+            _GRAPH_CACHE[key] = _build(plant_model, controller, self.n) + (plant_model,)
+        self._sim, self._jac, self._nxc, _ = _GRAPH_CACHE[key]
 
     def _inputs(self, reference, v, d, x0=None):
         r = check_reference(reference)

@@ -570,7 +570,9 @@ class IPMCPlant(_PlantBase):
 
     def closed_loop_model(self) -> PlantModel:
         """The strip as CasADi step/output functions, ``theta = [p, g, dt]``."""
-        key = ("IPMCPlant", self.model.n, self.model.newton_iterations, _output_key(self.output))
+        # The graph identity is that of the step/output functions (a mechanism may replace them); the
+        # closed-loop cache keeps them alive, so their ids cannot be reused by other functions.
+        key = ("IPMCPlant", self.model.n, self.model.newton_iterations, id(self._step), id(self._out))
         return PlantModel(step=self._step, output=self._out, x0=np.zeros(self.n_state), theta=self.theta(),
                           input_limit=self.input_limit, key=key)
 
@@ -655,7 +657,8 @@ def _linearization_function(step: ca.Function, out: ca.Function) -> ca.Function:
 
 
 def _output_key(output):
-    return output if isinstance(output, str) else ("callable", id(output))
+    # Callables are keyed by themselves (the cache holds a reference, so no id reuse).
+    return output if isinstance(output, str) else ("callable", output)
 
 
 _IPMC_CACHE: dict = {}
