@@ -25,7 +25,6 @@ integrator to the finger dynamics and is what a closed loop evaluates.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache

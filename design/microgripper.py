@@ -97,7 +97,7 @@ class GripperDesign:
         return "\n".join([
             f"Microgripper design ({'feasible' if self.feasible else 'INFEASIBLE: ' + self.message})",
             f"  strip width W      = {1e3 * self.width:.4g} mm",
-            f"  tool-tip stiffness = " + ("rigid" if self.tip_stiffness is None else f"{self.tip_stiffness:.4g} N/m"),
+            "  tool-tip stiffness = " + ("rigid" if self.tip_stiffness is None else f"{self.tip_stiffness:.4g} N/m"),
             f"  initial gap g_0    = {1e6 * self.gap:.4g} um",
             f"  tip stiffness k_b  = {self.k_b:.4g} N/m",
             f"  safe band          = [{1e6 * lo:.3g}, {1e6 * hi:.3g}] uN over V in "

@@ -45,7 +45,7 @@ from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, _dynamic_step, _voltage_array, static_function
+from .strip import StripActuator, _dynamic_step
 
 #: Order of the tissue vector of the CasADi functions.
 TISSUE_FIELDS = ("k_0", "k_2", "cut_force", "cut_force_per_depth")
