@@ -34,7 +34,7 @@ from ipmc_opt.errors import check_positive, check_range
 
 from .plants import IPMCPlant
 
-__all__ = ["VirtualRig", "Mechanism", "StaticLoad", "attach_mechanism", "PERTURBED", "DRYING"]
+__all__ = ["VirtualRig", "Mechanism", "StaticLoad", "DeviceMechanism", "attach_mechanism", "PERTURBED", "DRYING"]
 
 #: Parameters perturbed from strip to strip by default (they vary most between samples).
 PERTURBED = ("rho_s", "c_A", "r_c", "r_p", "alpha_0", "E")
@@ -118,6 +118,77 @@ def _static_load_functions(load: StaticLoad, n: int, iterations: int):
         _LOAD_CACHE[key] = (ca.Function("load_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"]),
                             ca.Function("load_output", [x, th], [out], ["x", "theta"], ["y"]))
     return _LOAD_CACHE[key]
+
+
+class DeviceMechanism:
+    """A device model with its own states (from `design`) as a rig mechanism.
+
+    Wraps a device step function ``step(x, u, c_1, ..., c_k, p, g, dt) -> (x_next, y)``
+    (the form of `design.finger_joint.FingerJoint.step_function` and
+    `design.surgical_tool.SurgicalTool.step_function`: strip state plus the
+    mechanism's states, ``y`` at the start of the interval) into the
+    `IPMCPlant` form ``(x, u, theta)``, ``theta = [p, g, dt]``, measuring row
+    ``row`` of ``y`` (which must be a state, independent of u).
+
+    Parameters
+    ----------
+    device : object
+        The device (kept as ``.device``, e.g. for its documentation figures).
+    step : casadi.Function
+        The device step function.
+    constants : sequence of array_like
+        The device's constant vectors ``c_1, ..., c_k`` (mechanism, tissue, tool).
+        They are fixed for a device and enter the plant graph as constants; the
+        graphs are cached per device constants and model size, while the strip
+        parameters, geometry and dt stay inputs so drift and perturbation flow
+        through.
+    row : int
+        Row of ``y`` that is measured.
+    name, unit : str
+        Measured quantity and unit.
+    segments : int
+        Strip segments of the device's strip model (checked against the rig model).
+    """
+
+    def __init__(self, device, step: ca.Function, constants: Sequence, row: int, name: str, unit: str,
+                 segments: int) -> None:
+        self.device, self.step, self.row, self.name, self.unit = device, step, int(row), name, unit
+        self.constants = [np.asarray(c, dtype=float).ravel() for c in constants]
+        self.segments = int(segments)
+        self.key = (step.name(), self.row, tuple(tuple(c.tolist()) for c in self.constants))
+
+    def __repr__(self) -> str:
+        return f"DeviceMechanism({self.device!r}, output={self.name!r})"
+
+    def plant_functions(self, model: ipmc_opt.IPMCModel) -> tuple[ca.Function, ca.Function]:
+        """Step ``(x, u, theta) -> x_next`` and output ``(x, theta) -> y[row]`` (cached).
+
+        Parameters
+        ----------
+        model : ipmc_opt.IPMCModel
+
+        Returns
+        -------
+        step, output : casadi.Function
+        """
+        if model.n != self.segments:
+            raise InputError(f"the device's strip has {self.segments} segments but the rig model has {model.n}; "
+                             "build both with the same n_segments")
+        key = self.key + (model.n, model.newton_iterations)
+        if key not in _LOAD_CACHE:
+            x = ca.SX.sym("x", self.step.size1_in(0))
+            u = ca.SX.sym("u")
+            th = ca.SX.sym("theta", len(PARAM_NAMES) + 6)
+            p, g, dt = th[:13], th[13:18], th[18]
+            consts = [ca.DM(c) for c in self.constants]
+            xn, _ = self.step(x, u, *consts, p, g, dt)
+            _, y0 = self.step(x, 0.0, *consts, p, g, dt)
+            _, yu = self.step(x, u, *consts, p, g, dt)
+            if ca.depends_on(yu[self.row], u):
+                raise InputError(f"device output row {self.row} depends on the same-instant voltage")
+            _LOAD_CACHE[key] = (ca.Function("device_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"]),
+                                ca.Function("device_output", [x, th], [y0[self.row]], ["x", "theta"], ["y"]))
+        return _LOAD_CACHE[key]
 
 
 def attach_mechanism(plant: IPMCPlant, mechanism: Mechanism) -> IPMCPlant:

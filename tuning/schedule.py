@@ -94,6 +94,34 @@ class GainSchedule:
         """`to_dict` as a JSON string."""
         return json.dumps(self.to_dict(), indent=2)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> "GainSchedule":
+        """Rebuild a schedule from `to_dict` output (or its JSON text).
+
+        Parameters
+        ----------
+        data : dict or str
+            A `to_dict` mapping or its JSON string.
+
+        Returns
+        -------
+        GainSchedule
+        """
+        if isinstance(data, str):
+            data = json.loads(data)
+        try:
+            names = tuple(data["names"])
+            coef = np.array([data["coefficients"][n] for n in names], dtype=float)
+            pts = data["tuning_points"]
+            gains = np.array([pts["gains"][n] for n in names], dtype=float).T
+            return cls(names=names, coefficients=coef, amplitude_range=tuple(map(float, data["amplitude_range"])),
+                       amplitudes=np.asarray(pts["amplitudes"], dtype=float), gains=gains,
+                       monotonic=tuple(data["monotonic"][n] for n in names),
+                       residual_rms=np.array([data["residual_rms"][n] for n in names], dtype=float),
+                       status=data.get("status", "optimal"), unit=data.get("amplitude_unit", ""))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"not a gain-schedule description (missing or bad entry {exc})") from None
+
     def __str__(self) -> str:
         lo, hi = self.amplitude_range
         lines = [f"GainSchedule: degree {self.degree} over amplitude [{lo:g}, {hi:g}] {self.unit} ({self.status})"]

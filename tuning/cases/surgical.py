@@ -1,0 +1,180 @@
+"""Case `surgical`: gain-scheduled PI force control of the cutting tool.
+
+Mechanics: `design.surgical_tool.SurgicalTool` with its default tissue and
+sensor: the strip carries a 20 mg blade (with it, the blade has a lightly
+damped mode near 10 Hz); the tissue is a stiffening spring
+``F = k_0 delta + k_2 delta^2`` up to the cutting threshold F_c = 0.2 mN, then
+the cut advances irreversibly with a constant cutting force per depth
+f_d = 0.1 N/m; a strain gauge on the blade flexure reads the force through a
+50 Hz low-pass (the measured output, plus 2 uN noise, sampled at 100 Hz).
+Every experiment starts at rest on fresh tissue. The local voltage-to-force
+gain drops by half once the blade cuts (the cutting resistance is in series
+with the spring), so the PI is gain scheduled on the commanded force.
+
+Procedure as for the finger (`tuning.cases._scheduling`): classical IFT of the
+PI at commanded forces below and above the cutting threshold (smoothed force
+steps), a cvxpy schedule K(F), the best single PI, and the comparison on the
+rig. ``details["cutting"]`` lists the depth reached against the commanded
+force with the scheduled controller (force control sets the cutting depth).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import ipmc_opt
+
+from ..controllers import PI
+from ..plants import IPMCPlant
+from ..rig import DeviceMechanism, VirtualRig
+from ..schedule import GainSchedule
+from . import CaseResult
+from ._scheduling import schedule_case
+
+DT = 0.01                   # sampling period [s] (100 Hz)
+NOISE = 2e-6                # force sensor noise [N]
+RAMP = 0.5                  # duration of the smoothed force step [s]
+TAU_D = 0.3                 # desired loop time constant [s]
+START = (500.0, 3000.0)     # starting PI: kp [V/N], ki [V/(N s)]
+BOUNDS = {"kp": (0.0, 2e4), "ki": (0.0, 2e5)}
+SIZES = {"ci": {"forces": (0.08e-3, 0.16e-3, 0.28e-3), "evaluate": (0.12e-3, 0.24e-3), "seconds": 2.5,
+                "iterations": 5, "segments": 6},
+         "full": {"forces": (0.06e-3, 0.1e-3, 0.14e-3, 0.18e-3, 0.22e-3, 0.26e-3, 0.3e-3),
+                  "evaluate": (0.08e-3, 0.12e-3, 0.16e-3, 0.2e-3, 0.24e-3, 0.28e-3), "seconds": 4.0,
+                  "iterations": 8, "segments": 8}}
+
+
+def make_tool(segments: int = 6):
+    """The cutting tool of `design.surgical_tool` (defaults: tissue, gauge, 20 mg blade) on the reference strip.
+
+    Parameters
+    ----------
+    segments : int, optional
+
+    Returns
+    -------
+    design.surgical_tool.SurgicalTool
+    """
+    from design.strip import StripActuator
+    from design.surgical_tool import SurgicalTool
+
+    return SurgicalTool(StripActuator(n_segments=segments))
+
+
+def make_rig(seed: int, segments: int = 6) -> VirtualRig:
+    """The tool rig: measured blade force at 100 Hz, 2 uN noise.
+
+    Parameters
+    ----------
+    seed : int
+    segments : int, optional
+
+    Returns
+    -------
+    VirtualRig
+    """
+    tool = make_tool(segments)
+    mech = DeviceMechanism(tool, tool.step_function(), [tool.tissue.vector(), tool.tool_vector], row=0,
+                           name="measured_force", unit="N", segments=segments)
+    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed)
+
+
+class ToolModel:
+    """The nominal tool linearised in contact, for the safeguards' stability checks.
+
+    At rest the blade only touches the tissue, and the cut depth is a pure
+    memory (a ratchet: its linearised pole sits exactly at z = 1 whatever the
+    controller), so the rest-point check of `IPMCPlant` would call every loop
+    unstable. This model linearises the nominal strip + tool at the steady
+    state holding ``force`` in the elastic regime (below the cutting
+    threshold, where the cut depth is decoupled) and drops the cut-depth
+    state; the closed-loop poles are then those of `IPMCPlant.closed_loop_poles`.
+
+    Parameters
+    ----------
+    plant : IPMCPlant
+        The nominal tool plant (`VirtualRig.nominal_plant`).
+    force : float
+        Contact force of the operating point [N] (below the cutting threshold).
+    """
+
+    def __init__(self, plant, force: float) -> None:
+        tool = plant.mechanism.device
+        if not 0 < force < tool.tissue.cut_force:
+            raise ipmc_opt.InputError(f"force = {force!r} N: the operating point must lie in the elastic regime, "
+                                      f"0 < F < {tool.tissue.cut_force:g} N")
+        self.plant, self.dt, self.force = plant, plant.dt, float(force)
+        self.voltage = float(tool.voltage_for_force(force)[0])
+        A, B, C = plant.linearization(self.voltage)
+        keep = [i for i in range(A.shape[0]) if i != A.shape[0] - 2]  # state: ..., y, y', z_c, gauge
+        self._lin = (A[np.ix_(keep, keep)], B[keep], C[:, keep])
+
+    def linearization(self, voltage: float = 0.0):
+        """Reduced (A, B, C) at the contact operating point (``voltage`` is ignored)."""
+        return self._lin
+
+    closed_loop_poles = IPMCPlant.closed_loop_poles
+    is_closed_loop_stable = IPMCPlant.is_closed_loop_stable
+
+
+def force_reference(force: float, seconds: float) -> np.ndarray:
+    """Smoothed step (cosine ramp from 0.1 s over `RAMP`) to ``force`` [N], ``seconds`` long."""
+    t = np.arange(int(round(seconds / DT))) * DT
+    s = np.clip((t - 0.1) / RAMP, 0.0, 1.0)
+    return float(force) * 0.5 * (1 - np.cos(np.pi * s))
+
+
+def reference_model(dt: float = DT, tau: float = TAU_D):
+    """First-order desired force response, powers of z."""
+    a = float(np.exp(-dt / tau))
+    return [1.0 - a], [1.0, -a]
+
+
+def run(size: str = "ci", seed: int = 0) -> CaseResult:
+    """Gain-scheduled PI force control tuned by IFT, against the best single PI.
+
+    Parameters
+    ----------
+    size : {"ci", "full"}
+    seed : int
+
+    Returns
+    -------
+    CaseResult
+    """
+    cfg = SIZES[size]
+    rig = make_rig(seed, cfg["segments"])
+    tool = rig.mechanism.device
+    forces = np.asarray(cfg["forces"])
+    details = {"dt_s": DT, "noise_std_N": NOISE, "desired_time_constant_s": TAU_D,
+               "tissue": dict(zip(("k_0_N_per_m", "k_2_N_per_m2", "cut_force_N", "cut_force_per_depth_N_per_m"),
+                                  tool.tissue.vector().tolist())),
+               "blade_mass_kg": tool.blade_mass,
+               "static_gain_N_per_V": dict(zip((f"{1e3 * f:g} mN" for f in forces),
+                                               tool.static_gain(forces).tolist()))}
+    res = schedule_case(case="surgical", size=size, seed=seed, rig=rig, controller=PI(*START, dt=DT),
+                        reference=lambda F: force_reference(F, cfg["seconds"]), amplitudes=forces,
+                        evaluate=cfg["evaluate"], reference_model=reference_model(), iterations=cfg["iterations"],
+                        bounds=BOUNDS, unit="N", display=lambda v: 1e3 * np.asarray(v), display_unit="mN",
+                        output_label="blade force", details=details,
+                        units={"output": "N", "criterion": "1 (J / force^2, summed over the commanded forces)"},
+                        model=ToolModel(rig.nominal_plant(), float(forces[0])), trust_region=1.0)
+    # Depth against commanded force: the design model's closed loop with the tuned schedule
+    # (nominal strip), so the cut depth - a state the rig does not measure - is visible.
+    gs = GainSchedule.from_dict(res.details["schedule"])
+    cut = []
+    for F in np.sort(np.concatenate([forces, cfg["evaluate"]])):
+        r = force_reference(F, cfg["seconds"])
+        t = np.arange(r.size) * DT
+        kp, ki = gs(F)
+        resp = tool.force_control(t, r, kp=kp, ki=ki)
+        cut.append({"commanded_force_N": float(F), "final_force_N": float(resp.force[-1]),
+                    "depth_m": float(resp.depth[-1]), "cut_depth_m": float(resp.cut_depth[-1]),
+                    "static_depth_m": float(tool.tissue.depth_at_force(F))})
+    res.details["cutting"] = cut
+    res.traces["depth against commanded force (design model, tuned schedule)"] = {
+        "t": np.array([1e3 * c["commanded_force_N"] for c in cut]), "xlabel": "commanded force [mN]",
+        "ylabel": "depth [mm]", "series": {"blade depth": np.array([1e3 * c["depth_m"] for c in cut]),
+                                           "cut depth": np.array([1e3 * c["cut_depth_m"] for c in cut]),
+                                           "static law": np.array([1e3 * c["static_depth_m"] for c in cut])}}
+    return res
