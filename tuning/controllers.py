@@ -18,7 +18,6 @@ trim leading zeros, which deletes delays from ``q^-1`` polynomials.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
 
 import casadi as ca

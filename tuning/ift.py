@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import math
 from dataclasses import dataclass, field
 from typing import Sequence
 

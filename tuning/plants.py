@@ -19,7 +19,7 @@ unbiased).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import casadi as ca
