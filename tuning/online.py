@@ -1,26 +1,36 @@
 """Online IFT on a periodic reference: consecutive periods as the IFT experiments.
 
 A device that runs a periodic task (the micropump's membrane strokes) can be
-tuned while it works: the loop never stops, and one gain update uses three
-consecutive periods of the running loop (controller rho_i throughout)
+tuned while it works: the loop never stops, and one gain update uses
+consecutive periods of the running loop at fixed gains rho_i:
 
 1. **normal** period A: reference r -> y_A, u_A (J_i is measured here);
 2. **gradient** period B: reference r + (r - y_A) -> y_B, u_B: the periodic
-   task continues with the IFT excitation ``r - y_A`` superposed;
+   task continues with the IFT excitation ``e = r - y_A`` superposed;
 3. **normal** period C: reference r -> y_C, u_C.
 
-For a linear loop in periodic steady state, ``y_B - y_C`` is exactly the
-response of the loop to ``r - y_A`` (the periodic response to r cancels), i.e.
-the classical gradient experiment; C's noise is independent of A's, so the
-estimate ``(1/C)(dC/drho) (y_B - y_C)`` stays unbiased. (Subtracting A
-instead would correlate the noise of the estimate with that of the error and
-bias it.) The step is the box- and trust-region-constrained Gauss-Newton
-step of `tuning.ift.constrained_step`, checked for minimum phase and
-closed-loop stability on the model before the new gains take over at the
-period boundary. The controller's memory is kept across the gain change
-(bumpless: only its coefficients change), and the plant state carries on
-from period to period, so a slowly drifting plant (a drying strip) is
-tracked as it drifts.
+For a linear loop in periodic steady state, ``y_B - y_C`` is the response of
+the loop to e (the periodic response to r cancels), i.e. the classical
+gradient experiment; C's noise is independent of A's, so the estimate
+``(1/C)(dC/drho) (y_B - y_C)`` is unbiased. (Subtracting A instead would
+correlate the estimate's noise with the error's and bias it.)
+
+Slow loop modes leave tails across period boundaries: the response to e
+spills from B into C, and a gain change leaves a transient in the next A.
+With ``settle_periods = s > 0`` each update runs ``s`` settling periods after
+the gain change, repeats B ``1 + s`` times (the last is then periodic in
+``r + e``) and runs ``s`` settling periods before C: ``S^s A B^(1+s) S^s C``.
+For an LTI loop whose transients die out within ``s`` periods the estimate
+is then the exact gradient of the periodic-steady-state criterion. ``s = 0``
+(3 periods per update) is cheaper and approximate for loops much faster
+than the period.
+
+The step is the box- and trust-region-constrained Gauss-Newton step of
+`tuning.ift.constrained_step`, checked for minimum phase and closed-loop
+stability on the model before the new gains take over at a period boundary.
+The controller's memory is kept across the gain change (bumpless: only its
+coefficients change), and the plant state carries on from period to period,
+so a slowly drifting plant (a drying strip) is tracked as it drifts.
 """
 
 from __future__ import annotations
@@ -40,10 +50,13 @@ from .plants import check_reference, check_same_dt
 
 __all__ = ["OnlineIFT", "OnlineRecord"]
 
+#: Periods of the periodic extension the gradient filters run over (their transient dies out).
+_FILTER_PERIODS = 4
+
 
 @dataclass
 class OnlineRecord:
-    """One online gain update (three periods at fixed gains).
+    """One online gain update (its periods run at fixed gains).
 
     Attributes
     ----------
@@ -52,7 +65,7 @@ class OnlineRecord:
     time : float
         Plant clock at the start of the update [s] (periods run so far times the period).
     parameters : ndarray
-        Controller parameters during the three periods.
+        Controller parameters during the update's periods.
     criterion : float
         J of the first normal period (A).
     criterion_repeat : float
@@ -137,6 +150,8 @@ class OnlineIFT:
         Model with ``is_closed_loop_stable(controller)`` for the stability check.
     warmup_periods : int, optional
         Periods at the starting gains before the first update (default 1).
+    settle_periods : int, optional
+        Settling periods s per update (default 0: A, B, C; see the module notes).
     backtracking : bool, optional
         Halve gamma and return to the previous gains when J of the first period
         at the new gains exceeds, by more than ``backtrack_tolerance``
@@ -156,11 +171,13 @@ class OnlineIFT:
         Periods run (plant experiments).
     criterion_trace_ : ndarray
         J of every period run at a normal reference, in order.
+    normal_periods_ : list of int
+        0-based period number of each entry of ``criterion_trace_``.
     """
 
     def __init__(self, plant, controller: Controller, period_reference: Sequence[float], reference_model=None,
                  weight_u: float = 0.0, window=None, step_size: float = 0.5, bounds: dict | None = None,
-                 trust_region: float = 0.3, model=None, warmup_periods: int = 1, backtracking: bool = True,
+                 trust_region: float = 0.3, model=None, warmup_periods: int = 1, settle_periods: int = 0, backtracking: bool = True,
                  backtrack_tolerance: float = 0.1, seed=None) -> None:
         self.plant = plant
         self.controller = controller
@@ -173,6 +190,7 @@ class OnlineIFT:
         self.trust_region = trust_region
         self.model = model
         self.warmup_periods = warmup_periods
+        self.settle_periods = settle_periods
         self.backtracking = backtracking
         self.backtrack_tolerance = backtrack_tolerance
         self.seed = seed
@@ -202,6 +220,8 @@ class OnlineIFT:
             raise InputError(f"trust_region = {self.trust_region!r} must be a positive relative step limit")
         if not isinstance(self.warmup_periods, (int, np.integer)) or self.warmup_periods < 0:
             raise InputError(f"warmup_periods = {self.warmup_periods!r} must be an integer >= 0")
+        if not isinstance(self.settle_periods, (int, np.integer)) or self.settle_periods < 0:
+            raise InputError(f"settle_periods = {self.settle_periods!r} must be an integer >= 0")
         names = self.controller.parameter_names
         n = len(names)
         self._lo, self._hi = np.full(n, -np.inf), np.full(n, np.inf)
@@ -228,6 +248,13 @@ class OnlineIFT:
     def y_desired(self) -> np.ndarray:
         """Desired output over one period (periodic steady state of T_d, or r)."""
         return self._yd.copy()
+
+    def _normal(self, trace: list):
+        """Run one normal period; log its criterion and its period number."""
+        e = self._period(self._r, "normal")
+        trace.append(self._J(e))
+        self.normal_periods_.append(self.periods_ - 1)
+        return e
 
     def _J(self, e) -> float:
         return criterion(e.y, e.u, self._yd, settings=self._settings)
@@ -257,7 +284,7 @@ class OnlineIFT:
         return self.controller.with_parameters(rho), np.zeros_like(rho)
 
     def fit(self, updates: int = 5) -> "OnlineIFT":
-        """Run the loop for ``updates`` gain updates (3 periods each) after the warm-up.
+        """Run the loop for ``updates`` gain updates (``3 + 3 s`` periods each) after the warm-up.
 
         Parameters
         ----------
@@ -283,8 +310,9 @@ class OnlineIFT:
         self._loop = _Running(ctrl)
         trace = []
         t0 = float(getattr(self.plant, "clock", 0.0))
+        self.normal_periods_ = []
         for _ in range(self.warmup_periods):
-            trace.append(self._J(self._period(self._r, "normal")))
+            self._normal(trace)
         history: list[OnlineRecord] = []
         prev = None  # (rho, J, grad, R) of the last accepted update
         gamma = float(self.step_size)
@@ -293,12 +321,15 @@ class OnlineIFT:
             flags: list[str] = []
             rho = ctrl.parameters
             start = t0 + self.periods_ * period_s
-            eA = self._period(self._r, "normal")
-            eB = self._period(self._r + (self._r - eA.y), "gradient")
-            eC = self._period(self._r, "normal")
+            ns = int(self.settle_periods)
+            settle = [self._normal(trace) for _ in range(ns)]
+            eA = self._normal(trace)
+            grads = [self._period(self._r + (self._r - eA.y), "gradient") for _ in range(1 + ns)]
+            settle += [self._normal(trace) for _ in range(ns)]
+            eC = self._normal(trace)
+            eB = grads[-1]
             JA, JC = self._J(eA), self._J(eC)
-            trace += [JA, JC]
-            if eA.saturated or eB.saturated or eC.saturated:
+            if any(e.saturated for e in [eA, eC] + grads + settle):
                 flags.append("saturated")
             if self.backtracking and prev is not None and JA > (1 + self.backtrack_tolerance) * prev[1]:
                 flags.append("backtracked")
@@ -312,8 +343,11 @@ class OnlineIFT:
             filters = ctrl.gradient_filters_q()["C_y"]
             y2 = eB.y - eC.y
             u2 = eB.u - eC.u
-            dy = np.column_stack([q_filter(b, a, y2) for b, a in filters])
-            du = np.column_stack([q_filter(b, a, u2) for b, a in filters])
+            # The signals are periodic: filter their periodic extension and keep the last
+            # period, so the gradient filters start in their periodic steady state too.
+            n = y2.size
+            dy = np.column_stack([q_filter(b, a, np.tile(y2, _FILTER_PERIODS))[-n:] for b, a in filters])
+            du = np.column_stack([q_filter(b, a, np.tile(u2, _FILTER_PERIODS))[-n:] for b, a in filters])
             cg = criterion_gradient(eA.y, eA.u, self._yd, dy, du, settings=self._settings)
             # Backtracking compares the next update's first period with C, the latest
             # period at these gains: adjacent in time, so a drifting plant does not
@@ -324,9 +358,8 @@ class OnlineIFT:
             history.append(OnlineRecord(it, start, rho, JA, JC, cg.gradient, d, gamma, self.periods_, flags))
             self._loop.retune(ctrl)
         # One more normal period at the final gains: the criterion the tuning ends with.
-        final = self._period(self._r, "normal")
+        final = self._normal(trace)
         self.final_period_ = final
-        trace.append(self._J(final))
         self.controller_ = ctrl
         self.history_ = history
         self.criterion_ = trace[-1]

@@ -250,20 +250,10 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
         frozen_trace.append(criterion(e.y, e.u, online.y_desired))
     # Normal periods of the online run: warm-up, then A and C of each update, then the final one.
     online_trace = online.criterion_trace_
-    frozen_normal = np.asarray(frozen_trace)[_normal_indices(online)]
+    frozen_normal = np.asarray(frozen_trace)[online.normal_periods_]
     return {"drop": drop, "run_time_s": run_time, "updates": updates,
             "J_end_online": float(online_trace[-1]), "J_end_frozen": float(frozen_normal[-1]),
             "ratio_frozen_over_online": float(frozen_normal[-1] / online_trace[-1]),
             "gains_start": dict(zip(("kp", "ki"), map(float, start))),
             "gains_end_online": dict(zip(("kp", "ki"), online.controller_.parameters.tolist())),
             "online_trace": online_trace.tolist(), "frozen_trace": frozen_normal.tolist()}
-
-
-def _normal_indices(tuner: OnlineIFT) -> np.ndarray:
-    idx = list(range(tuner.warmup_periods))
-    p = tuner.warmup_periods
-    for _ in tuner.history_:
-        idx += [p, p + 2]
-        p += 3
-    idx.append(p)
-    return np.asarray(idx)

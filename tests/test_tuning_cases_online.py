@@ -1,0 +1,75 @@
+"""Online IFT on periodic references (tuning.online) and drift tracking on the pump rig."""
+
+import numpy as np
+import pytest
+
+from ipmc_opt import InputError
+from tuning import PI, PID2DOF, DiscretePlant
+from tuning.criterion import criterion
+from tuning.online import OnlineIFT
+
+N = 100  # samples per period
+R = np.sin(2 * np.pi * np.arange(N) / N) + 0.3 * np.sin(6 * np.pi * np.arange(N) / N)
+TD = ([0.4], [1.0, -0.6])
+
+
+def _plant(noise=0.0):
+    return DiscretePlant([0.5], [1.0, -0.5], dt=1.0, noise_std=noise, seed=0)
+
+
+def _periodic_J(rho, yd, periods=8):
+    """Criterion of the periodic steady state (last of several periods from rest)."""
+    plant = _plant()
+    r = np.tile(R, periods)
+    e = plant.run(r, PI(*rho, dt=1.0))
+    return criterion(e.y[-N:], e.u[-N:], yd)
+
+
+def test_online_gradient_equals_the_periodic_gradient_on_an_lti_loop():
+    rho = np.array([0.2, 0.1])
+    tuner = OnlineIFT(_plant(), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0, settle_periods=2,
+                      backtracking=False).fit(1)
+    est = tuner.history_[0].gradient
+    yd = tuner.y_desired
+    fd = np.zeros(2)
+    for i in range(2):
+        h = 1e-6 * max(abs(rho[i]), 1.0)
+        d = np.zeros(2)
+        d[i] = h
+        fd[i] = (_periodic_J(rho + d, yd) - _periodic_J(rho - d, yd)) / (2 * h)
+    assert np.max(np.abs(est - fd)) / np.max(np.abs(fd)) < 1e-6
+    # S^2 A B^3 S^2 C, then one final period.
+    assert tuner.periods_ == 3 + 3 * 2 + 1
+    assert tuner.normal_periods_ == [0, 1, 2, 6, 7, 8, 9]
+
+
+def test_online_ift_lowers_the_criterion_on_an_lti_loop():
+    tuner = OnlineIFT(_plant(noise=0.01), PI(0.2, 0.1, dt=1.0), R, reference_model=TD, step_size=1.0,
+                      trust_region=1.0, seed=2).fit(6)
+    assert tuner.criterion_ < 0.2 * tuner.initial_criterion_
+    assert len(tuner.history_) == 6 and tuner.periods_ == 1 + 18 + 1
+    assert "online IFT" in str(tuner)
+    d = tuner.to_dict()
+    assert set(d) >= {"initial_criterion", "final_criterion", "periods", "controller", "history"}
+
+
+def test_online_ift_tracks_a_drying_strip():
+    from tuning.cases.pump import drift_tracking
+
+    res = drift_tracking(seed=0, updates=5)
+    # The frozen gains lose tracking as alpha_0 and c_A fall by 40 %; online IFT keeps up by raising the gains.
+    assert res["J_end_online"] < res["J_end_frozen"] / 3
+    assert res["gains_end_online"]["ki"] > 1.2 * res["gains_start"]["ki"]
+
+
+def test_online_bad_input():
+    with pytest.raises(InputError, match="1-DOF"):
+        OnlineIFT(_plant(), PID2DOF(0.2, 0.1, 0.0, dt=1.0), R)
+    with pytest.raises(InputError, match="trust_region"):
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, trust_region=0)
+    with pytest.raises(InputError, match="sampling periods"):
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=0.5), R)
+    with pytest.raises(InputError, match="updates"):
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R).fit(-1)
+    with pytest.raises(InputError, match="bounds"):
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, bounds={"kp": (0.5, 1.0)})
