@@ -507,8 +507,8 @@ def _initial_carry(n: int, laser_at_tip: bool) -> ca.Function:
 def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: bool) -> ca.Function:
     step = _step_function(n, iterations, segments, laser_at_tip, jit)
     nx = 2 * n + 8
-    # base 100: fewer, longer unrolled loops than the default 10 (measured faster).
-    acc = step.mapaccum("ipmc_record", n_samples, {"base": 100})
+    # CasADi's default base (10): base 100 evaluates no faster and takes ~10x longer to build.
+    acc = step.mapaccum("ipmc_record", n_samples)
     u = ca.MX.sym("u", 1, n_samples)
     p = ca.MX.sym("p", len(PARAM_NAMES))
     g = ca.MX.sym("g", 5)
