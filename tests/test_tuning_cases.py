@@ -1,0 +1,102 @@
+"""The book's control cases in their CI size: each runs, improves its criterion, stays stable."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ipmc_opt import InputError
+from tuning.cases import CASES, plot_case, run_case
+
+KEYS = {"case", "size", "seed", "criterion", "experiments", "stability", "saturation", "controller", "details",
+        "history", "units"}
+
+
+def _check(res, min_ratio):
+    d = json.loads(res.to_json())
+    assert KEYS <= set(d)
+    assert d["criterion"]["final"] < d["criterion"]["initial"] / min_ratio
+    assert d["criterion"]["improvement_ratio"] == pytest.approx(d["criterion"]["initial"] / d["criterion"]["final"])
+    assert d["stability"]["closed_loop_stable_on_model"] and d["stability"]["applied_controllers_stable_on_model"]
+    assert d["experiments"] > 0 and isinstance(d["saturation"]["any"], bool)
+    assert set(d["controller"]) == {"initial", "final"} and d["controller"]["final"]["parameters"]
+    assert all(math.isfinite(h["criterion"]) for h in d["history"])
+    return d
+
+
+def test_position_case(tmp_path):
+    res = run_case("position", "ci", seed=0)
+    d = _check(res, 10)
+    ev = d["details"]["evaluation"]
+    assert ev["tuned"]["J_step"] < ev["initial"]["J_step"] and ev["tuned"]["J_sine"] < ev["initial"]["J_sine"]
+    # Classical IFT: 2 experiments per iteration plus the final evaluation.
+    assert res.experiments == 2 * (len(res.history) - 1) + 1
+    plot_case(res, tmp_path / "position.png")
+    assert (tmp_path / "position.png").stat().st_size > 1000
+
+
+def test_manipulator_case():
+    res = run_case("manipulator", "ci", seed=0)
+    d = _check(res, 10)
+    stages = d["details"]["stages"]
+    assert stages["disturbance_rejection"]["criterion_final"] < stages["disturbance_rejection"]["criterion_initial"]
+    assert stages["set_point"]["criterion_final"] < stages["set_point"]["criterion_initial"]
+    assert d["controller"]["final"]["type"] == "PID2DOF"
+    ev = d["details"]["evaluation_combined_record"]
+    assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned"} == set(ev)
+    # 2-DOF IFT: 3 experiments per iteration.
+    assert stages["disturbance_rejection"]["experiments"] % 3 == 1
+
+
+def test_finger_case():
+    res = run_case("finger", "ci", seed=0)
+    d = _check(res, 10)
+    sched = d["details"]["schedule"]
+    assert sched["status"] == "optimal" and sched["degree"] == 2
+    cmp_ = d["details"]["comparison"]
+    assert len(cmp_["per_amplitude"]) == 5
+    assert cmp_["sum_normalised_scheduled"] > 0 and cmp_["sum_normalised_single"] > 0
+    # The gain falls with the angle, so the tuned proportional gain rises with the amplitude.
+    kp = sched["tuning_points"]["gains"]["kp"]
+    assert kp[-1] > kp[0]
+
+
+def test_surgical_case():
+    res = run_case("surgical", "ci", seed=0)
+    d = _check(res, 10)
+    cut = d["details"]["cutting"]
+    depth = [c["depth_m"] for c in cut]
+    assert np.all(np.diff(depth) > 0)  # deeper cut for a larger commanded force
+    assert cut[0]["cut_depth_m"] == 0.0 and cut[-1]["cut_depth_m"] > 0  # below / above the cutting threshold
+    for c in cut:
+        assert c["final_force_N"] == pytest.approx(c["commanded_force_N"], rel=0.05)
+
+
+@pytest.mark.slow
+def test_pump_case():
+    res = run_case("pump", "ci", seed=0)
+    d = _check(res, 5)
+    refs = d["details"]["references"]
+    assert [(r["frequency_Hz"], r["amplitude_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4), (0.05, 1e-4),
+                                                                      (0.05, 3e-4)]
+    assert all(r["criterion_final"] < r["criterion_initial"] for r in refs)
+    assert d["details"]["drift_tracking"]["ratio_frozen_over_online"] > 3
+
+
+def test_stability_study_ci():
+    from tuning.cases.position import stability_study
+
+    res = stability_study(n_runs=10, seconds=2.5, iterations=4)
+    assert res["runs"] == 10 and res["destabilised_runs"] == 0
+    assert res["improvement_ratio"]["min"] > 1
+
+
+def test_unknown_case_and_bad_size():
+    with pytest.raises(InputError, match="unknown case"):
+        run_case("teleporter")
+    with pytest.raises(InputError, match="size"):
+        run_case("position", size="huge")
+    with pytest.raises(InputError, match="seed"):
+        run_case("position", seed=-1)
+    assert set(CASES) == {"position", "finger", "pump", "manipulator", "surgical"}
