@@ -465,47 +465,63 @@ def verify_design(problem: DesignProblem, x: np.ndarray, objective: float) -> Ve
 # Derivative-free solve
 # ---------------------------------------------------------------------------------
 def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int = 15, maxiter: int = 1000,
-                          tol: float = 1e-8, polish: bool = True) -> DerivativeFreeResult:
+                          tol: float = 1e-6, polish: bool = True, vectorized: bool = True) -> DerivativeFreeResult:
     """Solve ``problem`` with `scipy.optimize.differential_evolution` (no exact derivatives).
 
     Same Function, same scaling; constraints as a ``NonlinearConstraint``
     (DE's feasibility rules), then DE's own polish (trust-constr with finite
     differences). ``evaluations`` counts distinct model evaluations (each
-    yields the objective and every constraint), polish included.
+    yields the objective and every constraint), polish included. With
+    ``vectorized`` a whole population is evaluated in one mapped call of the
+    Function (DE then updates the population generation-wise).
     """
     from scipy.optimize import NonlinearConstraint, differential_evolution
 
     s_f, sgn, scale = problem._scales()
     sigma = -1.0 if problem.sense == "max" else 1.0
+    nv, ng = len(problem.variables), len(problem.constraints)
     numeric = problem.function
+    mapped: dict[int, ca.Function] = {}
     cache: OrderedDict[bytes, tuple[float, np.ndarray]] = OrderedDict()
     count = [0]
 
-    def model(z):
-        z = np.asarray(z, dtype=float)
-        key = z.tobytes()
-        hit = cache.get(key)
-        if hit is None:
-            count[0] += 1
-            obj, g = numeric(problem.to_x(z))
-            hit = (float(obj), np.asarray(g, dtype=float).ravel())
-            cache[key] = hit
-            if len(cache) > 4096:
+    def model(Z):
+        Z = np.asarray(Z, dtype=float)
+        cols = Z.reshape(nv, -1)
+        if cols.shape[1] == 0:  # DE asks for no feasible member's objective
+            return np.zeros(0), np.zeros((ng, 0))
+        keys = [np.ascontiguousarray(cols[:, j]).tobytes() for j in range(cols.shape[1])]
+        todo = [j for j, k in enumerate(keys) if k not in cache]
+        if todo:
+            X = problem.to_x(cols[:, todo].T).T
+            fun = mapped.setdefault(len(todo), numeric.map(len(todo))) if len(todo) > 1 else numeric
+            obj, g = fun(X)
+            obj = np.asarray(obj, dtype=float).reshape(-1)
+            g = np.asarray(g, dtype=float).reshape(ng, -1)
+            for i, j in enumerate(todo):
+                cache[keys[j]] = (float(obj[i]), g[:, i].copy())
+            count[0] += len(todo)
+            while len(cache) > 8192:
                 cache.popitem(last=False)
-        return hit
+        objs = np.array([cache[k][0] for k in keys])
+        gs = np.column_stack([cache[k][1] for k in keys])
+        return objs, gs
 
-    def objective(z):
-        obj = model(z)[0]
-        return sigma * obj / s_f if math.isfinite(obj) else 1e10
+    def objective(Z):
+        obj = model(Z)[0]
+        val = np.where(np.isfinite(obj), sigma * obj / s_f, 1e10)
+        return val if np.ndim(Z) > 1 else float(val[0])
 
-    def constraints(z):
-        g = model(z)[1]
-        return problem.scaled_constraints(g, sgn, scale)
+    def constraints(Z):
+        g = model(Z)[1]
+        c = (sgn[:, None] * (g - np.array([c.bound for c in problem.constraints])[:, None]) / scale[:, None])
+        return c if np.ndim(Z) > 1 else c[:, 0]
 
     t0 = time.perf_counter()
-    res = differential_evolution(objective, bounds=[(0.0, 1.0)] * len(problem.variables),
+    res = differential_evolution(objective, bounds=[(0.0, 1.0)] * nv,
                                  constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=seed,
-                                 popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol")
+                                 popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol",
+                                 vectorized=vectorized, updating="deferred" if vectorized else "immediate")
     seconds = time.perf_counter() - t0
     z = np.clip(res.x, 0, 1)
     xv = problem.to_x(z)
