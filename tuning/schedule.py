@@ -12,7 +12,7 @@ so the schedule cannot wiggle between the tuning points.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import cvxpy as cp
