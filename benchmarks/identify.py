@@ -10,8 +10,12 @@ in one run:
 * ``ipopt-gn``: IPOPT with a Gauss-Newton Hessian
   (`identification.least_squares.solve_ipopt_gauss_newton`) on the CasADi
   residual graph;
-* ``scipy-fd``: ``scipy.optimize.least_squares`` (``trf``, default tolerances)
-  with its ``2-point`` finite-difference Jacobian of the same residual.
+* ``scipy FD, internal coords``: ``scipy.optimize.least_squares`` (``trf``,
+  default tolerances) with its ``2-point`` finite-difference Jacobian of the
+  same residual in the same (log) coordinates: the strongest baseline;
+* ``scipy FD, physical units``: the same, but on the parameters in SI units
+  (what a hand-written fit does; trf's default unit scaling then meets values
+  from 0.1 to 2e8).
 
 For each: wall time, time until the cost first came within ``1e-6`` (relative)
 of the best cost any solver found ("time to optimum"), iterations, residual
@@ -35,7 +39,7 @@ import scipy.optimize
 
 import ipmc_opt
 from identification.data import read_experiment
-from identification.least_squares import levenberg_marquardt, solve_ipopt_gauss_newton
+from identification.fit import solve
 from identification.residuals import ResidualProblem
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,43 +63,52 @@ class _Tracker:
         return float("nan")
 
 
-def run_lm(problem: ResidualProblem, z0, bounds, max_iterations=200):
-    tr = _Tracker()
+class _Tracked:
+    """The problem with every residual + Jacobian evaluation recorded (for time to optimum)."""
 
-    def fun(z):
-        r, J = problem.residual_and_jacobian(z)
-        tr.note(r)
+    def __init__(self, problem: ResidualProblem, tracker: _Tracker) -> None:
+        self._problem, self._tracker = problem, tracker
+
+    def __call__(self, z):
+        r, J = self._problem.residual_and_jacobian(z)
+        self._tracker.note(r)
         return r, J
 
-    res = levenberg_marquardt(fun, z0, bounds=bounds, max_iterations=max_iterations, ftol=1e-8, xtol=1e-8, gtol=1e-8)
-    return {"name": "lm (exact J)", "seconds": res.seconds, "iterations": res.iterations, "nfev": res.n_evaluations,
+    def __getattr__(self, name):
+        return getattr(self._problem, name)
+
+
+def run_engine(problem: ResidualProblem, solver: str, z0, bounds, max_iterations=200):
+    tr = _Tracker()
+    res = solve(_Tracked(problem, tr), solver, z0, bounds, max_iterations=max_iterations, tol=1e-8)
+    if solver == "ipopt":
+        tr.trace = [(res.seconds, res.cost)]  # IPOPT evaluates through its own graph: final point only
+    label = {"lm": "lm (exact J)", "ipopt": "ipopt-gn (exact J)"}[solver]
+    return {"name": label, "seconds": res.seconds, "iterations": res.iterations, "nfev": res.n_evaluations,
             "cost": res.cost, "status": res.status, "tracker": tr, "x": res.x}
 
 
-def run_ipopt(problem: ResidualProblem, z0, bounds, fun_values, max_iterations=200):
-    fun, values = fun_values
-    t0 = time.perf_counter()
-    res = solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=1e-8)
+def run_scipy(problem: ResidualProblem, z0, bounds, physical: bool = False):
+    """scipy least_squares, 2-point finite differences, on the internal or the physical coordinates."""
     tr = _Tracker()
-    tr.trace = [(time.perf_counter() - t0, res.cost)]  # IPOPT hides its iterates: final point only
-    return {"name": "ipopt-gn (exact J)", "seconds": res.seconds, "iterations": res.iterations, "nfev": res.n_evaluations,
-            "cost": res.cost, "status": res.status, "tracker": tr, "x": res.x}
+    coords = problem.coordinates
 
-
-def run_scipy(problem: ResidualProblem, z0, bounds):
-    tr = _Tracker()
-
-    def fun(z):
-        r = problem.residual(z)
+    def fun(x):
+        r = problem.residual(coords.to_internal(x) if physical else x)
         tr.note(r)
         return r
 
-    t0 = time.perf_counter()
     lo, hi = bounds
-    res = scipy.optimize.least_squares(fun, z0, jac="2-point", bounds=(lo, hi), method="trf")
+    x0 = coords.to_physical(z0) if physical else z0
+    if physical:
+        lo, hi = coords.to_physical(lo), coords.to_physical(hi)
+    t0 = time.perf_counter()
+    res = scipy.optimize.least_squares(fun, x0, jac="2-point", bounds=(lo, hi), method="trf")
     sec = time.perf_counter() - t0
-    return {"name": "scipy least_squares (2-point FD)", "seconds": sec, "iterations": int(res.njev), "nfev": int(res.nfev),
-            "cost": float(res.cost), "status": f"status {res.status}", "tracker": tr, "x": res.x}
+    x = coords.to_internal(res.x) if physical else res.x
+    label = "scipy FD, physical units" if physical else "scipy FD, internal coords"
+    return {"name": label, "seconds": sec, "iterations": int(res.njev), "nfev": int(res.nfev),
+            "cost": float(res.cost), "status": f"status {res.status}", "tracker": tr, "x": x}
 
 
 def main(argv=None) -> int:
@@ -118,7 +131,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     problem.residual_and_jacobian(z0)
     problem.residual(z0)
-    fun_values = problem.casadi_residual()
+    problem.casadi_residual()
     print(f"graph construction (once): {time.perf_counter() - t0:.2f} s")
     t0 = time.perf_counter()
     for _ in range(3):
@@ -131,11 +144,13 @@ def main(argv=None) -> int:
     print(f"one residual {1e3 * t_r:.1f} ms, residual + exact Jacobian {1e3 * t_j:.1f} ms "
           f"(= {t_j / t_r:.1f} residuals; a 2-point FD Jacobian costs {len(z0)} residuals)")
 
-    runs = [run_lm(problem, z0, bounds), run_ipopt(problem, z0, bounds, fun_values), run_scipy(problem, z0, bounds)]
+    runs = [run_engine(problem, "lm", z0, bounds), run_engine(problem, "ipopt", z0, bounds),
+            run_scipy(problem, z0, bounds, physical=True), run_scipy(problem, z0, bounds)]
     best = min(r["cost"] for r in runs)
     target = best * (1 + 1e-6)
-    scipy_run = runs[-1]
+    scipy_run = runs[-1]  # the strongest baseline: finite differences on the same well-scaled coordinates
     print(f"\nbest cost {best:.8g}; 'to optimum' = first evaluation with cost <= {target:.8g}")
+    print("speed-up = time to optimum of 'scipy FD, internal coords' / own time to optimum")
     print(f"{'solver':<34} {'status':<16} {'iter':>5} {'nfev':>5} {'final cost':>14} {'seconds':>8} {'to opt s':>9} {'speed-up vs scipy':>18}")
     for r in runs:
         t_opt = r["tracker"].time_to(target)
@@ -159,8 +174,8 @@ def main(argv=None) -> int:
             for i, lg in enumerate(problem.coordinates.log):
                 z[i] = z0[i] + rng.uniform(-np.log(3), np.log(3)) if lg else rng.uniform(0.0, 0.5)
             starts.append(np.clip(z, lo, hi))
-        for label, fn in (("lm", lambda z: run_lm(problem, z, bounds)), ("ipopt-gn", lambda z: run_ipopt(problem, z, bounds, fun_values))):
-            rs = [fn(z) for z in starts]
+        for label in ("lm", "ipopt"):
+            rs = [run_engine(problem, label, z, bounds) for z in starts]
             ok = [r for r in rs if r["cost"] <= target]
             print(f"{label:<9} reached the optimum from {len(ok)}/{len(rs)} starts; time mean {np.mean([r['seconds'] for r in rs]):.2f} s, "
                   f"iterations mean {np.mean([r['iterations'] for r in rs]):.1f}; final costs "

@@ -57,7 +57,7 @@ from .least_squares import (
 from .report import IdentificationResult, ParameterEstimate
 from .residuals import ResidualProblem, nrmse
 
-__all__ = ["IPMCIdentifier", "predict", "validate", "SOLVERS"]
+__all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS"]
 
 #: Solver names accepted by `IPMCIdentifier`.
 SOLVERS = ("lm", "ipopt")
@@ -79,17 +79,45 @@ class _Task:
     tol: float
 
 
-def _solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_iterations: int, tol: float) -> LeastSquaresResult:
+def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_iterations: int = 60,
+          tol: float = 1e-8) -> LeastSquaresResult:
+    """One solve of ``problem`` from internal start ``z0`` with the named solver.
+
+    Parameters
+    ----------
+    problem : ResidualProblem
+        Residual and exact Jacobian.
+    solver : {"lm", "ipopt"}
+        Levenberg-Marquardt on the exact Jacobian, or IPOPT with a
+        Gauss-Newton Hessian on the CasADi residual graph.
+    z0 : ndarray
+        Start in internal coordinates.
+    bounds : (ndarray, ndarray)
+        Internal bounds.
+    max_iterations : int, optional
+        Iteration limit.
+    tol : float, optional
+        Relative cost / step / gradient tolerance (LM), IPOPT's ``tol``.
+
+    Returns
+    -------
+    LeastSquaresResult
+    """
     if solver == "lm":
-        return levenberg_marquardt(problem, z0, bounds=bounds, max_iterations=max_iterations, ftol=tol, xtol=tol, gtol=tol)
-    fun, values = problem.casadi_residual()
-    res = solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=tol)
-    return res
+        # The internal coordinates are already dimensionless (log values, beta), so a unit
+        # scale is the natural one; measured on the example set: 14 instead of 18 iterations
+        # from the reference start with the default Jacobian-norm scaling.
+        return levenberg_marquardt(problem, z0, bounds=bounds, x_scale=np.ones(len(z0)), max_iterations=max_iterations,
+                                   ftol=tol, xtol=tol, gtol=tol)
+    if solver == "ipopt":
+        fun, values = problem.casadi_residual()
+        return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=tol)
+    raise InputError(f"solver = {solver!r}; choose one of {', '.join(SOLVERS)}")
 
 
 def _run_task(task: _Task) -> LeastSquaresResult:
     problem = ResidualProblem(list(task.experiments), task.params, list(task.free_names), n_segments=task.n_segments, sigma=task.sigma)
-    return _solve(problem, task.solver, task.z0, task.bounds, task.max_iterations, task.tol)
+    return solve(problem, task.solver, task.z0, task.bounds, task.max_iterations, task.tol)
 
 
 class IPMCIdentifier:
@@ -282,7 +310,7 @@ class IPMCIdentifier:
                             bar.update(1)
             else:
                 for k, z in enumerate(starts):
-                    results[k] = _solve(problem, self.solver, z, bounds, int(self.max_iterations), float(self.tol))
+                    results[k] = solve(problem, self.solver, z, bounds, int(self.max_iterations), float(self.tol))
                     if bar is not None:
                         bar.update(1)
         finally:
@@ -321,7 +349,6 @@ class IPMCIdentifier:
         params = start
         total_iter, runs, starts_summary = 0, 0, []
         refined = not (self.refine_noise and self.sigma is None)
-        held: dict[str, str] = {}
 
         while True:
             problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
@@ -341,7 +368,7 @@ class IPMCIdentifier:
                     self.sigma_used_ = [{c: max(rms[i][c], b.sigma[c] * 1e-3) for c in b.channels} for i, b in enumerate(problem.blocks)]
                     params = problem.parameters_at(best.x)
                     problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
-                    best = _solve(problem, self.solver, problem.x0(), problem.bounds(self.search_factor),
+                    best = solve(problem, self.solver, problem.x0(), problem.bounds(self.search_factor),
                                   int(self.max_iterations), float(self.tol))
                     total_iter += best.iterations
                     runs += 1
@@ -350,8 +377,6 @@ class IPMCIdentifier:
             drop = self._undetermined(best, problem, warnings)
             if not drop:
                 break
-            for n in drop:
-                held[n] = "not identifiable"
             free = [n for n in free if n not in drop]
             # Held at the START value, as the result file promises; the others continue from the optimum.
             params = problem.parameters_at(best.x).replace(**{n: start[n] for n in drop})
@@ -377,7 +402,7 @@ class IPMCIdentifier:
             drop.append(pick)
             warnings.append(f"the data cannot determine {' and '.join(combo.names)} separately (weak direction {combo}); "
                             f"{pick} is held at its start value {problem.params[pick]:.6g} {problem.params.entries[pick].unit} "
-                            f"and reported free: false without an interval")
+                            f"and reported free: false without an interval (the other members are estimated relative to it)")
         if drop:
             return drop
         weak = [(sd[i], n) for i, n in enumerate(names) if not sd[i] <= self.max_internal_stderr]
