@@ -51,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(out, json.dumps(data, indent=2) + "\n")
     print(result)
     if not result.feasible:
-        print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)}",
-              file=sys.stderr)
+        binding = [c for c in result.conflicting if c not in result.violated]
+        print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
+              f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})", file=sys.stderr)
         return 1
     if args.plot:
         if args.device == "manipulator":
@@ -72,10 +73,9 @@ def design(spec, *, derivative_free: bool = True, seed: int = 0):
     """
     if spec.kind == "manipulator":
         from .micromanipulator import Micromanipulator
-        from .optimize import optimize
 
         device = Micromanipulator(spec)
-        return optimize(device.design_problem(), derivative_free=derivative_free, seed=seed), device
+        return device.optimize(derivative_free=derivative_free, seed=seed), device
     from .micropump import Micropump
 
     device = Micropump(spec)

@@ -287,6 +287,67 @@ class Micromanipulator:
         self.n = int(n_segments if n_segments is not None else self.spec["strip"]["segments"])
         if self.n < 1:
             raise InputError(f"n_segments = {self.n} is out of range; it must be >= 1")
+        th = self.spec["strip"]["thickness"]
+        #: Available sheet thicknesses [m] (a discrete design choice; `optimize` tries each).
+        self.thicknesses = [float(v) for v in (th if isinstance(th, list) else [th])]
+        if any(not v > 0 for v in self.thicknesses):
+            raise InputError(f"strip.thickness = {th!r} m; every thickness must be > 0")
+        #: Thickness [m] the design problem and the figures use (the first choice until `optimize` picks).
+        self.thickness = self.thicknesses[0]
+
+    def optimize(self, *, derivative_free: bool = False, seed: int = 0):
+        """Design the manipulator: IPOPT for each available sheet thickness, keep the best.
+
+        The thickness is a discrete choice (the sheets one can buy), so the
+        continuous problem is solved once per thickness; evaluations and
+        time of every solve are summed, and the derivative-free comparison
+        enumerates the same way. The chosen thickness is reported as the
+        variable ``strip_thickness`` with the objective per choice in
+        ``performance["objective_per_thickness"]``.
+
+        Returns
+        -------
+        design.optimize.DesignResult
+        """
+        from .optimize import optimize, solve_derivative_free
+
+        results = []
+        for h in self.thicknesses:
+            self.thickness = h
+            results.append(optimize(self.design_problem(), verify=False))
+        feasible = [i for i, r in enumerate(results) if r.feasible]
+        pool = feasible or list(range(len(results)))
+        sign = 1.0 if results[0].objective["sense"] == "max" else -1.0
+        best = max(pool, key=lambda i: sign * results[i].objective["value"]) if feasible else pool[0]
+        result = results[best]
+        self.thickness = self.thicknesses[best]
+        problem = self.design_problem()
+        if result.feasible:
+            from .optimize import verify_design
+
+            result.verified = verify_design(problem, result.x, result.objective["value"])
+        result.evaluations = sum(r.evaluations for r in results)
+        result.seconds = sum(r.seconds for r in results)
+        counts: dict[str, int] = {}
+        for r in results:
+            for k, v in r.evaluation_counts.items():
+                counts[k] = counts.get(k, 0) + v
+        result.evaluation_counts = counts
+        result.variables["strip_thickness"] = {"value": self.thickness, "unit": "m", "lower": min(self.thicknesses),
+                                               "upper": max(self.thicknesses), "choices": list(self.thicknesses)}
+        result.performance["objective_per_thickness"] = [r.objective["value"] if r.feasible else None for r in results]
+        if derivative_free:
+            dfs = []
+            for h in self.thicknesses:
+                self.thickness = h
+                dfs.append(solve_derivative_free(self.design_problem(), seed=seed))
+            self.thickness = self.thicknesses[best]
+            ok = [d for d in dfs if d.feasible] or dfs
+            df = max(ok, key=lambda d: sign * d.objective)
+            df.evaluations = sum(d.evaluations for d in dfs)
+            df.seconds = sum(d.seconds for d in dfs)
+            result.derivative_free = df
+        return result
 
     # ---- numbers ---------------------------------------------------------------------
     @property
@@ -296,15 +357,15 @@ class Micromanipulator:
 
     @property
     def constants(self) -> np.ndarray:
-        """Constant vector in `CONSTANTS` order (SI), from the specification."""
-        d, m, s = self.spec["drive"], self.spec["mechanism"], self.spec["strip"]
+        """Constant vector in `CONSTANTS` order (SI), from the specification and `thickness`."""
+        d, m = self.spec["drive"], self.spec["mechanism"]
         bits = d["dac_bits"]
-        return np.array([s["thickness"], d["voltage_max"], 2 * d["voltage_max"] / 2.0**bits, m["hinge_stiffness"],
+        return np.array([self.thickness, d["voltage_max"], 2 * d["voltage_max"] / 2.0**bits, m["hinge_stiffness"],
                          m["lever_density"], m["tool_density"], m["tip_mass"], m["frame_mass"]], dtype=float)
 
     def strip_geometry(self, design: ManipulatorDesign) -> Geometry:
         """Geometry of one drive strip of ``design`` (contact at the tip)."""
-        return Geometry(length=design.strip_length, width=design.strip_width, thickness=self.spec["strip"]["thickness"])
+        return Geometry(length=design.strip_length, width=design.strip_width, thickness=self.thickness)
 
     def performance(self, design: ManipulatorDesign | np.ndarray) -> ManipulatorPerformance:
         """Design figures of ``design`` from the steady-state strip model."""

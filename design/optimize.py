@@ -229,6 +229,9 @@ class DesignResult:
         ``conflicting`` names the constraints violated or binding at the
         least-infeasible point and the values are not an optimum.
     conflicting : list of str
+    violated : list of str
+        The constraints violated at the least-infeasible point (the first
+        entries of ``conflicting``; the rest are binding there).
     status : str
         IPOPT return status.
     iterations : int
@@ -258,11 +261,12 @@ class DesignResult:
     verified: Verification | None = None
     derivative_free: DerivativeFreeResult | None = None
     performance: dict[str, float] = field(default_factory=dict)
+    violated: list[str] = field(default_factory=list)
 
     @property
     def x(self) -> np.ndarray:
-        """Design vector at the optimum (SI)."""
-        return np.array([v["value"] for v in self.variables.values()], dtype=float)
+        """Continuous design vector at the optimum (SI; discrete choices, marked ``choices``, excluded)."""
+        return np.array([v["value"] for v in self.variables.values() if "choices" not in v], dtype=float)
 
     @property
     def active(self) -> list[ConstraintResult]:
@@ -287,6 +291,7 @@ class DesignResult:
             "constraints": [asdict(c) for c in self.constraints],
             "feasible": self.feasible,
             "conflicting": list(self.conflicting),
+            "violated": list(self.violated),
             "status": self.status,
             "iterations": self.iterations,
             "evaluations": self.evaluations,
@@ -314,7 +319,8 @@ class DesignResult:
                  f"  solver      IPOPT {self.status}, {self.iterations} iterations, "
                  f"{self.evaluations} model evaluations, {self.seconds:.3g} s"]
         if not self.feasible:
-            lines.append(f"  conflicting {', '.join(self.conflicting)}")
+            binding = [c for c in self.conflicting if c not in self.violated]
+            lines.append(f"  conflicting violated: {', '.join(self.violated) or '-'}; binding: {', '.join(binding) or '-'}")
         lines.append("[[variables]]")
         for k, v in self.variables.items():
             lines.append(f"  {k:<22} {v['value']:.6g} {v['unit']}  (bounds {v['lower']:.4g} .. {v['upper']:.4g})")
@@ -421,9 +427,10 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
                                    "Error_In_Step_Computation", "Not_Enough_Degrees_Of_Freedom")
     feasible = worst <= FEASIBILITY_TOL and not infeasible_status
     conflicting: list[str] = []
+    violated: list[str] = []
     if not feasible:
-        conflicting = [n for n, v in violations.items() if v > FEASIBILITY_TOL]
-        conflicting += [r.name for r in rows if r.active and r.name not in conflicting]
+        violated = [n for n, v in violations.items() if v > FEASIBILITY_TOL]
+        conflicting = violated + [r.name for r in rows if r.active and r.name not in violated]
     counts = {k[len("n_call_"):]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")}
     result = DesignResult(
         problem=problem.name,
@@ -433,7 +440,7 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         constraints=rows, feasible=bool(feasible), conflicting=conflicting, status=status,
         iterations=int(stats.get("iter_count", -1)), evaluations=int(sum(counts.values())),
         evaluation_counts=counts, seconds=float(seconds),
-        performance=problem.describe(xv) if problem.describe is not None else {},
+        performance=problem.describe(xv) if problem.describe is not None else {}, violated=violated,
     )
     if verify and feasible and problem.verify is not None:
         result.verified = verify_design(problem, xv, objv)

@@ -67,6 +67,8 @@ SCHEMAS: dict[str, dict[str, dict[str, str]]] = {
 }
 
 _VARIABLE_FIELDS = ("min", "max", "start")
+#: Keys that may hold a list of quantities (a discrete choice), as (kind, section, key).
+LIST_KEYS = {("manipulator", "strip", "thickness")}
 _QUANTITY = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(\S*)\s*$")
 
 
@@ -80,7 +82,9 @@ class Spec:
         ``"manipulator"`` or ``"pump"``.
     values : dict
         section -> key -> float, except ``variables`` whose entries are
-        dicts ``{"min", "max", "start"}`` of floats.
+        dicts ``{"min", "max", "start"}`` of floats, and the keys of
+        `LIST_KEYS` that may hold a list of floats (a discrete choice, e.g.
+        the available sheet thicknesses of the manipulator strips).
     sources : list of str
         Files read, defaults first.
     """
@@ -106,6 +110,8 @@ class Spec:
         if section == "variables":
             values[section][key].update(value)
             _check_variable(values[section][key], f"variables.{key}", "<replace>")
+        elif isinstance(value, (list, tuple)) and (self.kind, section, key) in LIST_KEYS:
+            values[section][key] = [float(v) for v in value]
         else:
             values[section][key] = float(value)
         return Spec(self.kind, values, list(self.sources))
@@ -249,6 +255,10 @@ def _parse(kind: str, data: dict, source: str, require_all: bool) -> dict[str, d
                 if require_all:
                     _check_variable(entry, f"{section}.{key}", source)
                 out[section][key] = entry
+            elif isinstance(raw, list) and (kind, section, key) in LIST_KEYS:
+                if not raw:
+                    raise InputError(f"{where} is an empty list; give at least one value")
+                out[section][key] = [parse_quantity(r, dim, f"{where}[{i}]") for i, r in enumerate(raw)]
             else:
                 out[section][key] = parse_quantity(raw, dim, where)
     if require_all:

@@ -23,7 +23,7 @@ def test_design_manipulator_writes_result_and_plot(tmp_path, capsys):
     d = json.loads(out.read_text())
     assert d["feasible"] is True and d["device"] == "manipulator"
     assert set(d["objective"]) == {"name", "value", "unit", "sense"}
-    assert set(d["variables"]) == {"strip_length", "strip_width", "lever_arm", "tool_length"}
+    assert set(d["variables"]) == {"strip_length", "strip_width", "lever_arm", "tool_length", "strip_thickness"}
     for c in d["constraints"]:
         assert {"name", "value", "bound", "active", "multiplier"} <= set(c)
     assert d["evaluations"] > 0 and d["seconds"] > 0

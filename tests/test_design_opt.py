@@ -307,3 +307,18 @@ def test_pump_tracks_book_reference_open_loop():
     assert tr.rms_error < 0.05 * 100e-6
     tr = dev.track_reference(d, 0.05, 300e-6, periods=1, samples_per_period=50)
     assert tr.clipped and np.max(np.abs(tr.voltage)) <= 3.0 + 1e-12
+
+
+def test_manipulator_thickness_is_a_discrete_choice():
+    spec = spec_from_mapping("manipulator", {"strip": {"thickness": ["0.1 mm", "0.2 mm"]}})
+    dev = mm.Micromanipulator(spec)
+    r = dev.optimize()
+    per = r.performance["objective_per_thickness"]
+    single = [optimize(mm.Micromanipulator(spec.replace("strip", "thickness", [h])).design_problem(), verify=False)
+              for h in (1e-4, 2e-4)]
+    assert per == pytest.approx([s.objective["value"] for s in single], rel=1e-8)
+    k = int(np.argmax(per))
+    assert r.variables["strip_thickness"]["value"] == pytest.approx([1e-4, 2e-4][k])
+    assert r.objective["value"] == pytest.approx(max(per))
+    assert r.evaluations == sum(s.evaluations for s in single)
+    assert r.verified.max_violation < 1e-6 and r.x.shape == (4,)
