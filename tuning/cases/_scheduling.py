@@ -143,6 +143,8 @@ def schedule_case(*, case: str, size: str, seed: int, rig, controller: Controlle
                        "evaluation_experiments": n_eval},
     })
     sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
+    labels = [f"tuning at {A:g} {unit}" for A in amps] + ["staircase tuning"]
+    out_details["saturated_tunings"] = [lab for lab, s in zip(labels, summaries) if s["saturated"]]
     stable = all(nominal.is_closed_loop_stable(controller.with_parameters(schedule(A))) for A in grid)
     return CaseResult(case=case, size=size, seed=seed,
                       criterion_initial=float(sum(p["normalised_initial"] for p in per_amp)),

@@ -63,13 +63,15 @@ def make_joint(segments: int = 6):
     return FingerJoint(StripActuator(n_segments=segments), lever_arm=LEVER_ARM)
 
 
-def make_rig(seed: int, segments: int = 6) -> VirtualRig:
+def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     """The finger rig: strip + finger joint, joint angle measured at 50 Hz.
 
     Parameters
     ----------
     seed : int
     segments : int, optional
+    drift : mapping, optional
+        Drift of the rig's strip (default none, see below).
 
     Returns
     -------
@@ -78,7 +80,11 @@ def make_rig(seed: int, segments: int = 6) -> VirtualRig:
     joint = make_joint(segments)
     mech = DeviceMechanism(joint, joint.step_function(), [joint.m_vector], row=0, name="joint_angle", unit="rad",
                            segments=segments)
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed)
+    # No drying by default: the gains tuned at different amplitudes (run one after the
+    # other) must differ because of the operating point, not because the strip dried
+    # in between (a drifting strip is the online-IFT case, `pump`).
+    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed,
+                      drift={} if drift is None else drift)
 
 
 def step_reference(amplitude: float, seconds: float) -> np.ndarray:

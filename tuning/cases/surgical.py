@@ -61,13 +61,15 @@ def make_tool(segments: int = 6):
     return SurgicalTool(StripActuator(n_segments=segments))
 
 
-def make_rig(seed: int, segments: int = 6) -> VirtualRig:
+def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     """The tool rig: measured blade force at 100 Hz, 2 uN noise.
 
     Parameters
     ----------
     seed : int
     segments : int, optional
+    drift : mapping, optional
+        Drift of the rig's strip (default none, see below).
 
     Returns
     -------
@@ -76,7 +78,11 @@ def make_rig(seed: int, segments: int = 6) -> VirtualRig:
     tool = make_tool(segments)
     mech = DeviceMechanism(tool, tool.step_function(), [tool.tissue.vector(), tool.tool_vector], row=0,
                            name="measured_force", unit="N", segments=segments)
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed)
+    # No drying by default: the gains tuned at different amplitudes (run one after the
+    # other) must differ because of the operating point, not because the strip dried
+    # in between (a drifting strip is the online-IFT case, `pump`).
+    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed,
+                      drift={} if drift is None else drift)
 
 
 class ToolModel:
