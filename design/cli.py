@@ -7,7 +7,8 @@ The result JSON holds ``objective {name, value, unit, sense}``, ``variables``,
 ``evaluations``, ``seconds``, ``derivative_free {objective, evaluations,
 seconds, ...}``, ``verified {max_violation, ...}`` and ``feasible``. Exit
 status 0 for an optimum, 1 for an infeasible specification (the conflicting
-constraints are named), 2 for bad input (unknown key or unit in the spec file).
+constraints are named) or a solver that did not converge, 2 for bad input
+(unknown key or unit in the spec file).
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
         binding = [c for c in result.conflicting if c not in result.violated]
         print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
               f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})", file=sys.stderr)
+        return 1
+    if not result.converged:
+        print(f"ipmc design: IPOPT did not converge ({result.status}); the result is a feasible point, not an optimum",
+              file=sys.stderr)
         return 1
     if args.plot:
         if args.device == "manipulator":

@@ -232,6 +232,10 @@ class DesignResult:
     violated : list of str
         The constraints violated at the least-infeasible point (the first
         entries of ``conflicting``; the rest are binding there).
+    converged : bool
+        IPOPT reached its optimality tolerance (``Solve_Succeeded`` or
+        ``Solved_To_Acceptable_Level``); a feasible but unconverged point is
+        not an optimum.
     status : str
         IPOPT return status.
     iterations : int
@@ -262,6 +266,7 @@ class DesignResult:
     derivative_free: DerivativeFreeResult | None = None
     performance: dict[str, float] = field(default_factory=dict)
     violated: list[str] = field(default_factory=list)
+    converged: bool = True
 
     @property
     def x(self) -> np.ndarray:
@@ -292,6 +297,7 @@ class DesignResult:
             "feasible": self.feasible,
             "conflicting": list(self.conflicting),
             "violated": list(self.violated),
+            "converged": self.converged,
             "status": self.status,
             "iterations": self.iterations,
             "evaluations": self.evaluations,
@@ -313,7 +319,8 @@ class DesignResult:
 
     def __str__(self) -> str:
         o = self.objective
-        head = "OPTIMUM" if self.feasible else "INFEASIBLE SPECIFICATION (no optimum)"
+        head = ("OPTIMUM" if self.converged else "NOT CONVERGED (feasible point, not an optimum)") if self.feasible \
+            else "INFEASIBLE SPECIFICATION (no optimum)"
         lines = [f"[[{self.problem} design: {head}]]",
                  f"  objective   {o['sense']} {o['name']} = {o['value']:.6g} {o['unit']}",
                  f"  solver      IPOPT {self.status}, {self.iterations} iterations, "
@@ -441,6 +448,7 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         iterations=int(stats.get("iter_count", -1)), evaluations=int(sum(counts.values())),
         evaluation_counts=counts, seconds=float(seconds),
         performance=problem.describe(xv) if problem.describe is not None else {}, violated=violated,
+        converged=status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"),
     )
     if verify and feasible and problem.verify is not None:
         result.verified = verify_design(problem, xv, objv)
