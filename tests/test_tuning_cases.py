@@ -45,8 +45,10 @@ def test_manipulator_case():
     assert d["controller"]["final"]["type"] == "PID2DOF"
     ev = d["details"]["evaluation_combined_record"]
     assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned"} == set(ev)
-    # 2-DOF IFT: 3 experiments per iteration.
-    assert stages["disturbance_rejection"]["experiments"] % 3 == 1
+    # 2-DOF IFT: 3 experiments per gradient iteration (1 for a backtracking one).
+    dr = [h for h in d["history"] if h["stage"] == "DR"]
+    steps = np.diff([0] + [h["experiments_total"] for h in dr])
+    assert set(steps[:-1].tolist()) <= {1, 3} and 3 in steps.tolist() and steps[-1] == 1
 
 
 def test_finger_case():
@@ -100,3 +102,14 @@ def test_unknown_case_and_bad_size():
     with pytest.raises(InputError, match="seed"):
         run_case("position", seed=-1)
     assert set(CASES) == {"position", "finger", "pump", "manipulator", "surgical"}
+
+
+def test_write_json_is_atomic_and_checks_the_folder(tmp_path):
+    from tuning.cases import write_json
+
+    write_json({"a": np.float64(1.5), "b": np.array([1, 2]), "c": float("nan"), "d": np.bool_(True)},
+               tmp_path / "x.json")
+    assert json.loads((tmp_path / "x.json").read_text()) == {"a": 1.5, "b": [1, 2], "c": None, "d": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
+    with pytest.raises(InputError, match="does not exist"):
+        write_json({}, tmp_path / "missing" / "x.json")

@@ -73,3 +73,25 @@ def test_online_bad_input():
         OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R).fit(-1)
     with pytest.raises(InputError, match="bounds"):
         OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, bounds={"kp": (0.5, 1.0)})
+
+
+def test_online_gradient_is_unbiased_with_noise():
+    rho = np.array([0.2, 0.1])
+    ref = OnlineIFT(_plant(), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0, settle_periods=2,
+                    backtracking=False).fit(1).history_[0].gradient
+    est = np.array([OnlineIFT(_plant(noise=0.05), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0,
+                              settle_periods=2, backtracking=False, seed=s).fit(1).history_[0].gradient
+                    for s in range(60)])
+    # IFT is unbiased for the gradient of E[J] = J_noise-free + sigma^2/2 sum_k s_k^2,
+    # s the impulse response of the sensitivity S = 1/(1 + C G) (white output noise).
+    def s2(r):
+        imp = np.zeros(400)
+        imp[0] = 1.0
+        plant = DiscretePlant([0.5], [1.0, -0.5], dt=1.0, disturbance=imp)
+        return float(np.sum(plant.run(np.zeros(400), PI(*r, dt=1.0)).y ** 2))
+
+    noise_grad = np.array([(s2(rho + h) - s2(rho - h)) / 2e-6 for h in np.eye(2) * 1e-6])
+    target = ref + 0.05**2 / 2 * noise_grad
+    mean, sem = est.mean(axis=0), est.std(axis=0, ddof=1) / np.sqrt(len(est))
+    assert np.all(np.abs(mean - target) < 4 * sem)
+    assert np.all(sem > 0)
