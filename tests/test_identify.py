@@ -209,3 +209,19 @@ def test_multistart_in_processes_matches_sequential():
     assert len(par.result_.solver["starts"]) == 3
     assert [s["cost"] for s in par.result_.solver["starts"]] == pytest.approx([s["cost"] for s in seq.result_.solver["starts"]], rel=1e-10)
     assert par.params_["c_A"] == pytest.approx(seq.params_["c_A"], rel=1e-10)
+
+
+def test_poorly_determined_parameter_is_held_with_a_warning():
+    # 0.8 s of a noisy displacement record says little about a 6 s relaxation time.
+    t, v = _step(80)
+    exps = [_experiment(GEOM_A, t, v, ("displacement_m",), noise={"displacement_m": 1e-4}, seed=3)]
+    est = IPMCIdentifier(free=["alpha_0", "tau"], start=TRUE.replace(tau=4.0), n_segments=NSEG).fit(exps)
+    d = est.result_.to_dict()
+    assert d["parameters"]["tau"] == {"value": 4.0, "unit": "s", "stderr": None, "ci95": None, "free": False}
+    assert d["parameters"]["alpha_0"]["free"] and d["parameters"]["alpha_0"]["ci95"] is not None
+    assert any("tau" in w and "standard error" in w for w in d["warnings"])
+    # With a loose limit the same fit keeps tau free, with a wide asymmetric interval.
+    loose = IPMCIdentifier(free=["alpha_0", "tau"], start=TRUE.replace(tau=4.0), n_segments=NSEG, max_internal_stderr=5.0).fit(exps)
+    lo, hi = loose.ci95_["tau"]
+    value = loose.params_["tau"]
+    assert hi - value > value - lo > 0
