@@ -343,7 +343,7 @@ class Micropump:
         ratio of simulated to modelled force amplitude becomes the
         ``force_correction`` of the next solve (warm-started), until it
         changes by less than ``correction_tol``. Evaluations and time of every
-        round are summed into the result; the derivative-free comparison
+        round (and the IPOPT iterations) are summed into the result; the derivative-free comparison
         solves the final (calibrated) problem.
 
         Returns
@@ -354,7 +354,7 @@ class Micropump:
         """
         from .optimize import optimize, solve_derivative_free
 
-        total_evals, total_seconds, counts = 0, 0.0, {}
+        total_evals, total_seconds, total_iter, counts = 0, 0.0, 0, {}
         start = None
         result = None
         for round_ in range(1, int(max_corrections) + 1):
@@ -365,6 +365,7 @@ class Micropump:
             result = optimize(problem, verify=True)
             total_evals += result.evaluations
             total_seconds += result.seconds
+            total_iter += max(result.iterations, 0)
             for k, v in result.evaluation_counts.items():
                 counts[k] = counts.get(k, 0) + v
             if not result.feasible or result.verified is None:
@@ -375,6 +376,7 @@ class Micropump:
                 break
             self.force_correction *= ratio
         result.evaluations, result.seconds, result.evaluation_counts = total_evals, total_seconds, counts
+        result.iterations = total_iter
         result.performance["force_correction"] = float(self.force_correction)
         result.performance["correction_rounds"] = round_
         if derivative_free:
