@@ -15,13 +15,19 @@ Procedure (tuning.md, micromanipulator):
 1. **DR**: the feedback part C_y (kp, ki, kd of `PID2DOF`) by classical
    2-DOF IFT (3 experiments per iteration) for disturbance rejection: r = 0,
    y_d = 0, the input disturbance in the normal experiments;
-2. **SP**: then the set-point weights (b, c) for tracking a 5 deg step
-   against a first-order reference model, C_y held;
+2. **SP**: then the set-point weights (b, c) for tracking a 5 deg set-point
+   move (a 0.3 s cosine ramp) against a first-order reference model, C_y held;
 3. **1-DOF**: a PID tuned by classical IFT on the *same* criterion, i.e. on a
    record that holds both tasks (the step, then the disturbance), starting
    from the same gains.
 
-Both controllers are finally evaluated on that combined record.
+Every criterion has the same small input-increment term
+``lambda (L_u u)^2`` with ``L_u = 1 - q^-1`` (penalising voltage steps, not the
+voltage that holds the disturbance off). Both controllers are finally
+evaluated on the combined record. The DR gains end at the nominal model's
+stability margin (the safeguard rejects the steps beyond it), which leaves
+a lightly damped mode near 8 Hz; a heavier input weight damps it but drives
+the integral gain up, which the set-point weights of a PID cannot undo.
 """
 
 from __future__ import annotations
@@ -41,11 +47,14 @@ from . import CaseResult, tuner_summary
 DT = 0.02                   # sampling period [s] (50 Hz)
 NOISE = 1e-4                # encoder noise [rad]
 STEP = np.radians(5.0)      # set-point step [rad]
+RAMP = 0.3                  # the set point moves to STEP along a cosine ramp of this duration [s]
 DISTURBANCE = -0.3          # input disturbance step [V]
 TAU_D = 0.2                 # desired set-point response time constant [s]
 START = (0.5, 2.0, 0.02)    # starting PID: kp [V/rad], ki [V/(rad s)], kd [V s/rad]
 BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 500.0), "kd": (0.0, 2.0), "b": (0.0, 3.0), "c": (-2.0, 3.0)}
 TF = 0.1                    # derivative filter [s]
+WEIGHT_U = 3e-3             # weight lambda of the input-increment term [rad^2/V^2]
+L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1: penalise voltage increments, not the held voltage
 SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
          "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
 
@@ -99,10 +108,13 @@ def _n(seconds):
     return int(round(seconds / DT))
 
 
-def step(height: float, at: float, seconds: float) -> np.ndarray:
-    """``height`` from time ``at`` [s] on, ``seconds`` long at `DT`."""
+def step(height: float, at: float, seconds: float, ramp: float = 0.0) -> np.ndarray:
+    """``height`` from time ``at`` [s] on (reached by a cosine ramp of ``ramp`` s), ``seconds`` long at `DT`."""
     t = np.arange(_n(seconds)) * DT
-    return np.where(t >= at, float(height), 0.0)
+    if ramp <= 0:
+        return np.where(t >= at, float(height), 0.0)
+    s = np.clip((t - at) / ramp, 0.0, 1.0)
+    return float(height) * 0.5 * (1 - np.cos(np.pi * s))
 
 
 def reference_model(dt: float = DT, tau: float = TAU_D):
@@ -119,7 +131,7 @@ def combined(seconds: float):
     r, d_u : ndarray
         Reference [rad] and input disturbance [V], ``2 * seconds`` long.
     """
-    r = step(STEP, 0.1, 2 * seconds)
+    r = step(STEP, 0.1, 2 * seconds, RAMP)
     d = step(DISTURBANCE, seconds, 2 * seconds)
     return r, d
 
@@ -144,7 +156,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     rig = make_rig(seed, cfg["segments"])
     nominal = rig.nominal_plant()
     it = cfg["iterations"]
-    common = dict(step_size=1.0, trust_region=1.0, bounds=None, model=nominal)
+    common = dict(step_size=1.0, trust_region=1.0, bounds=None, model=nominal, weight_u=WEIGHT_U, L_u=L_U)
 
     # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments.
     rig.input_disturbance = step(DISTURBANCE, 0.2, T)
@@ -153,7 +165,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                   **{**common, "bounds": BOUNDS}).fit(it)
     # 2. Set point: (b, c) for the step, no disturbance.
     rig.input_disturbance = None
-    sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T), reference_model=reference_model(), free=("b", "c"),
+    sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("b", "c"),
                   seed=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
     two = sp.controller_
     # 3. The 1-DOF PID on the combined criterion.
@@ -169,8 +181,9 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     evals = {}
     for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one)):
         e = rig.run(r, ctrl)
-        evals[label] = {"J": criterion(e.y, e.u, yd), "J_set_point": criterion(e.y, e.u, yd, window=~half),
-                        "J_disturbance": criterion(e.y, e.u, yd, window=half),
+        w = {"weight_u": WEIGHT_U, "L_u": L_U}
+        evals[label] = {"J": criterion(e.y, e.u, yd, **w), "J_set_point": criterion(e.y, e.u, yd, window=~half, **w),
+                        "J_disturbance": criterion(e.y, e.u, yd, window=half, **w),
                         "peak_disturbance_deviation_rad": float(np.max(np.abs(e.y - yd)[half])),
                         "saturated": bool(e.saturated), "y": e.y, "u": e.u}
     rig.input_disturbance = None
