@@ -296,7 +296,7 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
     J = [h["criterion"] for h in result.history]
     ax.semilogy(np.arange(len(J)), J, "o-")
     ax.set_title(f"criterion over the iterations ({result.experiments} experiments)", fontsize=9)
-    ax.set_xlabel("iteration / period pair" if result.case == "pump" else "iteration")
+    ax.set_xlabel("gain update" if result.case == "pump" else "iteration")
     ax.set_ylabel(f"J [{result.units.get('criterion', '').split(' ')[0]}]")
     ax.grid(alpha=0.3)
     for extra in axes[n:]:

@@ -181,10 +181,9 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                         "gains_final": dict(zip(tuner.controller.parameter_names, tuner.controller_.parameters.tolist())),
                         "rig_clock_end_s": rig.clock})
         t = np.arange(r.size) * DT
-        if A == REFERENCES[-1][1] or i == 0:
-            traces[f"membrane deflection, {f:g} Hz {A * 1e6:g} um, last period [um]"] = {
-                "t": t, "ylabel": "w [um]", "series": {"reference": 1e6 * r, "desired": 1e6 * yd,
-                                                       "measured (tuned online)": 1e6 * fin.y}}
+        traces[f"membrane deflection, {f:g} Hz {A * 1e6:g} um, last period [um]"] = {
+            "t": t, "ylabel": "w [um]", "series": {"reference": 1e6 * r, "desired": 1e6 * yd,
+                                                   "measured (tuned online)": 1e6 * fin.y}}
     drift = drift_tracking(seed=seed, updates=cfg["updates"] + 2, segments=cfg["segments"])
     traces["drift tracking: J per normal period"] = {
         "t": np.arange(len(drift["online_trace"])), "xlabel": "normal period", "ylabel": "J [m^2]",
