@@ -354,8 +354,18 @@ class DesignResult:
 # Gradient-based solve
 # ---------------------------------------------------------------------------------
 def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bool = False,
-             tol: float = 1e-10, max_iter: int = 500, seed: int = 0, print_level: int = 0) -> DesignResult:
+             tol: float = 1e-10, max_iter: int = 500, seed: int = 0, print_level: int = 0,
+             restarts: int = 8) -> DesignResult:
     """Solve ``problem`` with CasADi Opti + IPOPT (exact first and second derivatives).
+
+    IPOPT's infeasibility verdict is local (the design problems are
+    nonconvex), so when the solve from the specification's start point ends
+    infeasible or unconverged, it is repeated from up to ``restarts``
+    scrambled-Sobol starting points in the variable box; the first converged
+    feasible solve is the result. Only when none succeeds is the
+    specification reported infeasible (the least-infeasible end point names
+    the conflicting constraints). Evaluations, iterations and time of every
+    solve are summed.
 
     Parameters
     ----------
@@ -367,94 +377,131 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
     tol, max_iter : float, int
         IPOPT tolerance and iteration limit.
     seed : int
-        Seed of the derivative-free search.
+        Seed of the restarts and of the derivative-free search.
     print_level : int
         IPOPT print level (0 silent).
+    restarts : int
+        Extra starting points tried when a solve fails (0: none).
 
     Returns
     -------
     DesignResult
         ``feasible`` is False (and ``conflicting`` names the constraints) if
-        IPOPT reports the specification infeasible or ends with a violation.
+        no solve found a feasible point; ``performance["starts"]`` is the
+        number of solves.
     """
-    s_f, sgn, scale = problem._scales()
-    nv = len(problem.variables)
-    opti = ca.Opti()
-    z = opti.variable(nv)
-    x = problem.to_x(z)
-    obj, g = problem.function(x)
-    sigma = -1.0 if problem.sense == "max" else 1.0
-    opti.minimize(sigma * obj / s_f)
-    b = np.array([c.bound for c in problem.constraints])
-    c_expr = sgn * (g - b) / scale
-    con = c_expr >= 0
-    opti.subject_to(con)
-    z_lo, z_hi = z >= 0, z <= 1
-    opti.subject_to(z_lo)
-    opti.subject_to(z_hi)
-    opti.set_initial(z, problem.to_z(problem.start))
-    ipopt = {"print_level": print_level, "tol": tol, "max_iter": max_iter, "sb": "yes",
-             "hessian_approximation": problem.hessian}
-    opti.solver("ipopt", {"expand": problem.expand, "print_time": False}, ipopt)
-    t0 = time.perf_counter()
-    try:
-        sol = opti.solve_limited()
-    except RuntimeError:
-        # IPOPT gave up (e.g. Infeasible_Problem_Detected): read the last iterate.
-        sol = opti.debug
-    seconds = time.perf_counter() - t0
-    stats = opti.stats()
-    zv = np.clip(np.asarray(sol.value(z), dtype=float).ravel(), 0.0, 1.0)
-    lam_c = np.atleast_1d(np.asarray(sol.value(opti.dual(con)), dtype=float)).ravel()
-    mu_lo = np.atleast_1d(np.asarray(sol.value(opti.dual(z_lo)), dtype=float)).ravel()
-    mu_hi = np.atleast_1d(np.asarray(sol.value(opti.dual(z_hi)), dtype=float)).ravel()
-    xv = problem.to_x(zv)
-    objv, gv = problem.evaluate(xv)
-    cv = problem.scaled_constraints(gv, sgn, scale)
+    run = _Solver(problem, tol=tol, max_iter=max_iter, print_level=print_level)
+    tried = [run(problem.to_z(problem.start))]
+    if not (tried[0][0].feasible and tried[0][0].converged) and restarts > 0:
+        from scipy.stats import qmc
 
-    rows: list[ConstraintResult] = []
-    for i, c in enumerate(problem.constraints):
-        active = bool(cv[i] < ACTIVE_TOL)
-        # Opti's multiplier mu >= 0 of "c >= delta" is dJ/d(delta); delta = sgn (bound shift) / scale.
-        mult = sigma * s_f * lam_c[i] * sgn[i] / scale[i] if active else 0.0
-        rows.append(ConstraintResult(c.name, float(gv[i]), float(c.bound), c.unit, c.kind, active, float(mult),
-                                     _elasticity(mult, c.bound, objv)))
-    width = problem.upper - problem.lower
-    for i, v in enumerate(problem.variables):
-        for kind, bound, slack, mu in (("min", v.lower, zv[i], mu_lo[i]), ("max", v.upper, 1 - zv[i], -mu_hi[i])):
-            active = bool(slack < ACTIVE_TOL)
-            mult = sigma * s_f * mu / width[i] if active else 0.0
-            rows.append(ConstraintResult(f"{v.name}_{kind}", float(xv[i]), float(bound), v.unit, kind, active,
-                                         float(mult), _elasticity(mult, bound, objv)))
-
-    status = str(stats.get("return_status", "unknown"))
-    violations = {c.name: c.violation(gv[i]) for i, c in enumerate(problem.constraints)}
-    worst = max(violations.values(), default=0.0)
-    infeasible_status = status in ("Infeasible_Problem_Detected", "Restoration_Failed",
-                                   "Error_In_Step_Computation", "Not_Enough_Degrees_Of_Freedom")
-    feasible = worst <= FEASIBILITY_TOL and not infeasible_status
-    conflicting: list[str] = []
-    violated: list[str] = []
-    if not feasible:
-        violated = [n for n, v in violations.items() if v > FEASIBILITY_TOL]
-        conflicting = violated + [r.name for r in rows if r.active and r.name not in violated]
-    counts = {k[len("n_call_"):]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")}
-    result = DesignResult(
-        problem=problem.name,
-        objective={"name": problem.objective_name, "value": objv, "unit": problem.objective_unit, "sense": problem.sense},
-        variables={v.name: {"value": float(xv[i]), "unit": v.unit, "lower": v.lower, "upper": v.upper}
-                   for i, v in enumerate(problem.variables)},
-        constraints=rows, feasible=bool(feasible), conflicting=conflicting, status=status,
-        iterations=int(stats.get("iter_count", -1)), evaluations=int(sum(counts.values())),
-        evaluation_counts=counts, seconds=float(seconds),
-        performance=problem.describe(xv) if problem.describe is not None else {}, violated=violated,
-        converged=status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"),
-    )
-    if verify and feasible and problem.verify is not None:
-        result.verified = verify_design(problem, xv, objv)
+        for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=seed).random(int(restarts)):
+            tried.append(run(z0))
+            if tried[-1][0].feasible and tried[-1][0].converged:
+                break
+    good = [r for r, _ in tried if r.feasible and r.converged]
+    result = good[0] if good else min(tried, key=lambda rw: rw[1])[0]
+    if len(tried) > 1:
+        counts: dict[str, int] = {}
+        for r, _ in tried:
+            for k, v in r.evaluation_counts.items():
+                counts[k] = counts.get(k, 0) + v
+        result.evaluation_counts = counts
+        result.evaluations = int(sum(counts.values()))
+        result.seconds = float(sum(r.seconds for r, _ in tried))
+        result.iterations = int(sum(max(r.iterations, 0) for r, _ in tried))
+    result.performance["starts"] = len(tried)
+    if verify and result.feasible and problem.verify is not None:
+        result.verified = verify_design(problem, result.x, result.objective["value"])
     if derivative_free:
         result.derivative_free = solve_derivative_free(problem, seed=seed)
     return result
+
+
+class _Solver:
+    """The Opti problem of a `DesignProblem`, built once and solved from any start."""
+
+    def __init__(self, problem: DesignProblem, tol: float, max_iter: int, print_level: int) -> None:
+        self.problem = problem
+        self.s_f, self.sgn, self.scale = problem._scales()
+        nv = len(problem.variables)
+        opti = ca.Opti()
+        z = opti.variable(nv)
+        obj, g = problem.function(problem.to_x(z))
+        self.sigma = -1.0 if problem.sense == "max" else 1.0
+        opti.minimize(self.sigma * obj / self.s_f)
+        b = np.array([c.bound for c in problem.constraints])
+        self.con = (self.sgn * (g - b) / self.scale) >= 0
+        opti.subject_to(self.con)
+        self.z_lo, self.z_hi = z >= 0, z <= 1
+        opti.subject_to(self.z_lo)
+        opti.subject_to(self.z_hi)
+        ipopt = {"print_level": print_level, "tol": tol, "max_iter": max_iter, "sb": "yes",
+                 "hessian_approximation": problem.hessian}
+        opti.solver("ipopt", {"expand": problem.expand, "print_time": False}, ipopt)
+        self.opti, self.z = opti, z
+
+    def __call__(self, z0) -> tuple[DesignResult, float]:
+        """Solve from scaled start ``z0``; return the result and its worst relative violation."""
+        problem, opti, z = self.problem, self.opti, self.z
+        s_f, sgn, scale, sigma = self.s_f, self.sgn, self.scale, self.sigma
+        con, z_lo, z_hi = self.con, self.z_lo, self.z_hi
+        opti.set_initial(z, np.asarray(z0, dtype=float))
+        t0 = time.perf_counter()
+        try:
+            sol = opti.solve_limited()
+        except RuntimeError:
+            # IPOPT gave up (e.g. Infeasible_Problem_Detected): read the last iterate.
+            sol = opti.debug
+        seconds = time.perf_counter() - t0
+        stats = opti.stats()
+        zv = np.clip(np.asarray(sol.value(z), dtype=float).ravel(), 0.0, 1.0)
+        lam_c = np.atleast_1d(np.asarray(sol.value(opti.dual(con)), dtype=float)).ravel()
+        mu_lo = np.atleast_1d(np.asarray(sol.value(opti.dual(z_lo)), dtype=float)).ravel()
+        mu_hi = np.atleast_1d(np.asarray(sol.value(opti.dual(z_hi)), dtype=float)).ravel()
+        xv = problem.to_x(zv)
+        objv, gv = problem.evaluate(xv)
+        cv = problem.scaled_constraints(gv, sgn, scale)
+
+        rows: list[ConstraintResult] = []
+        for i, c in enumerate(problem.constraints):
+            active = bool(cv[i] < ACTIVE_TOL)
+            # Opti's multiplier mu >= 0 of "c >= delta" is dJ/d(delta); delta = sgn (bound shift) / scale.
+            mult = sigma * s_f * lam_c[i] * sgn[i] / scale[i] if active else 0.0
+            rows.append(ConstraintResult(c.name, float(gv[i]), float(c.bound), c.unit, c.kind, active, float(mult),
+                                         _elasticity(mult, c.bound, objv)))
+        width = problem.upper - problem.lower
+        for i, v in enumerate(problem.variables):
+            for kind, bound, slack, mu in (("min", v.lower, zv[i], mu_lo[i]), ("max", v.upper, 1 - zv[i], -mu_hi[i])):
+                active = bool(slack < ACTIVE_TOL)
+                mult = sigma * s_f * mu / width[i] if active else 0.0
+                rows.append(ConstraintResult(f"{v.name}_{kind}", float(xv[i]), float(bound), v.unit, kind, active,
+                                             float(mult), _elasticity(mult, bound, objv)))
+
+        status = str(stats.get("return_status", "unknown"))
+        violations = {c.name: c.violation(gv[i]) for i, c in enumerate(problem.constraints)}
+        worst = max(violations.values(), default=0.0)
+        infeasible_status = status in ("Infeasible_Problem_Detected", "Restoration_Failed",
+                                       "Error_In_Step_Computation", "Not_Enough_Degrees_Of_Freedom")
+        feasible = worst <= FEASIBILITY_TOL and not infeasible_status
+        conflicting: list[str] = []
+        violated: list[str] = []
+        if not feasible:
+            violated = [n for n, v in violations.items() if v > FEASIBILITY_TOL]
+            conflicting = violated + [r.name for r in rows if r.active and r.name not in violated]
+        counts = {k[len("n_call_"):]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")}
+        result = DesignResult(
+            problem=problem.name,
+            objective={"name": problem.objective_name, "value": objv, "unit": problem.objective_unit, "sense": problem.sense},
+            variables={v.name: {"value": float(xv[i]), "unit": v.unit, "lower": v.lower, "upper": v.upper}
+                       for i, v in enumerate(problem.variables)},
+            constraints=rows, feasible=bool(feasible), conflicting=conflicting, status=status,
+            iterations=int(stats.get("iter_count", -1)), evaluations=int(sum(counts.values())),
+            evaluation_counts=counts, seconds=float(seconds),
+            performance=problem.describe(xv) if problem.describe is not None else {}, violated=violated,
+            converged=status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"),
+        )
+        return result, float(worst)
 
 
 def _elasticity(mult: float, bound: float, obj: float) -> float:

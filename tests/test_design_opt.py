@@ -322,3 +322,17 @@ def test_manipulator_thickness_is_a_discrete_choice():
     assert r.objective["value"] == pytest.approx(max(per))
     assert r.evaluations == sum(s.evaluations for s in single)
     assert r.verified.max_violation < 1e-6 and r.x.shape == (4,)
+
+
+def test_local_infeasibility_is_escaped_by_restarts():
+    # min x s.t. cos(8x) >= 0.95 on [0.2, 1]: from x = pi/8 (cos = -1, zero gradient) IPOPT
+    # finds the problem locally infeasible; a restart reaches x = (2 pi - acos 0.95) / 8.
+    xs = ca.SX.sym("x", 1)
+    fun = ca.Function("f", [xs], [xs[0], ca.cos(8 * xs[0])])
+    prob = DesignProblem("wavy", [Variable("x", "m", 0.2, 1.0, math.pi / 8)], "x", "m", "min",
+                         [ConstraintSpec("wave", "1", "min", 0.95)], fun)
+    assert not optimize(prob, verify=False, restarts=0).feasible
+    r = optimize(prob, verify=False)
+    assert r.feasible and r.converged and r.performance["starts"] >= 2
+    assert r.x[0] == pytest.approx((2 * math.pi - math.acos(0.95)) / 8, rel=1e-8)
+    assert r.evaluations > optimize(prob, verify=False, restarts=0).evaluations
