@@ -484,7 +484,8 @@ def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray
     """
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     d = _as_design(design)

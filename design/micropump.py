@@ -573,7 +573,8 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
     """
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     d = _as_design(design)
