@@ -44,7 +44,10 @@ def test_manipulator_case():
     assert stages["set_point"]["criterion_final"] < stages["set_point"]["criterion_initial"]
     assert d["controller"]["final"]["type"] == "PID2DOF"
     ev = d["details"]["evaluation_combined_record"]
-    assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned"} == set(ev)
+    assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned", "2-DOF set-point filter tuned"} == set(ev)
+    # DR first, then a free set-point part: better than the 1-DOF PID on the 1-DOF's own criterion.
+    assert ev["2-DOF set-point filter tuned"]["J"] < ev["1-DOF tuned"]["J"]
+    assert ev["2-DOF set-point filter tuned"]["J_disturbance"] < ev["1-DOF tuned"]["J_disturbance"]
     # 2-DOF IFT: 3 experiments per gradient iteration (1 for a backtracking one).
     dr = [h for h in d["history"] if h["stage"] == "DR"]
     steps = np.diff([0] + [h["experiments_total"] for h in dr])
@@ -113,3 +116,38 @@ def test_write_json_is_atomic_and_checks_the_folder(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
     with pytest.raises(InputError, match="does not exist"):
         write_json({}, tmp_path / "missing" / "x.json")
+
+
+def test_set_point_filter_controller():
+    from tuning import DiscretePlant, IFTTuner
+    from tuning.cases.manipulator import PIDSetPointFilter
+    from tuning.criterion import criterion
+    from tuning.ift import ift_gradient
+
+    c = PIDSetPointFilter(0.4, 0.2, 0.05, dt=1.0, tf=2.0)
+    nr, ny = c.numerators_q()
+    np.testing.assert_allclose(nr, ny)                     # starts as the 1-DOF PID
+    c2 = c.with_parameters([0.4, 0.2, 0.05, 1.0, -0.3])
+    nr, ny = c2.numerators_q()
+    assert nr.sum() == pytest.approx(ny.sum())             # N_r(1) = N_y(1): no steady-state error
+    # The 2-DOF IFT estimate (3 experiments) equals central differences on a noise-free LTI loop.
+    plant = DiscretePlant([0.3], [1.0, -0.8], dt=1.0)
+    r = np.r_[np.zeros(5), np.ones(60)]
+    td = ([0.3], [1.0, -0.7])
+    from tuning.controllers import q_filter, q_from_z
+    yd = q_filter(*q_from_z(*td), r)
+    ctrl = c.with_parameters([0.4, 0.2, 0.05, 0.6, -0.2])
+    e1 = plant.run(r, ctrl)
+    exps = [e1, plant.run(r, ctrl, experiment="gradient"), plant.run(e1.y, ctrl, experiment="gradient")]
+    est = ift_gradient(ctrl, exps, yd, free=[3, 4]).gradient
+    fd = []
+    for i in (3, 4):
+        h = np.zeros(5)
+        h[i] = 1e-6
+        Jp = plant.run(r, ctrl.with_parameters(ctrl.parameters + h))
+        Jm = plant.run(r, ctrl.with_parameters(ctrl.parameters - h))
+        fd.append((criterion(Jp.y, Jp.u, yd) - criterion(Jm.y, Jm.u, yd)) / 2e-6)
+    np.testing.assert_allclose(est, fd, rtol=1e-6)
+    # And IFT on the set-point part reduces the tracking criterion.
+    tuner = IFTTuner(plant, ctrl, r, reference_model=td, free=("r0", "r1"), model=plant).fit(4)
+    assert tuner.criterion_ < 0.5 * tuner.initial_criterion_

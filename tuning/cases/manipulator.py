@@ -21,13 +21,18 @@ Procedure (tuning.md, micromanipulator):
    record that holds both tasks (the step, then the disturbance), starting
    from the same gains.
 
+2b. the same C_y with a free set-point numerator (`PIDSetPointFilter`)
+    instead of the weights, tuned on the same set-point record.
+
 Every criterion has the same small input-increment term
 ``lambda (L_u u)^2`` with ``L_u = 1 - q^-1`` (penalising voltage steps, not the
 voltage that holds the disturbance off). Both controllers are finally
 evaluated on the combined record. The DR gains end at the nominal model's
-stability margin (the safeguard rejects the steps beyond it), which leaves
-a lightly damped mode near 8 Hz; a heavier input weight damps it but drives
-the integral gain up, which the set-point weights of a PID cannot undo.
+stability margin (the safeguard rejects the steps beyond it) or, for most
+strips (seeds), at a very large integral gain; the set-point weights b, c of
+`PID2DOF` cannot undo the overshoot such an integral gives (it acts on
+r - y), so the weighted 2-DOF PID can lose to the 1-DOF PID on the
+combined criterion, while the free set-point numerator beats both.
 """
 
 from __future__ import annotations
@@ -57,6 +62,58 @@ WEIGHT_U = 3e-3             # weight lambda of the input-increment term [rad^2/V
 L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1: penalise voltage increments, not the held voltage
 SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
          "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
+
+
+class PIDSetPointFilter(PID):
+    """2-DOF PID whose set-point part is a free numerator over the PID's denominator.
+
+    ``D u = N_r r - N_y y`` with ``N_y`` the `PID` numerator (kp, ki, kd) and
+    ``N_r = [r0, r1, N_y(1) - r0 - r1]`` in q^-1: two free set-point
+    coefficients, the third fixed so that ``N_r(1) = N_y(1)`` (zero
+    steady-state error for any r0, r1). It starts as the 1-DOF PID
+    (``C_r = C_y``). Set-point weights (`PID2DOF`) cannot undo the overshoot
+    of the large integral gain that disturbance rejection asks for, because
+    the integral still acts on ``r - y``; a free ``N_r`` can.
+
+    Parameters
+    ----------
+    kp, ki, kd : float
+        PID gains of C_y.
+    dt : float
+        Sampling period [s].
+    tf : float, optional
+        Derivative filter time constant [s].
+    r0, r1 : float, optional
+        Set-point coefficients (default: those of C_y).
+    """
+
+    parameter_names = ("kp", "ki", "kd", "r0", "r1")
+    two_dof = True
+
+    def __init__(self, kp: float, ki: float, kd: float, dt: float, tf: float | None = None,
+                 r0: float | None = None, r1: float | None = None) -> None:
+        self._r01 = (r0, r1)
+        self.dt = dt  # the default set-point part needs C_y's coefficients before Controller sets dt
+        super().__init__(kp, ki, kd, dt, tf)
+
+    def _initial(self, kp, ki, kd, *rest):
+        ny = self._terms(kp, ki, kd)
+        r0, r1 = self._r01
+        return [kp, ki, kd, ny[0] if r0 is None else r0, ny[1] if r1 is None else r1]
+
+    def _numerators(self, rho):
+        kp, ki, kd, r0, r1 = rho
+        ny = self._terms(kp, ki, kd)
+        return [r0, r1, ny[0] + ny[1] + ny[2] - r0 - r1], ny
+
+    def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:
+        """Feedback part ``C_y`` (num, den) in powers of z; `transfer_functions` gives both.
+
+        Returns
+        -------
+        num, den : ndarray
+        """
+        return super().transfer_function()
 
 
 def axis_load():
@@ -168,6 +225,10 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("b", "c"),
                   seed=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
     two = sp.controller_
+    # 2b. The same C_y with a free set-point numerator instead of the weights.
+    cf = PIDSetPointFilter(*dr.controller_.parameters[:3], dt=DT, tf=TF)
+    spf = IFTTuner(rig, cf, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("r0", "r1"),
+                   seed=seed + 3, **common).fit(it)
     # 3. The 1-DOF PID on the combined criterion.
     r, d = combined(T)
     rig.input_disturbance = d
@@ -179,7 +240,8 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     yd = q_filter(*q_from_z(*reference_model()), r)
     half = np.arange(r.size) >= _n(T)
     evals = {}
-    for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one)):
+    for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one),
+                        ("2-DOF set-point filter tuned", spf.controller_)):
         e = rig.run(r, ctrl)
         w = {"weight_u": WEIGHT_U, "L_u": L_U}
         evals[label] = {"J": criterion(e.y, e.u, yd, **w), "J_set_point": criterion(e.y, e.u, yd, window=~half, **w),
@@ -187,7 +249,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                         "peak_disturbance_deviation_rad": float(np.max(np.abs(e.y - yd)[half])),
                         "saturated": bool(e.saturated), "y": e.y, "u": e.u}
     rig.input_disturbance = None
-    s_dr, s_sp, s_one = (tuner_summary(t, nominal) for t in (dr, sp, one_tuner))
+    s_dr, s_sp, s_one, s_spf = (tuner_summary(t, nominal) for t in (dr, sp, one_tuner, spf))
     history = ([{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]])
     for i, h in enumerate(history):
         h["iteration"] = i
@@ -198,10 +260,12 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
             "series": {"reference": np.degrees(r), "desired": np.degrees(yd),
                        "2-DOF tuned": np.degrees(evals["2-DOF tuned"]["y"]),
                        "1-DOF tuned": np.degrees(evals["1-DOF tuned"]["y"]),
+                       "2-DOF set-point filter": np.degrees(evals["2-DOF set-point filter tuned"]["y"]),
                        "2-DOF start": np.degrees(evals["2-DOF start"]["y"])}},
         "drive voltage [V]": {"t": t, "ylabel": "u [V]",
                               "series": {"2-DOF tuned": evals["2-DOF tuned"]["u"],
-                                         "1-DOF tuned": evals["1-DOF tuned"]["u"]}},
+                                         "1-DOF tuned": evals["1-DOF tuned"]["u"],
+                                         "2-DOF set-point filter": evals["2-DOF set-point filter tuned"]["u"]}},
     }
     strip = lambda e: {k: v for k, v in e.items() if k not in ("y", "u")}  # noqa: E731
     load = rig.mechanism
@@ -217,9 +281,14 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                           "criterion_final": s_sp["criterion_final"], "experiments": s_sp["experiments"]},
             "one_dof": {"criterion_initial": s_one["criterion_initial"], "criterion_final": s_one["criterion_final"],
                         "experiments": s_one["experiments"], "controller": s_one["controller_final"],
-                        "closed_loop_stable": s_one["closed_loop_stable"]}},
+                        "closed_loop_stable": s_one["closed_loop_stable"]},
+            "set_point_filter": {"free": ["r0", "r1"], "criterion_initial": s_spf["criterion_initial"],
+                                 "criterion_final": s_spf["criterion_final"], "experiments": s_spf["experiments"],
+                                 "controller": s_spf["controller_final"],
+                                 "closed_loop_stable": s_spf["closed_loop_stable"]}},
         "evaluation_combined_record": {k: strip(v) for k, v in evals.items()},
         "one_dof_over_two_dof": evals["1-DOF tuned"]["J"] / evals["2-DOF tuned"]["J"],
+        "one_dof_over_two_dof_set_point_filter": evals["1-DOF tuned"]["J"] / evals["2-DOF set-point filter tuned"]["J"],
         "evaluation_experiments": 3,
     }
     summaries = (s_dr, s_sp, s_one)
