@@ -61,8 +61,8 @@ def test_stability_subcommand(tmp_path, capsys, monkeypatch):
     import tuning.cases.position as pos
 
     real = pos.stability_study
-    monkeypatch.setattr(pos, "stability_study", lambda n_runs, seed: real(n_runs=n_runs, seed=seed, seconds=2.5,
-                                                                          iterations=2))
+    monkeypatch.setattr(pos, "stability_study", lambda n_runs, seed, **kw: real(n_runs=n_runs, seed=seed, seconds=2.5,
+                                                                                iterations=2))
     out = tmp_path / "s.json"
     code, stdout, err = _run(["tune", "stability", "--out", str(out), "--runs", "2"], capsys)
     assert code == 0, err

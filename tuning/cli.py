@@ -4,7 +4,7 @@
 
     ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N]
     ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
-    ipmc tune stability --out stability.json [--runs 50] [--seed N]
+    ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
 surgical). Exit status 0 when the tuned controller improved the criterion and
@@ -97,7 +97,9 @@ def handler(args: argparse.Namespace) -> int:
         from .cases.position import stability_study
 
         runs = _int("--runs", args.runs, 1)
-        data = stability_study(n_runs=runs, seed=seed)
+        # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
+        extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
+        data = stability_study(n_runs=runs, seed=seed, **extra)
         write_json(data, args.out)
         print(f"ipmc tune stability: {data['destabilised_runs']} of {data['runs']} seeded runs destabilised the "
               f"loop; wrote {args.out}")
