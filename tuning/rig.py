@@ -155,7 +155,9 @@ class DeviceMechanism:
         self.device, self.step, self.row, self.name, self.unit = device, step, int(row), name, unit
         self.constants = [np.asarray(c, dtype=float).ravel() for c in constants]
         self.segments = int(segments)
-        self.key = (step.name(), self.row, tuple(tuple(c.tolist()) for c in self.constants))
+        # The step's identity is part of the key (two device variants may share a function
+        # name); the cache keeps the step alive, so its id cannot be reused.
+        self.key = (step.name(), id(step), self.row, tuple(tuple(c.tolist()) for c in self.constants))
 
     def __repr__(self) -> str:
         return f"DeviceMechanism({self.device!r}, output={self.name!r})"
@@ -187,8 +189,9 @@ class DeviceMechanism:
             if ca.depends_on(yu[self.row], u):
                 raise InputError(f"device output row {self.row} depends on the same-instant voltage")
             _LOAD_CACHE[key] = (ca.Function("device_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"]),
-                                ca.Function("device_output", [x, th], [y0[self.row]], ["x", "theta"], ["y"]))
-        return _LOAD_CACHE[key]
+                                ca.Function("device_output", [x, th], [y0[self.row]], ["x", "theta"], ["y"]),
+                                self.step)
+        return _LOAD_CACHE[key][:2]
 
 
 def attach_mechanism(plant: IPMCPlant, mechanism: Mechanism) -> IPMCPlant:
