@@ -387,20 +387,28 @@ def _carry_size(n: int) -> int:
     return 3 * n + 13
 
 
-def _modes_trapezoid(m: list, y_qs0: list, y_qs1: list, h, omega, zeta) -> list:
-    """Trapezoidal step of y'' + 2 zeta omega y' + omega^2 y = omega^2 y_qs, per channel.
+def _mode_stage(y_known, w_known, y_qs, hg, omega, zeta):
+    """Implicit stage of y'' + 2 zeta omega y' + omega^2 y = omega^2 y_qs (closed form)."""
+    w = (w_known + hg * omega**2 * (y_qs - y_known)) / (1 + 2 * zeta * omega * hg + (hg * omega) ** 2)
+    return y_known + hg * w, w
 
-    The quasi-static input is known at both ends of the interval, so the beam is
-    evaluated once per sample; the rule is A-stable and keeps the light damping
-    of the first mode (no numerical damping).
+
+def _modes_sdirk(m: list, y_qs0: list, y_qs1: list, h, omega, zeta) -> list:
+    """SDIRK2 step of the first-mode filter of every channel.
+
+    The quasi-static input is interpolated linearly between its values at the
+    two sample instants, so the beam is walked once per sample; the scheme is
+    L-stable, so a mode much faster than the sampling (omega h >> 1) follows
+    its input instead of ringing as it would under the trapezoidal rule.
     """
+    hg = _GAMMA * h
+    w = (1 - _GAMMA) / _GAMMA
     out = []
-    a = h / 2
     for j in range(len(_MODE_CHANNELS)):
-        y0, w0 = m[2 * j], m[2 * j + 1]
-        acc0 = omega**2 * (y_qs0[j] - y0) - 2 * zeta * omega * w0
-        w1 = (w0 + a * (acc0 + omega**2 * (y_qs1[j] - y0 - a * w0))) / (1 + 2 * zeta * omega * a + (omega * a) ** 2)
-        out += [y0 + a * (w0 + w1), w1]
+        y0, v0 = m[2 * j], m[2 * j + 1]
+        y1, v1 = _mode_stage(y0, v0, y_qs0[j] + _GAMMA * (y_qs1[j] - y_qs0[j]), hg, omega, zeta)
+        y2, v2 = _mode_stage(y0 + w * (y1 - y0), v0 + w * (v1 - v0), y_qs1[j], hg, omega, zeta)
+        out += [y2, v2]
     return out
 
 
@@ -464,7 +472,7 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
     r2k = [r[k] + w * (r1[k] - r[k]) for k in range(n)]
     v2, r2, e2, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2] or e1, counts[2])
     kappa2, y_qs1 = _beam(v2, r2, seg, laser_at_tip)
-    m2 = _modes_trapezoid(m, y_qs0, y_qs1, dt, seg.omega_1, seg.zeta)
+    m2 = _modes_sdirk(m, y_qs0, y_qs1, dt, seg.omega_1, seg.zeta)
 
     diagnostics = [ca.fmax(upd0, ca.fmax(upd1, upd2)), eq.max_segment_angle(kappa2, seg)]
     carry_next = ca.vertcat(*v2, *r2, *m2, *e2, u, *y_qs1)

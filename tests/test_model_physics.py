@@ -236,3 +236,17 @@ def test_continuing_from_final_state_equals_one_run():
     np.testing.assert_allclose(np.concatenate((first.displacement, second.displacement)), whole.displacement,
                                rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(np.concatenate((first.current, second.current)), whole.current, rtol=1e-8, atol=1e-14)
+
+
+def test_fast_first_mode_follows_its_input_at_coarse_sampling():
+    # A 10 mm strip has its first mode near 100 Hz; sampled at 10 Hz the mode filter
+    # must follow the quasi-static deflection (L-stable), not ring from sample to sample.
+    geo = Geometry(10e-3, 5e-3, 0.2e-3)
+    model = IPMCModel(geo, n_segments=6)
+    t = np.arange(0, 30.0, 0.1)
+    coarse = model.simulate(t, np.ones_like(t))
+    fine_t = np.arange(0, 30.0, 1e-3)
+    fine = model.simulate(fine_t, np.ones_like(fine_t))
+    steps = np.sign(np.diff(coarse.displacement[3:]))
+    assert np.count_nonzero(np.diff(steps)) <= 1  # rises, then relaxes: no alternation
+    np.testing.assert_allclose(coarse.displacement[10:], fine.displacement[::100][10:], rtol=2e-3)
