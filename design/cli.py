@@ -47,9 +47,9 @@ def run(args: argparse.Namespace) -> int:
     data["spec"] = {"sources": spec.sources, "values": spec.to_dict()}
     import json
 
-    from .optimize import write_atomic
+    from ipmc_opt.fileio import write_text_atomic
 
-    write_atomic(out, json.dumps(data, indent=2) + "\n")
+    write_text_atomic(out, json.dumps(data, indent=2) + "\n")
     print(result)
     if not result.feasible:
         binding = [c for c in result.conflicting if c not in result.violated]

@@ -507,7 +507,7 @@ def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray
     ax2.set_aspect("equal")
     fig.tight_layout()
     if path is not None:
-        from .optimize import save_figure
+        from ipmc_opt.fileio import save_figure_atomic
 
-        save_figure(fig, path)
+        save_figure_atomic(fig, path)
     return fig

@@ -602,7 +602,7 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
     if path is not None:
-        from .optimize import save_figure
+        from ipmc_opt.fileio import save_figure_atomic
 
-        save_figure(fig, path)
+        save_figure_atomic(fig, path)
     return fig

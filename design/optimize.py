@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
@@ -34,6 +32,7 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt.errors import InputError
+from ipmc_opt.fileio import write_text_atomic
 
 #: Scaled slack below which a constraint counts as active.
 ACTIVE_TOL = 1e-6
@@ -314,7 +313,7 @@ class DesignResult:
         """JSON text; written atomically to ``path`` when given."""
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
         if path is not None:
-            write_atomic(Path(path), text + "\n")
+            write_text_atomic(path, text + "\n")
         return text
 
     def __str__(self) -> str:
@@ -595,29 +594,6 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
                                 evaluations=int(count[0]), seconds=float(seconds), message=str(res.message))
 
 
-# ---------------------------------------------------------------------------------
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and `os.replace`."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _default_mode() -> int:
-    # mkstemp creates 0600 files; give the result the mode an ordinary open() would.
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
 def _jsonable(obj):
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -632,17 +608,3 @@ def _jsonable(obj):
     return obj
 
 
-def save_figure(fig, path: str | Path) -> None:
-    """Save a matplotlib figure atomically (temporary file in the same folder, then `os.replace`)."""
-    path = Path(path)
-    suffix = path.suffix or ".png"
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

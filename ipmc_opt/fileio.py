@@ -197,3 +197,9 @@ def csv_table_text(columns: Mapping[str, np.ndarray], metadata: Iterable[tuple[s
     else:
         np.savetxt(buf, table, fmt=f"%.{int(precision)}g", delimiter=",")
     return buf.getvalue()
+
+
+def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> None:
+    """Save a matplotlib figure to ``path`` atomically; the format follows the extension (PNG default)."""
+    suffix = Path(path).suffix or ".png"
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix.lstrip(".")), suffix)

@@ -28,13 +28,13 @@ import importlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
 
 __all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary"]
@@ -303,16 +303,8 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
         extra.set_visible(False)
     fig.suptitle(f"{result.case}: J {result.criterion_initial:.3g} -> {result.criterion_final:.3g}", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        save_figure_atomic(fig, path, dpi=110)
     finally:
         plt.close(fig)
 
@@ -331,13 +323,4 @@ def write_json(data: dict, path: str | os.PathLike) -> None:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"--out {str(path)!r}: folder {str(folder)!r} does not exist")
-    text = json.dumps(_jsonable(data), indent=2)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, json.dumps(_jsonable(data), indent=2) + "\n")
