@@ -30,6 +30,7 @@ from ..controllers import PID
 from ..rig import DeviceMechanism, VirtualRig
 from . import CaseResult
 from ._scheduling import schedule_case
+from ._references import first_order_model, cosine_step
 
 DT = 0.02                 # sampling period [s] (50 Hz)
 LEVER_ARM = 4e-3          # lever arm r_j [m]: short, so the lever's sine makes the gain fall with phi
@@ -94,15 +95,12 @@ def step_reference(amplitude: float, seconds: float) -> np.ndarray:
     terms beyond 3 V at large amplitudes, and saturation breaks the IFT
     identities).
     """
-    t = np.arange(int(round(seconds / DT))) * DT
-    s = np.clip((t - 0.1) / RAMP, 0.0, 1.0)
-    return float(amplitude) * 0.5 * (1 - np.cos(np.pi * s))
+    return cosine_step(amplitude, 0.1, int(round(seconds / DT)), DT, RAMP)
 
 
 def reference_model(dt: float = DT, tau: float = TAU_D):
     """First-order desired loop (1 - a)/(z - a), a = exp(-dt/tau), powers of z."""
-    a = float(np.exp(-dt / tau))
-    return [1.0 - a], [1.0, -a]
+    return first_order_model(dt, tau)
 
 
 def run(size: str = "ci", seed: int = 0) -> CaseResult:

@@ -48,6 +48,7 @@ from ..criterion import criterion
 from ..ift import IFTTuner
 from ..rig import StaticLoad, VirtualRig
 from . import CaseResult, tuner_summary
+from ._references import first_order_model, cosine_step
 
 DT = 0.02                   # sampling period [s] (50 Hz)
 NOISE = 1e-4                # encoder noise [rad]
@@ -167,17 +168,12 @@ def _n(seconds):
 
 def step(height: float, at: float, seconds: float, ramp: float = 0.0) -> np.ndarray:
     """``height`` from time ``at`` [s] on (reached by a cosine ramp of ``ramp`` s), ``seconds`` long at `DT`."""
-    t = np.arange(_n(seconds)) * DT
-    if ramp <= 0:
-        return np.where(t >= at, float(height), 0.0)
-    s = np.clip((t - at) / ramp, 0.0, 1.0)
-    return float(height) * 0.5 * (1 - np.cos(np.pi * s))
+    return cosine_step(height, at, _n(seconds), DT, ramp)
 
 
 def reference_model(dt: float = DT, tau: float = TAU_D):
     """First-order desired set-point response, powers of z."""
-    a = float(np.exp(-dt / tau))
-    return [1.0 - a], [1.0, -a]
+    return first_order_model(dt, tau)
 
 
 def combined(seconds: float):

@@ -30,6 +30,7 @@ from ..ift import IFTTuner
 from ..plants import IPMCPlant
 from ..rig import VirtualRig
 from . import CaseResult, tuner_summary
+from ._references import first_order_model
 
 DT = 0.01            # sampling period [s] (100 Hz)
 NOISE = 2e-6         # laser noise [m]
@@ -76,8 +77,7 @@ def reference_model(dt: float = DT, tau: float = TAU_D) -> tuple[list, list]:
     (num, den)
         Powers of z.
     """
-    a = float(np.exp(-dt / tau))
-    return [1.0 - a], [1.0, -a]
+    return first_order_model(dt, tau)
 
 
 def make_rig(seed: int, segments: int = 8, noise_std: float = NOISE, **kwargs) -> VirtualRig:

@@ -31,6 +31,7 @@ from ..criterion import criterion
 from ..online import OnlineIFT, _Running
 from ..rig import StaticLoad, VirtualRig
 from . import CaseResult
+from ._references import first_order_model
 
 DT = 0.05                  # sampling period [s] (20 Hz)
 NOISE = 2e-6               # membrane deflection sensor noise [m]
@@ -121,8 +122,7 @@ def period_reference(frequency: float, amplitude: float, dt: float = DT) -> np.n
 
 def reference_model(dt: float = DT, tau: float = TAU_D):
     """First-order desired loop (1 - a)/(z - a), a = exp(-dt/tau), in powers of z."""
-    a = float(np.exp(-dt / tau))
-    return [1.0 - a], [1.0, -a]
+    return first_order_model(dt, tau)
 
 
 def _online(rig, r, seed, updates, start=START) -> OnlineIFT:

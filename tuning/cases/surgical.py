@@ -30,6 +30,7 @@ from ..rig import DeviceMechanism, VirtualRig
 from ..schedule import GainSchedule
 from . import CaseResult
 from ._scheduling import schedule_case
+from ._references import first_order_model, cosine_step
 
 DT = 0.01                   # sampling period [s] (100 Hz)
 NOISE = 2e-6                # force sensor noise [N]
@@ -125,15 +126,12 @@ class ToolModel:
 
 def force_reference(force: float, seconds: float) -> np.ndarray:
     """Smoothed step (cosine ramp from 0.1 s over `RAMP`) to ``force`` [N], ``seconds`` long."""
-    t = np.arange(int(round(seconds / DT))) * DT
-    s = np.clip((t - 0.1) / RAMP, 0.0, 1.0)
-    return float(force) * 0.5 * (1 - np.cos(np.pi * s))
+    return cosine_step(force, 0.1, int(round(seconds / DT)), DT, RAMP)
 
 
 def reference_model(dt: float = DT, tau: float = TAU_D):
     """First-order desired force response, powers of z."""
-    a = float(np.exp(-dt / tau))
-    return [1.0 - a], [1.0, -a]
+    return first_order_model(dt, tau)
 
 
 def run(size: str = "ci", seed: int = 0) -> CaseResult:
