@@ -21,7 +21,8 @@ For each: wall time, time until the cost first came within ``1e-6`` (relative)
 of the best cost any solver found ("time to optimum"), iterations, residual
 evaluations, final cost, and the ratio against scipy. ``--starts K`` adds a
 robustness run of LM and IPOPT from K random starts (log-uniform within a
-factor 3 of the reference): how many reach the best optimum, and their time.
+factor ``--spread`` of the reference, default 3): how many reach the best
+optimum, and their time.
 
 Run from the repository root: ``python benchmarks/identify.py [--starts 4]``.
 Graph construction is done once before timing (it is shared by all solvers).
@@ -116,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=str(ROOT / "examples" / "data"), help="folder with the example CSV files")
     ap.add_argument("--n-segments", type=int, default=10)
     ap.add_argument("--starts", type=int, default=0, help="random starts for the LM vs IPOPT robustness run")
+    ap.add_argument("--spread", type=float, default=3.0, help="random starts: log-parameters x/÷ up to this factor")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
 
@@ -166,13 +168,13 @@ def main(argv=None) -> int:
 
     if args.starts > 0:
         rng = np.random.default_rng(args.seed)
-        print(f"\nrobustness: {args.starts} random starts (each log-parameter x/÷ up to 3, beta uniform in [0, 0.5])")
+        print(f"\nrobustness: {args.starts} random starts (each log-parameter x/÷ up to {args.spread:g}, beta uniform in [0, 0.5])")
         lo, hi = bounds
         starts = []
         for _ in range(args.starts):
             z = z0.copy()
             for i, lg in enumerate(problem.coordinates.log):
-                z[i] = z0[i] + rng.uniform(-np.log(3), np.log(3)) if lg else rng.uniform(0.0, 0.5)
+                z[i] = z0[i] + rng.uniform(-np.log(args.spread), np.log(args.spread)) if lg else rng.uniform(0.0, 0.5)
             starts.append(np.clip(z, lo, hi))
         for label in ("lm", "ipopt"):
             rs = [run_engine(problem, label, z, bounds) for z in starts]

@@ -172,6 +172,10 @@ class IPMCIdentifier:
         as weights and refine once (feasible weighted least squares).
     noise_ratio_limit : float, optional
         See `refine_noise` (default 1.25).
+    misfit_warning : float, optional
+        Warn when the RMS residual of a channel exceeds this many noise
+        sigmas after the first fit (default 3): a local minimum or a model
+        error, which the refined weights would otherwise hide.
     random_state : int, optional
         Seed of the random starts.
     progress : bool, optional
@@ -206,7 +210,7 @@ class IPMCIdentifier:
                  sigma: Mapping | Sequence | None = None, multistart: int = 1, multistart_spread: float = 3.0,
                  n_jobs: int = 1, max_iterations: int = 60, tol: float = 1e-8, n_segments: int = 10,
                  search_factor: float = 100.0, identifiability_rtol: float = 1e-5, max_internal_stderr: float = 0.5,
-                 refine_noise: bool = True, noise_ratio_limit: float = 1.25, random_state: int | None = 0, progress: bool = False) -> None:
+                 refine_noise: bool = True, noise_ratio_limit: float = 1.25, misfit_warning: float = 3.0, random_state: int | None = 0, progress: bool = False) -> None:
         self.free = free
         self.fixed = fixed
         self.start = start
@@ -223,6 +227,7 @@ class IPMCIdentifier:
         self.max_internal_stderr = max_internal_stderr
         self.refine_noise = refine_noise
         self.noise_ratio_limit = noise_ratio_limit
+        self.misfit_warning = misfit_warning
         self.random_state = random_state
         self.progress = progress
 
@@ -288,8 +293,9 @@ class IPMCIdentifier:
             starts.append(np.clip(z, lo, hi))
         return starts
 
-    def _solve_starts(self, problem: ResidualProblem, experiments, params, free) -> tuple[LeastSquaresResult, list[dict]]:
-        bounds = problem.bounds(self.search_factor)
+    def _solve_starts(self, problem: ResidualProblem, experiments, params, free, start: Parameters) -> tuple[LeastSquaresResult, list[dict]]:
+        # The search box stays the one around the user's start, also for refits from an optimum.
+        bounds = problem.coordinates.bounds(start, self.search_factor)
         starts = self._starts(problem, bounds)
         results: list[LeastSquaresResult | None] = [None] * len(starts)
         bar = None
@@ -348,28 +354,35 @@ class IPMCIdentifier:
         self.sigma_used_ = self.sigma
         params = start
         total_iter, runs, starts_summary = 0, 0, []
-        refined = not (self.refine_noise and self.sigma is None)
+        refine = self.refine_noise and self.sigma is None
+        checked = False
 
         while True:
             problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
-            best, summary = self._solve_starts(problem, experiments, params, free)
+            best, summary = self._solve_starts(problem, experiments, params, free, start)
             total_iter += best.iterations
             runs += 1
             starts_summary = summary if not starts_summary else starts_summary
-            if not refined and math.isfinite(best.cost):
-                # Weights from what the model leaves unexplained; refine from the optimum only when
-                # they differ noticeably from the estimates (each solve costs Jacobians).
-                refined = True
+            if not checked and math.isfinite(best.cost):
+                checked = True
                 preds = problem.predictions(best.x)
                 rms = [{c: float(np.sqrt(np.mean((preds[i][c] - e.channels[c]) ** 2))) for c in b.channels}
                        for i, (e, b) in enumerate(zip(experiments, problem.blocks))]
-                ratios = [rms[i][c] / b.sigma[c] for i, b in enumerate(problem.blocks) for c in b.channels]
-                if max(ratios) > self.noise_ratio_limit or min(ratios) < 1 / self.noise_ratio_limit:
+                ratios = {(b.source, c): rms[i][c] / b.sigma[c] for i, b in enumerate(problem.blocks) for c in b.channels}
+                worst = max(ratios, key=ratios.get)
+                if ratios[worst] > self.misfit_warning:
+                    warnings.append(f"the model leaves {ratios[worst]:.3g} times the noise level unexplained in {worst[0]} "
+                                    f"({worst[1]}): a local minimum (try --multistart or --solver ipopt) or a model that "
+                                    f"does not describe these data; the intervals then understate the uncertainty")
+                # Weights from what the model leaves unexplained; refine from the optimum only when
+                # they differ noticeably from the estimates (each solve costs Jacobians).
+                vals = list(ratios.values())
+                if refine and (max(vals) > self.noise_ratio_limit or min(vals) < 1 / self.noise_ratio_limit):
                     self.sigma_used_ = [{c: max(rms[i][c], b.sigma[c] * 1e-3) for c in b.channels} for i, b in enumerate(problem.blocks)]
                     params = problem.parameters_at(best.x)
                     problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
-                    best = solve(problem, self.solver, problem.x0(), problem.bounds(self.search_factor),
-                                  int(self.max_iterations), float(self.tol))
+                    best = solve(problem, self.solver, problem.x0(), problem.coordinates.bounds(start, self.search_factor),
+                                 int(self.max_iterations), float(self.tol))
                     total_iter += best.iterations
                     runs += 1
             if not (math.isfinite(best.cost) and np.all(np.isfinite(best.jacobian))):

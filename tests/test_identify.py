@@ -225,3 +225,13 @@ def test_poorly_determined_parameter_is_held_with_a_warning():
     lo, hi = loose.ci95_["tau"]
     value = loose.params_["tau"]
     assert hi - value > value - lo > 0
+
+
+def test_misfit_is_reported_before_the_weights_absorb_it():
+    # Data with back-relaxation (beta = 0.25) fitted with beta held at 0: the model cannot follow.
+    t, v = _step(300)
+    exps = [_experiment(GEOM_A, t, v, ("displacement_m",), noise=NOISE, seed=14)]
+    est = IPMCIdentifier(free=["alpha_0"], start=TRUE, fixed={"beta": 0.0}, n_segments=NSEG).fit(exps)
+    assert any("times the noise level" in w and "x.csv" in w for w in est.result_.warnings)
+    good = IPMCIdentifier(free=["alpha_0"], start=TRUE.replace(alpha_0=0.12), n_segments=NSEG).fit(exps)
+    assert not any("noise level" in w for w in good.result_.warnings)
