@@ -31,14 +31,13 @@ and then::
 from __future__ import annotations
 
 import argparse
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 import ipmc_opt
 from identification.data import Experiment, write_csv
+from ipmc_opt.fileio import write_json_atomic
 
 #: Generating ("true") parameter values [SI]; reference values in the comments.
 TRUE_VALUES = {
@@ -162,9 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         "parameters": {n: {"value": float(true_parameters()[n]), "unit": true_parameters().entries[n].unit}
                        for n in ipmc_opt.PARAM_NAMES},
     }
-    tmp = out / "TRUE_PARAMETERS.json.tmp"
-    tmp.write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, out / "TRUE_PARAMETERS.json")
+    write_json_atomic(out / "TRUE_PARAMETERS.json", truth)
     print(f"wrote {out / 'TRUE_PARAMETERS.json'}")
     return 0
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -195,7 +194,9 @@ def identify_main(args: argparse.Namespace) -> int:
 def validate_main(args: argparse.Namespace) -> int:
     """Handler of ``ipmc validate``; returns the exit status (0, or 1 above ``--max-nrmse``)."""
     from .fit import predict, validate
-    from .report import plot_fit, write_json_atomic
+    from ipmc_opt.fileio import write_text_atomic
+
+    from .report import plot_fit
 
     _check_output(args.out, args.force, "--out")
     _check_plot(args.plot)
@@ -212,7 +213,7 @@ def validate_main(args: argparse.Namespace) -> int:
         print(f"{f}: " + ", ".join(f"{c} NRMSE {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
         worst = max([worst] + [d["nrmse"] for d in ch.values()])
     if args.out:
-        write_json_atomic(args.out, json.dumps({"result": str(args.result), "n_segments": n_segments, "fit": table}, indent=2) + "\n")
+        write_text_atomic(args.out, json.dumps({"result": str(args.result), "n_segments": n_segments, "fit": table}, indent=2) + "\n")
     if args.plot:
         plot_fit(experiments, predict(params, experiments, n_segments=n_segments), args.plot, title="ipmc validate")
     if args.max_nrmse is not None and worst > args.max_nrmse:

@@ -17,16 +17,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt import InputError, Parameters
+from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 
-__all__ = ["ParameterEstimate", "IdentificationResult", "write_json_atomic", "plot_fit"]
+__all__ = ["ParameterEstimate", "IdentificationResult", "plot_fit"]
 
 
 @dataclass
@@ -133,7 +132,7 @@ class IdentificationResult:
         """JSON text of `to_dict`; written atomically to ``path`` when given."""
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
         if path is not None:
-            write_json_atomic(path, text)
+            write_text_atomic(path, text)
         return text
 
     def __str__(self) -> str:
@@ -178,34 +177,6 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return _jsonable(obj.tolist())
     return obj
-
-
-def write_json_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``.
-
-    Parameters
-    ----------
-    path : str or path-like
-        Target file; either the old content or the complete new one exists at
-        any moment.
-    text : str
-        File content (UTF-8).
-    """
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 _LABELS = {"current_A": ("current", 1e3, "mA"), "displacement_m": ("displacement", 1e3, "mm"), "force_N": ("force", 1e3, "mN")}
@@ -261,18 +232,7 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    suffix = path.suffix or ".png"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+        save_figure_atomic(fig, path, dpi=110)
     finally:
         plt.close(fig)
