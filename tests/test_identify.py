@@ -235,3 +235,19 @@ def test_misfit_is_reported_before_the_weights_absorb_it():
     assert any("times the noise level" in w and "x.csv" in w for w in est.result_.warnings)
     good = IPMCIdentifier(free=["alpha_0"], start=TRUE.replace(alpha_0=0.12), n_segments=NSEG).fit(exps)
     assert not any("noise level" in w for w in good.result_.warnings)
+
+
+@pytest.mark.slow
+def test_interval_coverage_over_noise_realisations():
+    # The 95 % intervals are honest when they cover the truth ~95 % of the time over repeated noise.
+    t, v = _step(200)
+    free = ["c_A", "r_c", "alpha_0", "zeta"]
+    start = TRUE.replace(c_A=33.0, r_c=27.0, alpha_0=0.12, zeta=0.1)
+    hits = []
+    for seed in range(20):
+        exps = [_experiment(GEOM_A, t, v, ("current_A", "displacement_m"), noise=NOISE, seed=100 + seed),
+                _experiment(GEOM_B, t, 1.5 * np.sin(7 * t), ("current_A", "displacement_m"), noise=NOISE, seed=200 + seed)]
+        est = IPMCIdentifier(free=free, start=start, n_segments=NSEG).fit(exps)
+        assert est.result_.converged
+        hits += [est.ci95_[n][0] <= TRUE[n] <= est.ci95_[n][1] for n in free]
+    assert np.mean(hits) >= 0.85, np.mean(hits)
