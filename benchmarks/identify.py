@@ -152,17 +152,20 @@ def main(argv=None) -> int:
     target = best * (1 + 1e-6)
     scipy_run = runs[-1]  # the strongest baseline: finite differences on the same well-scaled coordinates
     print(f"\nbest cost {best:.8g}; 'to optimum' = first evaluation with cost <= {target:.8g}")
-    print("speed-up = time to optimum of 'scipy FD, internal coords' / own time to optimum")
-    print(f"{'solver':<34} {'status':<16} {'iter':>5} {'nfev':>5} {'final cost':>14} {'seconds':>8} {'to opt s':>9} {'speed-up vs scipy':>18}")
-    for r in runs:
-        t_opt = r["tracker"].time_to(target)
-        s_opt = scipy_run["tracker"].time_to(target)
+    print("speed-up = baseline's time to optimum / own time to optimum (total times if one never got there)")
+    phys_run = runs[2]
+    print(f"{'solver':<34} {'status':<16} {'iter':>5} {'nfev':>5} {'final cost':>14} {'seconds':>8} {'to opt s':>9} "
+          f"{'vs scipy internal':>18} {'vs scipy physical':>18}")
+
+    def ratio(base, r):
+        t_opt, s_opt = r["tracker"].time_to(target), base["tracker"].time_to(target)
         if np.isfinite(t_opt) and np.isfinite(s_opt):
-            ratio = f"{s_opt / t_opt:.1f}x (to opt)"
-        else:
-            ratio = f"{scipy_run['seconds'] / r['seconds']:.1f}x (total)"
+            return f"{s_opt / t_opt:.2f}x"
+        return f"{base['seconds'] / r['seconds']:.2f}x (total)"
+
+    for r in runs:
         print(f"{r['name']:<34} {r['status']:<16} {r['iterations']:>5} {r['nfev']:>5} {r['cost']:>14.8g} {r['seconds']:>8.2f} "
-              f"{t_opt:>9.2f} {ratio:>18}")
+              f"{r['tracker'].time_to(target):>9.2f} {ratio(scipy_run, r):>18} {ratio(phys_run, r):>18}")
     worst = max(abs(a - b) for a, b in zip(runs[0]["x"], scipy_run["x"]))
     print(f"largest difference LM vs scipy in internal coordinates: {worst:.3g}")
 
