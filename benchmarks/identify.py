@@ -20,9 +20,10 @@ in one run:
 For each: wall time, time until the cost first came within ``1e-6`` (relative)
 of the best cost any solver found ("time to optimum"), iterations, residual
 evaluations, final cost, and the ratio against scipy. ``--starts K`` adds a
-robustness run of LM and IPOPT from K random starts (log-uniform within a
-factor ``--spread`` of the reference, default 3): how many reach the best
-optimum, and their time.
+robustness run of LM, IPOPT and scipy-FD from K random starts (log-uniform within a
+factor ``--spread`` of the reference, default 3), with scipy's finite
+differences from the same starts: how many reach the best optimum, and their
+time.
 
 Run from the repository root: ``python benchmarks/identify.py [--starts 4]``.
 Graph construction is done once before timing (it is shared by all solvers).
@@ -179,12 +180,15 @@ def main(argv=None) -> int:
             for i, lg in enumerate(problem.coordinates.log):
                 z[i] = z0[i] + rng.uniform(-np.log(args.spread), np.log(args.spread)) if lg else rng.uniform(0.0, 0.5)
             starts.append(np.clip(z, lo, hi))
-        for label in ("lm", "ipopt"):
-            rs = [run_engine(problem, label, z, bounds) for z in starts]
+        for label in ("lm", "ipopt", "scipy-fd"):
+            if label == "scipy-fd":
+                rs = [run_scipy(problem, z, bounds) for z in starts]
+            else:
+                rs = [run_engine(problem, label, z, bounds) for z in starts]
             ok = [r for r in rs if r["cost"] <= target]
             print(f"{label:<9} reached the optimum from {len(ok)}/{len(rs)} starts; time mean {np.mean([r['seconds'] for r in rs]):.2f} s, "
                   f"iterations mean {np.mean([r['iterations'] for r in rs]):.1f}; final costs "
-                  + ", ".join(f"{r['cost']:.6g}" for r in rs))
+                  + ", ".join(f"{r['cost']:.6g}" for r in rs), flush=True)
     return 0
 
 

@@ -57,7 +57,7 @@ TRUE_VALUES = {
 }
 #: Sensor noise standard deviations [SI].
 NOISE = {"current_A": 0.2e-3, "displacement_m": 1.5e-6, "force_N": 0.1e-3}
-#: Model segments used to simulate (the default of `identification.IPMCIdentifier`).
+#: Model segments used to simulate (the default of `identification.fit.IPMCIdentifier`).
 N_SEGMENTS = 10
 #: Sampling step [s] (100 Hz).
 DT = 0.01

@@ -181,3 +181,19 @@ def test_validate_bad_result_file_exits_2(data_files, tmp_path, capsys):
     bad.write_text("{not json")
     status, _, err = run(["validate", bad, held], capsys)
     assert status == 2 and "r.json" in err and "line" in err
+
+
+def test_hdf5_and_mat_files_give_the_csv_result(data_files, tmp_path, capsys):
+    from identification.data import read_experiment, write_hdf5, write_mat
+
+    path, _ = data_files
+    exp = read_experiment(path)
+    write_hdf5(exp, tmp_path / "step.h5")
+    write_mat(exp, tmp_path / "step.mat")
+    values = []
+    for f in (path, tmp_path / "step.h5", tmp_path / "step.mat"):
+        out = tmp_path / f"{f.suffix[1:]}.json"
+        status, _, err = run(["identify", f, "--out", out] + FAST, capsys)
+        assert status == 0, err
+        values.append(json.loads(out.read_text())["parameters"]["c_A"]["value"])
+    assert values[1] == pytest.approx(values[0], rel=1e-12) and values[2] == pytest.approx(values[0], rel=1e-12)
