@@ -72,6 +72,11 @@ def estimate_noise_sigma(y: np.ndarray, order: int = 3) -> float:
     float
         Estimated sigma, in the unit of ``y``; never zero (a noise-free record
         gets a floor of ``1e-9`` times its range so weights stay finite).
+
+    Raises
+    ------
+    ipmc_opt.InputError
+        Too short or constant record.
     """
     y = np.asarray(y, dtype=float).ravel()
     if y.size < order + 2:
@@ -82,8 +87,9 @@ def estimate_noise_sigma(y: np.ndarray, order: int = 3) -> float:
 
     sigma = 1.4826 * mad / np.sqrt(comb(2 * order, order))
     span = float(np.ptp(y))
-    floor = 1e-9 * span if span > 0 else 1e-300
-    return max(sigma, floor)
+    if span == 0:
+        raise InputError("the record is constant, so its noise cannot be estimated; give the noise sigma explicitly (--sigma)")
+    return max(sigma, 1e-9 * span)
 
 
 def nrmse(model: np.ndarray, data: np.ndarray) -> float:
@@ -349,7 +355,10 @@ class ResidualProblem:
                     raise InputError(f"noise sigma given for unknown channel {unknown[0]!r}; known: {', '.join(CHANNEL_ROWS)}")
                 given = spec.get(channel)
         if given is None:
-            return estimate_noise_sigma(y)
+            try:
+                return estimate_noise_sigma(y)
+            except InputError as exc:
+                raise InputError(f"{self.experiments[index].source or 'experiment'}: channel {channel}: {exc}") from None
         s = float(given)
         if not (np.isfinite(s) and s > 0):
             raise InputError(f"noise sigma for {channel} = {given!r} must be finite and > 0 (in {CHANNEL_UNITS.get(channel, 'SI')})")

@@ -72,8 +72,14 @@ def test_noise_estimate_recovers_white_noise_on_a_smooth_signal():
     t = np.arange(2000) * 0.01
     y = 1e-3 * np.sin(2 * np.pi * 0.5 * t) + 2e-3 * (t > 5) + 1.5e-6 * rng.standard_normal(t.size)
     assert estimate_noise_sigma(y) == pytest.approx(1.5e-6, rel=0.1)
-    with pytest.raises(ipmc_opt.InputError):
+    with pytest.raises(ipmc_opt.InputError, match="too short"):
         estimate_noise_sigma(np.zeros(3))
+    with pytest.raises(ipmc_opt.InputError, match="constant"):
+        estimate_noise_sigma(np.zeros(100))
+    t, v = _step(50)
+    flat = Experiment(GEOM_A, t, v, {"force_N": np.zeros(50)}, source="flat.csv")
+    with pytest.raises(ipmc_opt.InputError, match="flat.csv: channel force_N.*--sigma"):
+        ResidualProblem([flat], TRUE, ["c_A"], n_segments=NSEG)
 
 
 def test_nrmse_definition():
