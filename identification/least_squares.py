@@ -515,9 +515,11 @@ def solve_ipopt_gauss_newton(
     rs = stats.get("return_status", "")
     active = np.where(xs <= lo, -1, np.where(xs >= hi, 1, 0))
     optimality = _cosine_optimality(J, r, active == 0)
-    # IPOPT stops with a too-small search direction when it sits at the optimum to machine
-    # precision and cannot reach its own tol: a stationary point by the gradient test counts.
-    stalled_at_optimum = rs == "Search_Direction_Becomes_Too_Small" and optimality <= 1e-6
+    # IPOPT stops with a too-small search direction, or runs out of iterations taking steps of
+    # 1e-14, when it sits at the optimum and rounding in the objective keeps its absolute dual
+    # infeasibility above its own tol: a stationary point by the (scale-free) gradient test counts.
+    stalled_at_optimum = (rs in ("Search_Direction_Becomes_Too_Small", "Maximum_Iterations_Exceeded")
+                          and optimality <= 1e-6)
     if rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level") or stalled_at_optimum:
         status = "converged"
     elif rs == "Maximum_Iterations_Exceeded":
@@ -528,7 +530,8 @@ def solve_ipopt_gauss_newton(
     return LeastSquaresResult(
         x=xs, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(stats.get("iter_count", 0)), n_evaluations=nfev,
         n_jacobians=int(stats.get("n_call_nlp_grad_f", 0) or 0),
-        status=status, message=f"IPOPT: {rs}", success=status == "converged", seconds=time.perf_counter() - t_start,
+        status=status, message=f"IPOPT: {rs}" + (" (stationary by the gradient test)" if stalled_at_optimum else ""),
+        success=status == "converged", seconds=time.perf_counter() - t_start,
         optimality=optimality, active_mask=active, solver="ipopt-gn")
 
 

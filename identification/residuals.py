@@ -176,9 +176,9 @@ class InternalCoordinates:
 # Cached CasADi graphs
 # ---------------------------------------------------------------------------------
 @lru_cache(maxsize=None)
-def _model(n_segments: int) -> ipmc_opt.IPMCModel:
+def _model(n_segments: int, substeps: int = 1) -> ipmc_opt.IPMCModel:
     # The geometry of this instance is never used: every graph takes g as input.
-    return ipmc_opt.IPMCModel(ipmc_opt.Geometry.reference(), n_segments=n_segments)
+    return ipmc_opt.IPMCModel(ipmc_opt.Geometry.reference(), n_segments=n_segments, substeps=substeps)
 
 
 #: Measured channel -> name in ``ipmc_opt.OUTPUTS``.
@@ -203,7 +203,7 @@ _IN_NAMES = ["z", "p_fixed", "u", "g", "dt", "y_data", "w"]
 
 @lru_cache(maxsize=None)
 def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
-                      log_mask: tuple[bool, ...], laser_at_tip: bool = False) -> ca.Function:
+                      log_mask: tuple[bool, ...], laser_at_tip: bool = False, substeps: int = 1) -> ca.Function:
     """Cached CasADi residual ``(z, p_fixed, u, g, dt, y_data, w) -> (r, y_model)``.
 
     Parameters
@@ -221,6 +221,8 @@ def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     laser_at_tip : bool, optional
         The record's laser point is the tip (smaller graph); False is right
         for any laser position.
+    substeps : int, optional
+        Model integration steps per sample (`ipmc_opt.IPMCModel`).
 
     Returns
     -------
@@ -228,7 +230,7 @@ def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
         ``r = w * (y_model - y_data)`` (channel-major, length
         ``len(channels) N``) and the unweighted model outputs.
     """
-    model = _model(n_segments)
+    model = _model(n_segments, substeps)
     z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
     y, _ = model.simulator(n_samples, laser_at_tip=laser_at_tip)(u, p, g, dt, ca.DM.zeros(model.n_states))
@@ -239,7 +241,7 @@ def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
 
 @lru_cache(maxsize=None)
 def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
-                      log_mask: tuple[bool, ...], laser_at_tip: bool = False) -> ca.Function:
+                      log_mask: tuple[bool, ...], laser_at_tip: bool = False, substeps: int = 1) -> ca.Function:
     """Cached CasADi ``(z, p_fixed, u, g, dt, y_data, w) -> (r, dr/dz)``, exact.
 
     The parameter sensitivities come from the model's forward-sensitivity
@@ -247,7 +249,7 @@ def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     the internal coordinates (``dp/dz = p`` for log-scaled parameters) and the
     weights. Same arguments as `residual_function`.
     """
-    model = _model(n_segments)
+    model = _model(n_segments, substeps)
     nw = len(PARAM_NAMES)
     z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
@@ -282,6 +284,7 @@ class _Block:
     y_data: np.ndarray
     w: np.ndarray
     sigma: dict[str, float]
+    substeps: int = 1
 
 
 @dataclass
@@ -384,8 +387,12 @@ class ResidualProblem:
             ys.append(y)
             ws.append(np.full(N, 1.0 / s))
         g = exp.geometry
+        # Integration sub-steps per sample, chosen once from the start values: records
+        # sampled coarsely against the strip's first mode would otherwise bias rho_m and zeta.
+        substeps = _model(int(self.n_segments)).suggested_substeps(dt, self.params, g)
         return _Block(source=source, channels=chans, laser_at_tip=bool(g.laser_position == g.length), n_samples=N,
-                      u=u[None, :], g=exp.geometry.vector(), dt=dt, y_data=np.concatenate(ys), w=np.concatenate(ws), sigma=sig)
+                      u=u[None, :], g=exp.geometry.vector(), dt=dt, y_data=np.concatenate(ys), w=np.concatenate(ws), sigma=sig,
+                      substeps=substeps)
 
     # ---- keys and graphs ------------------------------------------------------------
     @property
@@ -394,7 +401,7 @@ class ResidualProblem:
         return tuple(PARAM_NAMES.index(n) for n in self.coordinates.names)
 
     def _key(self, b: _Block) -> tuple:
-        return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log, b.laser_at_tip)
+        return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log, b.laser_at_tip, b.substeps)
 
     def _args(self, b: _Block, z: np.ndarray, p_fixed: np.ndarray) -> list:
         return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w]

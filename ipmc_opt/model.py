@@ -26,7 +26,7 @@ import numpy as np
 from . import equations as eq
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
-from .errors import InputError
+from .errors import InputError, check_positive
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
@@ -105,10 +105,15 @@ class IPMCModel:
         Compile the per-sample step to machine code with the system C compiler
         (CasADi's JIT; about 1-2 s of compilation per graph, then several times
         faster than CasADi's virtual machine). Default False: no compiler needed.
+    substeps : int, optional
+        Integration steps per sampling interval, voltage held (default 1).
+        Use more when the record is sampled coarsely against the first mode:
+        the scheme's error grows with omega_1 dt / substeps (see
+        `suggested_substeps`).
     """
 
     def __init__(self, geometry: Geometry | None = None, n_segments: int = 20, newton_iterations: int = 2,
-                 jit: bool = False) -> None:
+                 jit: bool = False, substeps: int = 1) -> None:
         if geometry is None:
             geometry = Geometry.reference()
         if not isinstance(geometry, Geometry):
@@ -121,6 +126,9 @@ class IPMCModel:
         self.n = int(n_segments)
         self.newton_iterations = int(newton_iterations)
         self.jit = bool(jit)
+        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise InputError(f"substeps = {substeps!r} is out of range; it must be an integer >= 1")
+        self.substeps = int(substeps)
         self._sims: dict[tuple, ca.Function] = {}
 
     # ---- sizes -------------------------------------------------------------------
@@ -130,7 +138,25 @@ class IPMCModel:
         return 2 * self.n + 8
 
     def __repr__(self) -> str:
-        return f"IPMCModel({self.geometry!r}, n_segments={self.n})"
+        return f"IPMCModel({self.geometry!r}, n_segments={self.n}, substeps={self.substeps})"
+
+    def first_mode_frequency(self, params: Parameters | Mapping[str, float] | None = None,
+                             geometry: Geometry | None = None) -> float:
+        """First natural frequency omega_1 of the strip [rad/s]."""
+        p = as_parameter_vector(params)
+        return float(eq.unpack(p, (geometry or self.geometry).vector(), self.n).omega_1)
+
+    def suggested_substeps(self, dt: float, params: Parameters | Mapping[str, float] | None = None,
+                           geometry: Geometry | None = None, max_step: float = 0.2) -> int:
+        """Sub-steps per sample that keep omega_1 * dt / substeps <= ``max_step`` (at least 1).
+
+        At the default 0.2 the SDIRK2 scheme shifts the first-mode frequency by
+        well under 0.1 %; at a sampling of 7 samples per mode period (omega_1 dt
+        = 0.9) it is several per cent, which a fit would turn into a biased
+        density and damping.
+        """
+        dt = check_positive("dt", dt, "s")
+        return max(1, int(math.ceil(self.first_mode_frequency(params, geometry) * dt / max_step - 1e-9)))
 
     @property
     def carry_size(self) -> int:
@@ -160,7 +186,7 @@ class IPMCModel:
         for any laser position.
         """
         tip = bool(laser_at_tip)
-        return _step_function(self.n, self.newton_iterations, bool(segments), tip, self.jit)
+        return _step_function(self.n, self.newton_iterations, bool(segments), tip, self.jit, self.substeps)
 
     def initial_carry(self, x0: np.ndarray | None = None, params: Parameters | Mapping[str, float] | None = None,
                       geometry: Geometry | None = None) -> np.ndarray:
@@ -190,7 +216,7 @@ class IPMCModel:
         tip = bool(laser_at_tip)
         key = ("sim", int(n_samples), bool(segments), tip)
         if key not in self._sims:
-            self._sims[key] = _simulator(self.n, self.newton_iterations, key[1], key[2], tip, self.jit)
+            self._sims[key] = _simulator(self.n, self.newton_iterations, key[1], key[2], tip, self.jit, self.substeps)
         return self._sims[key]
 
     def sensitivity_function(self, n_samples: int, wrt: str = "p", outputs: Sequence[str] = ("displacement",),
@@ -213,7 +239,8 @@ class IPMCModel:
         key = ("sens", int(n_samples), wrt, tuple(outputs), tip)
         if key not in self._sims:
             self._sims[key] = _sensitivity_simulator(self.n, self.newton_iterations, int(n_samples), wrt,
-                                                     tuple(OUTPUTS.index(o) for o in outputs), tip, self.jit)
+                                                     tuple(OUTPUTS.index(o) for o in outputs), tip, self.jit,
+                                                     self.substeps)
         return self._sims[key]
 
     def sensitivity(self, n_samples: int, wrt: str = "p", output: str = "displacement") -> ca.Function:
@@ -429,13 +456,18 @@ def _beam(v: list, r: list, seg: eq.Segments, laser_at_tip: bool):
     return kappa, eq.quasi_static_outputs(kappa, seg, laser_at_tip)
 
 
-def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip: bool, e_fixed=None):
-    """Symbolic sampling interval: ``(carry_next, outputs, diagnostics, kappa, q, (e0, e1, e2))``.
+def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip: bool, e_fixed=None, substeps: int = 1):
+    """Symbolic sampling interval: ``(carry_next, outputs, diagnostics, kappa, q, e_solves)``.
 
-    With ``e_fixed = (e0, e1, e2)`` each node-voltage solve is one Newton step
-    from those values instead of the warm-started iteration. At converged
-    values this gives the same result, and because a Newton map has zero
-    derivative at its root, differentiating that single step (with
+    The interval is integrated in ``substeps`` equal SDIRK2 steps with the
+    voltage held (for records sampled coarsely against the first mode or the
+    charging time). ``e_solves`` lists the node voltages of every Newton
+    solve: the one at the sample instant, then two per sub-step.
+
+    With ``e_fixed`` (one vector per solve) each node-voltage solve is one
+    Newton step from those values instead of the warm-started iteration. At
+    converged values this gives the same result, and because a Newton map has
+    zero derivative at its root, differentiating that single step (with
     ``e_fixed`` held constant) gives the exact implicit-function derivative:
     the sensitivity pass uses this to skip the tangents of the iterations.
     """
@@ -444,49 +476,59 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
     seg = eq.unpack(p, g, n)
     x = [carry[i] for i in range(nx)]
     v, r, m = x[:n], x[n:2 * n], x[2 * n:]
-    y_qs0 = [carry[i] for i in range(lay["y_qs"].start, lay["y_qs"].stop)]
+    y_qs = [carry[i] for i in range(lay["y_qs"].start, lay["y_qs"].stop)]
+    n_solves = 1 + 2 * substeps
     if e_fixed is None:
         # Warm start: the last node voltages shifted by the voltage change, since right
         # after a jump the capacitors hold their charge and the nodes follow the drive.
         du = u - carry[lay["u"].start]
-        guesses = [[carry[lay["e"].start + i] + du for i in range(n)], None, None]
+        guesses = [[carry[lay["e"].start + i] + du for i in range(n)]] + [None] * (n_solves - 1)
         # Four extra Newton steps at the sample instant: this solve absorbs the input
-        # jumps and warm-starts both stages.
-        counts = [iterations + 4, iterations, iterations]
+        # jumps and warm-starts the stages.
+        counts = [iterations + 4] + [iterations] * (n_solves - 1)
     else:
-        guesses = [list(e_fixed[0]), list(e_fixed[1]), list(e_fixed[2])]
-        counts = [1, 1, 1]
+        guesses = [list(e) for e in e_fixed]
+        counts = [1] * n_solves
 
     # Outputs at the sample instant, with the new voltage applied (right limit).
-    e0, current, upd0 = eq.solve_circuit(u, seg.g_c, v, seg, guesses[0], counts[0])
+    e, current, update = eq.solve_circuit(u, seg.g_c, v, seg, guesses[0], counts[0])
+    solves = [e]
     q = [seg.c_A * vk for vk in v]
     kappa = eq.curvature(q, r, seg)
     outputs = [current, m[0], seg.length - m[2], m[4], m[6], eq.blocked_force(kappa, seg)]
 
-    # SDIRK2 (Alexander) for the circuit and relaxation over the interval, voltage held:
+    # SDIRK2 (Alexander) for the circuit and relaxation, voltage held:
     # k_i = (X_i - known_i)/(gamma h); the second stage is the new state (stiffly accurate).
-    hg = _GAMMA * dt
-    v1, r1, e1, upd1 = _stage(v, r, u, seg, hg, guesses[1] or e0, counts[1])
+    h = dt / substeps
+    hg = _GAMMA * h
     w = (1 - _GAMMA) / _GAMMA
-    v2k = [v[k] + w * (v1[k] - v[k]) for k in range(n)]
-    r2k = [r[k] + w * (r1[k] - r[k]) for k in range(n)]
-    v2, r2, e2, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2] or e1, counts[2])
-    kappa2, y_qs1 = _beam(v2, r2, seg, laser_at_tip)
-    m2 = _modes_sdirk(m, y_qs0, y_qs1, dt, seg.omega_1, seg.zeta)
+    for j in range(substeps):
+        v1, r1, e, upd1 = _stage(v, r, u, seg, hg, guesses[1 + 2 * j] or e, counts[1 + 2 * j])
+        v2k = [v[k] + w * (v1[k] - v[k]) for k in range(n)]
+        r2k = [r[k] + w * (r1[k] - r[k]) for k in range(n)]
+        solves.append(e)
+        v, r, e, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2 + 2 * j] or e, counts[2 + 2 * j])
+        solves.append(e)
+        kappa2, y_qs1 = _beam(v, r, seg, laser_at_tip)
+        m = _modes_sdirk(m, y_qs, y_qs1, h, seg.omega_1, seg.zeta)
+        y_qs = y_qs1
+        update = ca.fmax(update, ca.fmax(upd1, upd2))
 
-    diagnostics = [ca.fmax(upd0, ca.fmax(upd1, upd2)), eq.max_segment_angle(kappa2, seg)]
-    carry_next = ca.vertcat(*v2, *r2, *m2, *e2, u, *y_qs1)
-    return carry_next, outputs, diagnostics, kappa, q, (e0, e1, e2)
+    diagnostics = [update, eq.max_segment_angle(kappa2, seg)]
+    carry_next = ca.vertcat(*v, *r, *m, *e, u, *y_qs)
+    return carry_next, outputs, diagnostics, kappa, q, solves
 
 
 @lru_cache(maxsize=None)
-def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: bool = False) -> ca.Function:
+def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: bool = False,
+                   substeps: int = 1) -> ca.Function:
     carry = ca.SX.sym("carry", _carry_size(n))
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     dt = ca.SX.sym("dt")
-    carry_next, outputs, diagnostics, kappa, q, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip)
+    carry_next, outputs, diagnostics, kappa, q, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
+                                                                      substeps=substeps)
     y = outputs + diagnostics + (q + kappa if segments else [])
     return ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
                        ["carry", "u", "p", "g", "dt"], ["carry_next", "y"], _jit_options(jit))
@@ -512,8 +554,9 @@ def _initial_carry(n: int, laser_at_tip: bool) -> ca.Function:
                        ["x0", "p", "g"], ["carry"])
 
 
-def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: bool) -> ca.Function:
-    step = _step_function(n, iterations, segments, laser_at_tip, jit)
+def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: bool,
+               substeps: int = 1) -> ca.Function:
+    step = _step_function(n, iterations, segments, laser_at_tip, jit, substeps)
     nx = 2 * n + 8
     # CasADi's default base (10): base 100 evaluates no faster and takes ~10x longer to build.
     acc = step.mapaccum("ipmc_record", n_samples)
@@ -527,7 +570,7 @@ def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at
 
 
 def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, rows: tuple, laser_at_tip: bool,
-                           jit: bool) -> ca.Function:
+                           jit: bool, substeps: int = 1) -> ca.Function:
     nc = _carry_size(n)
     nw = len(PARAM_NAMES) if wrt == "p" else 5
     carry = ca.SX.sym("carry", nc)
@@ -539,12 +582,13 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
     w = p if wrt == "p" else g
 
     # Primal step with its full Newton iterations ...
-    carry_next, outputs, _, _, _, e_star = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip)
+    carry_next, outputs, _, _, _, e_star = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
+                                                             substeps=substeps)
     # ... and its tangent through single Newton steps from the converged node voltages,
     # which are constants of the tangent (see _step_expressions).
-    e_syms = [ca.SX.sym(f"e{i}", n) for i in range(3)]
+    e_syms = [ca.SX.sym(f"e{i}", n) for i in range(len(e_star))]
     t_next, t_out, _, _, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
-                                                  e_fixed=[[es[k] for k in range(n)] for es in e_syms])
+                                                  e_fixed=[[es[k] for k in range(n)] for es in e_syms], substeps=substeps)
     both = ca.vertcat(t_next, *[t_out[i] for i in rows])
     d_both = ca.jtimes(both, ca.vertcat(carry, w), ca.vertcat(S, ca.SX.eye(nw)))
     tangent = ca.Function("ipmc_tangent", [carry, S, u, p, g, dt, *e_syms], [d_both[:nc, :], d_both[nc:, :]])

@@ -19,7 +19,10 @@ NSEG = 4
 
 
 def _experiment(geometry, t, v, channels, params=TRUE, noise=None, seed=0, name="x.csv"):
-    res = ipmc_opt.IPMCModel(geometry, n_segments=NSEG).simulate(t, v, params)
+    # Same discretisation as the fit (its sub-steps follow the first mode): these tests check
+    # the estimator's statistics, so the data must be exactly what the fitted model can produce.
+    k = ipmc_opt.IPMCModel(geometry, n_segments=NSEG).suggested_substeps(t[1] - t[0], params, geometry)
+    res = ipmc_opt.IPMCModel(geometry, n_segments=NSEG, substeps=k).simulate(t, v, params)
     clean = {"current_A": res.current, "displacement_m": res.displacement, "force_N": res.blocked_force}
     rng = np.random.default_rng(seed)
     noise = noise or {}

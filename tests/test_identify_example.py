@@ -43,16 +43,18 @@ def test_example_set_is_as_documented():
 
 
 def test_example_data_match_the_current_model():
-    # Guards against stale files: the records must be the model's response to the true
-    # parameters plus noise of the documented size (rerun examples/make_example_data.py otherwise).
+    # Guards against stale files: the records must be the fine "true" model's response to the
+    # true parameters plus noise of the documented size (rerun examples/make_example_data.py otherwise).
     truth = _truth()
     params = ipmc_opt.Parameters.from_dict(truth)
     rows = {"current_A": "current", "displacement_m": "displacement", "force_N": "blocked_force"}
+    k = truth["substeps"]
     for f in _files() + sorted((DATA / "validation").glob("*.csv")):
         e = read_experiment(f)
-        res = ipmc_opt.IPMCModel(e.geometry, n_segments=truth["n_segments"]).simulate(e.t, e.voltage, params)
+        fine_t = e.t[0] + np.arange(e.t.size * k) * e.dt / k
+        res = ipmc_opt.IPMCModel(e.geometry, n_segments=truth["n_segments"]).simulate(fine_t, np.repeat(e.voltage, k), params)
         for c, y in e.channels.items():
-            ratio = np.std(y - getattr(res, rows[c])) / truth["noise_sigma"][c]
+            ratio = np.std(y - getattr(res, rows[c])[::k]) / truth["noise_sigma"][c]
             assert 0.85 < ratio < 1.15, (f.name, c, ratio)
 
 

@@ -123,3 +123,16 @@ def test_linear_frequency_response_gradient_wrt_length():
     fd = (float(f(0.03 + h)[0]) - float(f(0.03 - h)[0])) / (2 * h)
     assert grad == pytest.approx(fd, rel=1e-5)
     assert val > 0
+
+
+def test_sensitivities_with_substeps():
+    m = IPMCModel(GEO, n_segments=4, substeps=3)
+    t, v = T[:80], V[:80]
+    p, g = REF.vector(), GEO.vector()
+    y, dy = m.sensitivity_function(t.size, "p", ("current", "displacement"))(v[None, :], p, g, 2e-3, np.zeros(m.n_states))
+    sim = m.simulator(t.size)
+    rows = lambda w: np.asarray(sim(v[None, :], w, g, 2e-3, np.zeros(m.n_states))[0])[[0, 1]]
+    J_fd = central_difference(rows, p)
+    dy = np.asarray(dy)
+    for i in range(2):
+        assert_jacobian_close(dy[i * 13:(i + 1) * 13].T, J_fd[i], rtol=2e-6, x=p)

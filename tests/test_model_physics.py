@@ -250,3 +250,14 @@ def test_fast_first_mode_follows_its_input_at_coarse_sampling():
     steps = np.sign(np.diff(coarse.displacement[3:]))
     assert np.count_nonzero(np.diff(steps)) <= 1  # rises, then relaxes: no alternation
     np.testing.assert_allclose(coarse.displacement[10:], fine.displacement[::100][10:], rtol=2e-3)
+
+
+def test_substeps_converge_at_second_order():
+    # 100 Hz against a 11 Hz first mode: substeps recover the fine-step response.
+    t = np.arange(0, 2.0, 0.01)
+    v = np.where(t > 0.2, 1.0, 0.0)
+    fine = IPMCModel(GEO, n_segments=8).simulate(np.arange(0, 2.0, 0.0005), np.repeat(v, 20)).displacement[::20]
+    err = [nrmse(IPMCModel(GEO, n_segments=8, substeps=k).simulate(t, v).displacement, fine) for k in (1, 2, 4)]
+    assert err[0] > 5e-4  # one step per sample is visibly off at omega_1 dt = 0.7
+    assert 3.0 < err[0] / err[1] < 5.0 and 3.0 < err[1] / err[2] < 5.0, err
+    assert IPMCModel(GEO).suggested_substeps(0.01) == 4 and IPMCModel(GEO).suggested_substeps(1e-3) == 1
