@@ -38,6 +38,8 @@ DIAGNOSTICS = ("newton_update", "segment_angle")
 _MODE_CHANNELS = ("displacement", "tip_shortening", "tip_y", "tip_angle")
 #: SDIRK2 (Alexander): gamma = 1 - 1/sqrt(2).
 _GAMMA = 1.0 - 1.0 / math.sqrt(2.0)
+#: Indices of the parameters that act only after the circuit (coupling, relaxation, beam, mode).
+_MECHANICAL_PARAMETERS = tuple(PARAM_NAMES.index(k) for k in ("alpha_0", "beta", "tau", "E", "rho_m", "zeta"))
 #: Relative tolerance on sampling uniformity (as for measured files).
 UNIFORM_RTOL = 0.01
 
@@ -590,7 +592,18 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
     t_next, t_out, _, _, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
                                                   e_fixed=[[es[k] for k in range(n)] for es in e_syms], substeps=substeps)
     both = ca.vertcat(t_next, *[t_out[i] for i in rows])
-    d_both = ca.jtimes(both, ca.vertcat(carry, w), ca.vertcat(S, ca.SX.eye(nw)))
+    seed = S
+    if wrt == "p":
+        # The circuit (capacitor and node voltages, last input) does not depend on the
+        # mechanical parameters: zero seeds there let the forward pass skip the circuit
+        # for those directions instead of propagating exact zeros through it.
+        seed = ca.SX(S)
+        lay = _carry_layout(n)
+        circuit_rows = list(range(n)) + list(range(lay["e"].start, lay["u"].stop))
+        for j in _MECHANICAL_PARAMETERS:
+            for i in circuit_rows:
+                seed[i, j] = 0
+    d_both = ca.jtimes(both, ca.vertcat(carry, w), ca.vertcat(seed, ca.SX.eye(nw)))
     tangent = ca.Function("ipmc_tangent", [carry, S, u, p, g, dt, *e_syms], [d_both[:nc, :], d_both[nc:, :]])
     S_next, dy = tangent(carry, S, u, p, g, dt, *[ca.vertcat(*e) for e in e_star])
     y = ca.vertcat(*[outputs[i] for i in rows])
