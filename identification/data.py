@@ -441,8 +441,6 @@ def read_hdf5(path: str | os.PathLike) -> Experiment:
 
     source = os.fspath(path)
     _check_exists(Path(path), source)
-    if Path(path).stat().st_size == 0:
-        raise InputError(f"{source}: empty file")
     try:
         fh = h5py.File(path, "r")
     except OSError as exc:
@@ -453,12 +451,15 @@ def read_hdf5(path: str | os.PathLike) -> Experiment:
 
 
 def _check_exists(path: Path, source: str) -> None:
+    """Raise `InputError` unless ``path`` is an existing, readable, non-empty file."""
     if not path.exists():
         raise InputError(f"{source}: file does not exist")
     if path.is_dir():
         raise InputError(f"{source}: is a directory, not a data file")
     if not os.access(path, os.R_OK):
         raise InputError(f"{source}: unreadable file (permission denied)")
+    if path.stat().st_size == 0:
+        raise InputError(f"{source}: empty file")
 
 
 def _read_h5_group(fh, source: str, matlab: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -551,8 +552,6 @@ def read_mat(path: str | os.PathLike) -> Experiment:
 
     source = os.fspath(path)
     _check_exists(Path(path), source)
-    if Path(path).stat().st_size == 0:
-        raise InputError(f"{source}: empty file")
     if h5py.is_hdf5(path):
         with h5py.File(path, "r") as fh:
             raw, meta = _read_h5_group(fh, source, matlab=True)
