@@ -36,7 +36,7 @@ from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, _voltage_array, static_function
+from .strip import StripActuator, accumulated, _voltage_array, check_state, static_function
 
 #: Order of the mechanism vector ``m`` the finger's CasADi functions take.
 FINGER_FIELDS = ("lever_arm", "joint_stiffness", "joint_damping", "inertia", "finger_length", "tip_force")
@@ -259,21 +259,14 @@ class FingerJoint:
         """
         t, u, dt = check_time_and_input(t, voltage)
         self.check_step(dt)
-        x0 = self.initial_state() if x0 is None else np.asarray(x0, float).ravel()
-        if x0.shape != (self.n_states,):
-            raise InputError(f"x0 must have {self.n_states} entries, got shape {x0.shape}")
-        acc = _accumulated(self.step_function(), t.size)
+        x0 = check_state(x0, self.n_states)
+        acc = accumulated(self.step_function(), t.size)
         _, Y = acc(x0, u[None, :], self.m_vector, self.strip.p_vector, self.strip.g_vector, dt)
         Y = np.asarray(Y)
         return FingerResponse(t=t, voltage=u, angle=Y[0], angular_velocity=Y[1], contact_force=Y[2], current=Y[3])
 
 
 # ---------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def _accumulated(step: ca.Function, N: int) -> ca.Function:
-    return step.mapaccum(f"{step.name()}_acc", N)
-
-
 def _torque(phi, y_drive, k_b, m):
     r, k_j, _, _, l_f, F_tip = (m[i] for i in range(6))
     F = k_b * (y_drive - r * ca.sin(phi))

@@ -48,7 +48,7 @@ from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, _dynamic_step, _voltage_array, smooth_positive, static_function
+from .strip import StripActuator, accumulated, _dynamic_step, _voltage_array, check_state, smooth_positive, static_function
 
 #: Order of the mechanism vector ``m`` of the stepper's CasADi functions.
 STEPPER_FIELDS = ("wheel_radius", "n_teeth", "inertia", "damping", "load_torque", "pawl_stiffness",
@@ -398,10 +398,8 @@ class StepperMotor:
         t, _, dt = check_time_and_input(t, u[:, 0])
         self.check_step(dt)
         _voltage_array(u, "voltage")
-        x0 = self.initial_state() if x0 is None else np.asarray(x0, float).ravel()
-        if x0.shape != (self.n_states,):
-            raise InputError(f"x0 must have {self.n_states} entries, got shape {x0.shape}")
-        acc = _accumulated(self.step_function(), t.size)
+        x0 = check_state(x0, self.n_states)
+        acc = accumulated(self.step_function(), t.size)
         _, Y = acc(x0, u.T, self.m_vector, self.strip.p_vector, self.strip.g_vector, dt)
         Y = np.asarray(Y)
         return SteppingResponse(t=t, voltage=u, angle=Y[0], angular_velocity=Y[1], current=Y[2],
@@ -428,11 +426,6 @@ class StepperMotor:
 
 
 # ---------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def _accumulated(step: ca.Function, N: int) -> ca.Function:
-    return step.mapaccum(f"{step.name()}_acc", N)
-
-
 def _first_crossing(t: np.ndarray, y: np.ndarray, level: float, rising: bool) -> float:
     """First time y crosses ``level`` (upwards if rising), linearly interpolated; inf if never."""
     hit = np.flatnonzero(y >= level if rising else y <= level)

@@ -268,6 +268,44 @@ class StripActuator:
 # ---------------------------------------------------------------------------------
 # Graphs (cached per segment count; numbers are inputs)
 # ---------------------------------------------------------------------------------
+@lru_cache(maxsize=None)
+def accumulated(step: ca.Function, n_samples: int) -> ca.Function:
+    """``step`` repeated over ``n_samples`` samples with ``mapaccum``, built once per (step, N).
+
+    Parameters
+    ----------
+    step : casadi.Function
+        Plant step whose first input and output are the carried state.
+    n_samples : int
+        Record length.
+
+    Returns
+    -------
+    casadi.Function
+    """
+    return step.mapaccum(f"{step.name()}_acc", n_samples)
+
+
+def check_state(x0, n_states: int) -> np.ndarray:
+    """``x0`` as a flat float array of ``n_states`` entries (None: rest, all zero).
+
+    Parameters
+    ----------
+    x0 : array_like or None
+        Initial plant state.
+    n_states : int
+        Expected length.
+
+    Returns
+    -------
+    ndarray
+    """
+    x0 = np.zeros(n_states) if x0 is None else np.asarray(x0, float).ravel()
+    if x0.shape != (n_states,):
+        raise InputError(f"x0 must have {n_states} entries, got shape {x0.shape}")
+    return x0
+
+
 def _voltage_array(voltage, name: str) -> np.ndarray:
     try:
         v = np.asarray(voltage, dtype=float)

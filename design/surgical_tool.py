@@ -45,7 +45,7 @@ from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, _dynamic_step
+from .strip import StripActuator, accumulated, _dynamic_step, check_state
 
 #: Order of the tissue vector of the CasADi functions.
 TISSUE_FIELDS = ("k_0", "k_2", "cut_force", "cut_force_per_depth")
@@ -334,8 +334,8 @@ class SurgicalTool:
         """
         t, u, dt = check_time_and_input(t, voltage)
         self.check_step(dt)
-        x0 = self._x0(x0)
-        acc = _accumulated(self.step_function(), t.size)
+        x0 = check_state(x0, self.n_states)
+        acc = accumulated(self.step_function(), t.size)
         _, Y = acc(x0, u[None, :], self.tissue.vector(), self.tool_vector, self.strip.p_vector, self.strip.g_vector, dt)
         Y = np.asarray(Y)
         meas = Y[0] + self._noise(t.size, rng)
@@ -399,7 +399,7 @@ class SurgicalTool:
         kp = np.broadcast_to(np.asarray(kp, float), r.shape)
         ki = np.broadcast_to(np.asarray(ki, float), r.shape)
         noise = self._noise(t.size, rng)
-        Y, _ = self.closed_loop_function(t.size)(self._x0(x0), r[None, :], kp[None, :], ki[None, :], noise[None, :],
+        Y, _ = self.closed_loop_function(t.size)(check_state(x0, self.n_states), r[None, :], kp[None, :], ki[None, :], noise[None, :],
                                                  self.tissue.vector(), self.tool_vector, self.strip.p_vector,
                                                  self.strip.g_vector, dt, vmax)
         Y = np.asarray(Y)
@@ -407,12 +407,6 @@ class SurgicalTool:
                                cut_depth=Y[3], reference=r)
 
     # ---- helpers ---------------------------------------------------------------------
-    def _x0(self, x0):
-        x0 = self.initial_state() if x0 is None else np.asarray(x0, float).ravel()
-        if x0.shape != (self.n_states,):
-            raise InputError(f"x0 must have {self.n_states} entries, got shape {x0.shape}")
-        return x0
-
     def _noise(self, n: int, rng) -> np.ndarray:
         if self.gauge.noise_std == 0:
             return np.zeros(n)
@@ -421,11 +415,6 @@ class SurgicalTool:
 
 
 # ---------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def _accumulated(step: ca.Function, N: int) -> ca.Function:
-    return step.mapaccum(f"{step.name()}_acc", N)
-
-
 def _tissue(z, z_c, tis):
     """Cut update and contact force: (z_c_new, F) for blade depth z and previous cut depth z_c."""
     k_0, k_2, F_c, f_d = (tis[i] for i in range(4))
