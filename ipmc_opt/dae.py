@@ -15,6 +15,7 @@ import casadi as ca
 
 from . import equations as eq
 from .parameters import PARAM_NAMES
+from .statics import steady_expressions
 
 #: Output rows of `dae_function` (same meaning as the simulator's).
 DAE_OUTPUTS = ("current", "displacement", "tip_x", "tip_y", "tip_angle", "blocked_force")
@@ -63,11 +64,10 @@ def dae_function(n: int) -> ca.Function:
 def steady_point(n: int, V, p, g):
     """Consistent (x, z) of the DAE at the DC steady state for voltage V (CasADi expressions)."""
     seg = eq.unpack(p, g, n)
-    zeros = [0] * n
-    e, _, _ = eq.solve_circuit(V, 0, zeros, seg, zeros, 16)
-    q = [seg.c_A * ek for ek in e]
-    kappa = eq.curvature(q, q, seg)
-    y_qs = eq.quasi_static_outputs(kappa, seg)
+    ss = steady_expressions(V, p, g, n)
+    q = [ss["charge"][k] for k in range(n)]
+    e = [qk / seg.c_A for qk in q]  # no charging current: capacitor voltage = node voltage
+    y_qs = [ss["displacement"], seg.length - ss["tip_x"], ss["tip_y"], ss["tip_angle"]]
     modes = []
     for yq in y_qs:
         modes += [yq, 0]
