@@ -72,8 +72,8 @@ def waveform(kind: str, amplitude: float, frequency: float, duration: float, rat
         if kind == "sine":
             v = np.where(on, amplitude * np.sin(phase), 0.0)
         elif kind == "square":
-            v = np.where(on, amplitude * np.where(np.sin(phase) >= 0, 1.0, -1.0), 0.0)
-            v[on & (np.mod(frequency * (t - delay), 1.0) < 1e-12)] = amplitude
+            # from the fractional phase, so each switching instant takes the new level exactly
+            v = np.where(on, amplitude * np.where(np.mod(frequency * (t - delay), 1.0) < 0.5, 1.0, -1.0), 0.0)
         else:
             raise InputError(f"waveform {kind!r}; choose one of {', '.join(WAVEFORMS[:-1])}")
     return t, v + offset
