@@ -290,6 +290,21 @@ class _PlantBase:
         lim = self.input_limit
         return u if lim is None else min(max(u, -lim), lim)
 
+    def is_closed_loop_stable(self, controller: Controller) -> bool:
+        """True when every pole of ``closed_loop_poles`` lies strictly inside the unit circle.
+
+        For the IPMC plants the poles are those of the sampled loop linearised at rest.
+
+        Parameters
+        ----------
+        controller : Controller
+
+        Returns
+        -------
+        bool
+        """
+        return bool(np.all(np.abs(self.closed_loop_poles(controller)) < 1.0))
+
 
 class DiscretePlant(_PlantBase):
     """Linear discrete plant ``y = G(q) u + v`` (scipy.signal.dlti conventions).
@@ -385,19 +400,6 @@ class DiscretePlant(_PlantBase):
         ny, dc = q_from_z(*controller.minimal_transfer_function(), name="controller")
         char = q_add(q_mul(self.a, dc), q_mul(self.b, ny))
         return q_roots(char)
-
-    def is_closed_loop_stable(self, controller: Controller) -> bool:
-        """True when every closed-loop pole lies strictly inside the unit circle.
-
-        Parameters
-        ----------
-        controller : Controller
-
-        Returns
-        -------
-        bool
-        """
-        return bool(np.all(np.abs(self.closed_loop_poles(controller)) < 1.0))
 
     def closed_loop_model(self) -> PlantModel:
         """The plant as CasADi step/output functions (state: past u and past y)."""
@@ -625,19 +627,6 @@ class IPMCPlant(_PlantBase):
         top = np.hstack([A - B @ (Dc @ C), B @ Cc])
         bot = np.hstack([-Bc @ C, Ac])
         return np.linalg.eigvals(np.vstack([top, bot]))
-
-    def is_closed_loop_stable(self, controller: Controller) -> bool:
-        """True when the linearised sampled loop is stable (all poles inside the unit circle).
-
-        Parameters
-        ----------
-        controller : Controller
-
-        Returns
-        -------
-        bool
-        """
-        return bool(np.all(np.abs(self.closed_loop_poles(controller)) < 1.0))
 
 
 _LIN_CACHE: dict = {}
