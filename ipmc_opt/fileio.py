@@ -12,14 +12,17 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
+import stat
 import tempfile
+import weakref
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NumericalError, parse_number
 
 #: Canonical (SI) column name of each quantity.
 COLUMNS = {"time": "time_s", "voltage": "voltage_V", "current": "current_A", "displacement": "displacement_m", "force": "force_N"}
@@ -93,6 +96,9 @@ def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             quantity, _, factor = parse_column(name)
         except InputError as exc:
             raise InputError(f"{path}, line {header_line}: {exc}") from None
+        if quantity in found:
+            raise InputError(f"{path}, line {header_line}: columns {names[found[quantity][0]]!r} and {name!r} are both "
+                             f"{quantity}; keep one")
         found[quantity] = (j, factor)
     for need in ("time", "voltage"):
         if need not in found:
@@ -103,11 +109,10 @@ def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         cells = ln.split(",")
         if len(cells) != len(names):
             raise InputError(f"{path}, line {line_no}: {len(cells)} values for {len(names)} columns")
-        try:
-            t.append(float(cells[found["time"][0]]) * found["time"][1])
-            v.append(float(cells[found["voltage"][0]]) * found["voltage"][1])
-        except ValueError:
-            raise InputError(f"{path}, line {line_no}: non-numeric value in {ln.strip()!r}") from None
+        where = f"{path}, line {line_no}"
+        j_t, j_v = found["time"][0], found["voltage"][0]
+        t.append(parse_number(cells[j_t], names[j_t], where) * found["time"][1])
+        v.append(parse_number(cells[j_v], names[j_v], where) * found["voltage"][1])
     if len(t) < 2:
         raise InputError(f"{path}: needs at least 2 samples, found {len(t)}")
     return np.array(t), np.array(v)
@@ -127,10 +132,11 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: 
     os.close(fd)
     try:
         write(tmp)
-        # mkstemp creates the file private (0600); give it the mode a plain open() would.
+        # mkstemp creates the file private (0600); keep the mode of a file being replaced,
+        # else give it the mode a plain open() would.
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, stat.S_IMODE(os.stat(target).st_mode) if target.is_file() else 0o666 & ~umask)
         os.replace(tmp, target)
     except BaseException:
         try:
@@ -153,8 +159,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
-    """Write ``data`` as indented JSON to ``path`` atomically."""
-    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+    """Write ``data`` as indented strict JSON (`json_text`) to ``path`` atomically."""
+    write_text_atomic(path, json_text(data))
 
 
 def one_line(value: Any) -> str:
@@ -203,3 +209,405 @@ def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Non
     """Save a matplotlib figure to ``path`` atomically; the format follows the extension (PNG default)."""
     suffix = Path(path).suffix or ".png"
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix.lstrip(".")), suffix)
+
+
+# ----------------------------------------------------------------------------------
+# Strict JSON: one converter and one writer for every result file
+# ----------------------------------------------------------------------------------
+def jsonable(value: Any, path: str = "result") -> Any:
+    """``value`` as plain JSON data (dict, list, str, int, float, bool, None), refusing non-finite numbers.
+
+    NumPy arrays and scalars become lists and Python numbers, tuples and sets
+    lists, paths strings, and objects with a ``to_dict()`` method their dict.
+
+    Parameters
+    ----------
+    value : object
+        The data.
+    path : str
+        Name of ``value`` in messages; nested keys are appended (``result.fit.nrmse``).
+
+    Returns
+    -------
+    object
+        Data that ``json.dumps(..., allow_nan=False)`` accepts.
+
+    Raises
+    ------
+    ipmc_opt.errors.NumericalError
+        A NaN or infinite number, naming its key path: a result holding one is not a result.
+    TypeError
+        A value of a type JSON cannot represent (a programming error).
+    """
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        if not np.isfinite(v):
+            raise NumericalError(f"{path} = {v!r} is not finite; a result file never holds NaN or Inf")
+        return v
+    if isinstance(value, (complex, np.complexfloating)):
+        raise TypeError(f"{path} = {value!r} is complex; JSON results hold real numbers only")
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v, f"{path}.{k}") for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return [jsonable(v, f"{path}[{k}]") for k, v in enumerate(value.tolist())] if value.ndim else \
+            jsonable(value.item(), path)
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [jsonable(v, f"{path}[{k}]") for k, v in enumerate(value)]
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if hasattr(value, "to_dict") and callable(value.to_dict):
+        return jsonable(value.to_dict(), path)
+    raise TypeError(f"{path}: a {type(value).__name__} cannot be written as JSON")
+
+
+def json_text(data: Any, indent: int | None = 2) -> str:
+    """Strict JSON text of ``data`` (via `jsonable`, ``allow_nan=False``) with a final newline.
+
+    Parameters
+    ----------
+    data : object
+        The result data.
+    indent : int or None
+        Indentation (None for one line).
+
+    Returns
+    -------
+    str
+    """
+    return json.dumps(jsonable(data), indent=indent, allow_nan=False) + "\n"
+
+
+class JSONResultMixin:
+    """``to_json(path=None, indent=2)`` for a result class that defines ``to_dict()``; strict JSON."""
+
+    def to_json(self, path: str | os.PathLike | None = None, indent: int = 2) -> str:
+        """Strict JSON text of ``to_dict()``; also written atomically to ``path`` when given.
+
+        Parameters
+        ----------
+        path : path-like, optional
+            File to write.
+        indent : int
+            Indentation.
+
+        Returns
+        -------
+        str
+        """
+        text = json_text(self.to_dict(), indent)  # type: ignore[attr-defined]
+        if path is not None:
+            write_text_atomic(path, text)
+        return text
+
+
+# ----------------------------------------------------------------------------------
+# The output policy of every command
+# ----------------------------------------------------------------------------------
+#: Suffix sets of the usual kinds of output; "figure" means any format matplotlib writes.
+JSON_SUFFIXES = (".json",)
+CSV_SUFFIXES = (".csv",)
+FIGURE = "figure"
+_FIGURE_FALLBACK = (".png", ".pdf", ".svg", ".svgz", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp", ".pgf")
+
+
+def figure_suffixes() -> tuple[str, ...]:
+    """File suffixes matplotlib can write (``.png``, ``.pdf``, ...), without switching the backend."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:  # matplotlib is a dependency; keep the policy usable without it
+        return _FIGURE_FALLBACK
+    return tuple(sorted("." + k for k in Figure().canvas.get_supported_filetypes()))
+
+
+class _Output:
+    __slots__ = ("path", "option", "suffixes", "tmp", "created")
+
+    def __init__(self, path: Path, option: str, suffixes: Any) -> None:
+        self.path = path
+        self.option = option
+        self.suffixes = suffixes
+        self.tmp: str | None = None
+        self.created = False
+
+
+def _remove_quietly(path: str | os.PathLike | None) -> None:
+    if path is None:
+        return
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+class OutputPlan:
+    """Every file a command writes: registered and checked before work, written together at the end.
+
+    The policy (one for every command):
+
+    - refuse an existing path without ``force``, a path that is an input or
+      another output, a folder that is missing or not writable, a directory
+      or special file, an unknown suffix -- all before any work starts;
+    - stage each output in a hidden temporary file beside its target
+      (`write`, `write_text`, `write_json`) and move them all into place only
+      in `commit`; when the command fails before `commit` (or `discard`
+      is called, or the plan is garbage collected) no output is written;
+    - without ``force`` an output is claimed exclusively (a hard link, or
+      ``O_EXCL``): if another run created the path meanwhile, `commit` fails
+      and removes what this plan created, so two concurrent runs cannot both
+      succeed; with ``force`` a replaced file keeps its permission bits.
+
+    Parameters
+    ----------
+    force : bool
+        Allow replacing existing files.
+
+    Examples
+    --------
+    >>> plan = OutputPlan(force=False)                       # doctest: +SKIP
+    >>> plan.add(args.out, "--out", JSON_SUFFIXES)           # doctest: +SKIP
+    >>> plan.add(args.plot, "--plot", FIGURE)                # doctest: +SKIP
+    >>> plan.check(inputs=args.data)                         # doctest: +SKIP
+    >>> ...  # work; then plan.write_json(args.out, data); plan.write(args.plot, draw)
+    >>> plan.commit()                                        # doctest: +SKIP
+    """
+
+    def __init__(self, force: bool = False) -> None:
+        self.force = bool(force)
+        self._outputs: dict[str, _Output] = {}
+        self._checked = False
+        self._committed = False
+        self._finalizer = weakref.finalize(self, OutputPlan._cleanup, self._outputs)
+
+    # ---- registration and checks ------------------------------------------------------
+    def add(self, path: str | os.PathLike | None, option: str = "--out", suffixes: Any = None) -> Path | None:
+        """Register one output path (None is ignored, for an optional output).
+
+        Parameters
+        ----------
+        path : path-like or None
+            The output file.
+        option : str
+            The option that named it, for messages (``--out``, ``--plot``).
+        suffixes : tuple of str, `FIGURE` or None
+            Allowed suffixes (case-insensitive); None allows any.
+
+        Returns
+        -------
+        pathlib.Path or None
+        """
+        if path is None:
+            return None
+        p = Path(path)
+        if not str(path).strip():
+            raise InputError(f"{option}: the file name is empty")
+        key = os.path.realpath(p)
+        if key in self._outputs:
+            other = self._outputs[key]
+            raise InputError(f"{option} {path}: is the same file as {other.option} {other.path}; give each output its own name")
+        self._outputs[key] = _Output(p, option, suffixes)
+        self._checked = False
+        return p
+
+    @property
+    def paths(self) -> list[Path]:
+        """The registered output paths, in registration order."""
+        return [o.path for o in self._outputs.values()]
+
+    def check(self, inputs: Iterable[str | os.PathLike | None] = ()) -> None:
+        """Check every registered output before any work; raise `InputError` on the first problem.
+
+        Parameters
+        ----------
+        inputs : iterable of path-like
+            Files the command reads (None entries are skipped); no output may be one of them.
+        """
+        ins = [Path(p) for p in inputs if p is not None]
+        in_keys = {os.path.realpath(p): p for p in ins}
+        figure_formats: tuple[str, ...] | None = None
+        for key, out in self._outputs.items():
+            p, opt = out.path, out.option
+            if key in in_keys or any(_same_file(p, q) for q in ins):
+                raise InputError(f"{opt} {p}: is also an input of this command; writing it would destroy the input")
+            allowed = out.suffixes
+            if allowed == FIGURE:
+                if figure_formats is None:
+                    figure_formats = figure_suffixes()
+                allowed = figure_formats
+            if allowed is not None and p.suffix.lower() not in allowed:
+                what = f"suffix {p.suffix!r}" if p.suffix else "no suffix"
+                raise InputError(f"{opt} {p}: has {what}; use one of {', '.join(allowed)}")
+            folder = p.parent if str(p.parent) else Path(".")
+            if not folder.is_dir():
+                raise InputError(f"{opt} {p}: folder {folder} does not exist")
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise InputError(f"{opt} {p}: folder {folder} is not writable")
+            if p.is_dir():
+                raise InputError(f"{opt} {p}: is a folder; give a file name")
+            if os.path.lexists(p):
+                if not self.force:
+                    raise InputError(f"{opt} {p}: file exists; use --force to overwrite it")
+                if p.exists() and not p.is_file():
+                    raise InputError(f"{opt} {p}: is not a regular file; it cannot be replaced")
+        self._checked = True
+
+    # ---- staging ------------------------------------------------------------------
+    def _entry(self, path: str | os.PathLike) -> _Output:
+        out = self._outputs.get(os.path.realpath(Path(path)))
+        if out is None:
+            raise RuntimeError(f"output {path} was not registered with OutputPlan.add before the work started")
+        if self._committed:
+            raise RuntimeError("this OutputPlan was already committed")
+        return out
+
+    def write(self, path: str | os.PathLike, writer: Callable[[str], Any]) -> None:
+        """Stage ``path``: call ``writer(tmp)`` on a temporary file that ends in the target's suffix.
+
+        Parameters
+        ----------
+        path : path-like
+            A registered output.
+        writer : callable
+            Writes the complete content to the path it is given (e.g. ``fig.savefig``).
+        """
+        out = self._entry(path)
+        target = out.path
+        folder = target.parent if str(target.parent) else Path(".")
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix or ".tmp", dir=folder)
+        os.close(fd)
+        try:
+            writer(tmp)
+            if not os.path.isfile(tmp):
+                raise RuntimeError(f"the writer of {target} did not produce a file")
+        except BaseException:
+            _remove_quietly(tmp)
+            raise
+        _remove_quietly(out.tmp)
+        out.tmp = tmp
+
+    def write_text(self, path: str | os.PathLike, text: str) -> None:
+        """Stage UTF-8 ``text`` for ``path``.
+
+        Parameters
+        ----------
+        path : path-like
+            A registered output.
+        text : str
+            The content.
+        """
+
+        def writer(tmp: str) -> None:
+            with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+
+        self.write(path, writer)
+
+    def write_json(self, path: str | os.PathLike, data: Any) -> None:
+        """Stage strict JSON of ``data`` (`json_text`) for ``path``; NaN raises `NumericalError`.
+
+        Parameters
+        ----------
+        path : path-like
+            A registered output.
+        data : object
+            The result data.
+        """
+        self.write_text(path, json_text(data))
+
+    # ---- commit / discard -----------------------------------------------------------
+    def commit(self) -> list[Path]:
+        """Move every staged output into place; return the paths written.
+
+        Registered outputs that were never staged are skipped (an optional
+        figure a command decided not to draw). If any exclusive claim fails,
+        the files this plan created are removed again and `InputError` is raised.
+
+        Returns
+        -------
+        list of pathlib.Path
+        """
+        if not self._checked:
+            self.check()
+        staged = [o for o in self._outputs.values() if o.tmp is not None]
+        umask = os.umask(0)
+        os.umask(umask)
+        try:
+            for out in staged:
+                mode = 0o666 & ~umask
+                if self.force and os.path.isfile(out.path):
+                    mode = stat.S_IMODE(os.stat(out.path).st_mode)
+                os.chmod(out.tmp, mode)
+            for out in staged:
+                if self.force:
+                    os.replace(out.tmp, out.path)
+                    out.tmp = None
+                else:
+                    _claim(out)
+                    out.created = True
+                    _remove_quietly(out.tmp)
+                    out.tmp = None
+        except BaseException:
+            for out in staged:
+                if out.created:
+                    _remove_quietly(out.path)
+                    out.created = False
+            self.discard()
+            raise
+        self._committed = True
+        return [o.path for o in staged]
+
+    def discard(self) -> None:
+        """Remove every staged temporary file; nothing of this plan is written."""
+        OutputPlan._cleanup(self._outputs)
+
+    @staticmethod
+    def _cleanup(outputs: dict[str, _Output]) -> None:
+        for out in outputs.values():
+            _remove_quietly(out.tmp)
+            out.tmp = None
+
+    def __enter__(self) -> "OutputPlan":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if not self._committed:
+            self.discard()
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _claim(out: _Output) -> None:
+    """Create ``out.path`` from its staged file without replacing anything (hard link, else O_EXCL copy)."""
+    try:
+        os.link(out.tmp, out.path)
+        return
+    except FileExistsError:
+        raise InputError(f"{out.option} {out.path}: the file appeared while this command ran (another run?); "
+                         "nothing was written - use --force to overwrite it") from None
+    except OSError:
+        pass  # a file system without hard links: exclusive creation and a copy
+    try:
+        fd = os.open(out.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, stat.S_IMODE(os.stat(out.tmp).st_mode))
+    except FileExistsError:
+        raise InputError(f"{out.option} {out.path}: the file appeared while this command ran (another run?); "
+                         "nothing was written - use --force to overwrite it") from None
+    try:
+        with os.fdopen(fd, "wb") as dst, open(out.tmp, "rb") as src:
+            shutil.copyfileobj(src, dst)
+            dst.flush()
+            os.fsync(dst.fileno())
+    except BaseException:
+        _remove_quietly(out.path)
+        raise
