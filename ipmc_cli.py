@@ -2,15 +2,20 @@
 
 Each package contributes its subcommands through ``register(subparsers)``; a
 subcommand's handler takes the parsed arguments and returns the exit status.
-Bad input (`ValueError`, `OSError` on a named file) ends with status 2 and a
-one-line message, never a traceback.
+Bad input (`ValueError`, `OSError` on a named file) ends with status 2, a
+numerical failure (`NumericalError`) with 1, anything unexpected with 3 -- each
+with a one-line message, never a traceback unless ``--debug`` is given.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import traceback
+
+from ipmc_opt.errors import NumericalError
 
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
@@ -20,6 +25,8 @@ _CLI_MODULES = ("ipmc_opt.cli", "identification.cli", "design.cli", "tuning.cli"
 def build_parser() -> argparse.ArgumentParser:
     """Return the ``ipmc`` argument parser with every available subcommand."""
     parser = argparse.ArgumentParser(prog="ipmc", description="IPMC actuator modelling, identification, design and tuning.")
+    # consumed by main() wherever it stands; declared here for --help
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (also IPMC_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in _CLI_MODULES:
@@ -33,18 +40,73 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
+    """``--debug`` anywhere on the line (or IPMC_DEBUG=1); the arguments without it."""
+    rest = [a for a in argv if a != "--debug"]
+    env = os.environ.get("IPMC_DEBUG", "").strip().lower() not in ("", "0", "no", "false")
+    return env or len(rest) != len(argv), rest
+
+
+def _memory_message(exc: MemoryError) -> str:
+    # NumPy's MemoryError says what it tried to allocate ("Unable to allocate 47.7 GiB for an array
+    # with shape (80000, 80000) ..."); a bare MemoryError does not.
+    text = str(exc).strip()
+    asked = f" ({text})" if text else ""
+    return (f"out of memory{asked}; the problem is too large for this machine - use shorter or fewer records, "
+            "fewer segments or a coarser sampling")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return the exit status."""
+    """Run the command line; return the exit status.
+
+    Exit statuses: 0 success, 1 numerical failure or non-convergence, 2 bad
+    input, 3 internal error (one line; ``--debug`` or ``IPMC_DEBUG=1`` prints
+    the traceback), 130 interrupted.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+    """
+    debug, argv = _debug_requested(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     args = parser.parse_args(argv)
+    name = f"ipmc {args.command}"
+
+    def fail(status: int, message: str) -> int:
+        if debug:
+            traceback.print_exc()
+        print(f"{name}: {message}", file=sys.stderr)
+        return status
+
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, OSError) as exc:
-        print(f"ipmc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        status = args.func(args)
+        return int(0 if status is None else status)
     except KeyboardInterrupt:
         print("ipmc: interrupted", file=sys.stderr)
         return 130
+    except NumericalError as exc:
+        return fail(1, f"numerical failure: {_one_line(exc)}")
+    except (ValueError, OSError) as exc:  # InputError is a ValueError; OSError: a named file
+        return fail(2, f"error: {_one_line(exc)}")
+    except OverflowError as exc:
+        # float(10**400) or exp() of a huge input value; the input is out of any physical range
+        return fail(2, f"error: a number in the input is too large to compute with ({_one_line(exc)}); "
+                       "check the units of the values")
+    except RecursionError:
+        return fail(2, "error: the input is nested too deeply to read; check the file's structure")
+    except MemoryError as exc:
+        return fail(3, f"error: {_memory_message(exc)}")
+    except Exception as exc:  # the last line of defence: never a traceback by default
+        return fail(3, f"internal error: {type(exc).__name__}: {_one_line(exc)} - rerun with --debug for the traceback")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, check_positive
-from .fileio import csv_table_text, read_waveform_csv, write_text_atomic
+from .errors import (LIMITS, MAX_DRIVE_VOLTAGE, MAX_SAMPLES, MAX_SEGMENTS, InputError, check_finite_result,
+                     check_integer, check_positive, check_range, check_real, parse_number)
+from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_waveform_csv, write_text_atomic
 from .geometry import Geometry
 from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
@@ -58,10 +59,17 @@ def waveform(kind: str, amplitude: float, frequency: float, duration: float, rat
     The square wave starts positive; both periodic waves start at ``delay``.
     """
     duration = check_positive("duration", duration, "s")
-    rate = check_positive("rate", rate, "Hz")
+    low, high, unit = LIMITS["sampling_rate"]
+    rate = check_range("rate", rate, low, high, unit=unit)
+    amplitude = check_real("amplitude", amplitude, "V")
+    offset = check_real("offset", offset, "V")
+    delay = check_range("delay", delay, 0.0, duration, unit="s")
     n = int(round(duration * rate)) + 1
     if n < 2:
         raise InputError(f"duration {duration:g} s at rate {rate:g} Hz gives fewer than 2 samples")
+    if n > MAX_SAMPLES:
+        raise InputError(f"duration {duration:g} s at rate {rate:g} Hz gives {n} samples; at most {MAX_SAMPLES} "
+                         "are supported (shorten --duration or lower --rate)")
     t = np.arange(n) / rate
     on = t >= delay
     if kind == "step":
@@ -86,10 +94,7 @@ def _parameters(args: argparse.Namespace) -> Parameters:
         name, sep, value = item.partition("=")
         if not sep or name not in PARAM_NAMES:
             raise InputError(f"--set {item!r}: expected NAME=VALUE with NAME one of {', '.join(PARAM_NAMES)}")
-        try:
-            changes[name] = float(value)
-        except ValueError:
-            raise InputError(f"--set {item!r}: {value!r} is not a number") from None
+        changes[name] = parse_number(value, name, f"--set {item!r}")
     return params.replace(**changes)
 
 
@@ -104,12 +109,10 @@ def write_simulation_csv(path: str | Path, result: SimulationResult, geometry: G
 
 def plot_simulation(path: str | Path, result: SimulationResult) -> None:
     """Figure of voltage, current and displacement against time."""
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6.5))
+    fig = Figure(figsize=(7, 6.5))
+    axes = fig.subplots(3, 1, sharex=True)
     axes[0].plot(result.t, result.voltage, color="k")
     axes[0].set_ylabel("voltage [V]")
     axes[1].plot(result.t, 1e3 * result.current, color="tab:blue")
@@ -122,15 +125,15 @@ def plot_simulation(path: str | Path, result: SimulationResult) -> None:
     fig.suptitle("IPMC strip simulation (ipmc-opt)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc simulate``; returns the exit status."""
-    outputs = [Path(args.out)] + ([Path(args.plot)] if args.plot else [])
-    for path in outputs:
-        if path.exists() and not args.force:
-            raise InputError(f"{path} exists; use --force to overwrite it")
+    plan = OutputPlan(args.force)
+    plan.add(args.out, "--out", CSV_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check(inputs=[args.input, args.params])
+    n_segments = check_integer("--n-segments", args.n_segments, 1, MAX_SEGMENTS)
     if args.waveform == "csv":
         if not args.input:
             raise InputError("waveform 'csv' needs --input FILE.csv with time_s and voltage_V columns")
@@ -138,16 +141,24 @@ def run(args: argparse.Namespace) -> int:
     else:
         t, v = waveform(args.waveform, args.amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
     peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")
+    if not peak <= MAX_DRIVE_VOLTAGE:
+        raise InputError(f"the drive reaches {peak:g} V; the model accepts at most +-{MAX_DRIVE_VOLTAGE:g} V even with "
+                         "--allow-high-voltage (is the amplitude in millivolts?)")
     if peak > SAFE_VOLTAGE and not args.allow_high_voltage:
         raise InputError(f"the drive reaches {peak:g} V; real strips electrolyse above +-{SAFE_VOLTAGE:g} V "
                          "(use --allow-high-voltage to simulate it anyway)")
     geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
     params = _parameters(args)
-    model = IPMCModel(geometry, n_segments=args.n_segments)
+    model = IPMCModel(geometry, n_segments=n_segments)
     result = model.simulate(t, v, params)
-    write_simulation_csv(args.out, result, geometry)
+    check_finite_result("simulated response", {"current": result.current, "displacement": result.displacement,
+                                               "force": result.blocked_force},
+                        cause="the solver diverged for these parameters and this drive; lower the amplitude or "
+                              "check the parameters")
+    plan.write(args.out, lambda tmp: write_simulation_csv(tmp, result, geometry))
     if args.plot:
-        plot_simulation(args.plot, result)
+        plan.write(args.plot, lambda tmp: plot_simulation(tmp, result))
+    plan.commit()
     print(f"simulated {t.size} samples ({t[-1] - t[0]:g} s): peak current {1e3 * np.max(np.abs(result.current)):.3g} mA, "
           f"peak displacement {1e3 * np.max(np.abs(result.displacement)):.3g} mm -> {args.out}")
     return 0

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError, check_positive
+from .errors import InputError, check_length, check_real
 
 #: Order of the geometry vector passed to the CasADi functions.
 GEOMETRY_FIELDS = ("length", "width", "thickness", "laser_position", "force_position")
@@ -38,14 +38,17 @@ class Geometry:
     force_position: float | None = None
 
     def __post_init__(self) -> None:
+        # physical ranges (errors.LIMITS): a strip 1 um - 1 m long, 1 um - 10 mm thick
         for name in ("length", "width", "thickness"):
-            object.__setattr__(self, name, check_positive(name, getattr(self, name), "m"))
+            object.__setattr__(self, name, check_length(name, getattr(self, name), name))
         for name in ("laser_position", "force_position"):
             value = getattr(self, name)
             if value is None:
                 object.__setattr__(self, name, self.length)
                 continue
-            v = check_positive(name, value, "m")
+            v = check_real(name, value, "m")
+            if not v > 0:
+                raise InputError(f"{name} = {value!r} is out of range; it must be in (0, length] m")
             if v > self.length * (1 + 1e-12):
                 raise InputError(f"{name} = {value!r} m lies beyond the free length {self.length:g} m; it must be in (0, length]")
             object.__setattr__(self, name, v)
@@ -90,7 +93,7 @@ class Geometry:
         for f in GEOMETRY_FIELDS:
             for key in (f, f"{f}_m"):
                 if key in data and data[key] is not None:
-                    kwargs[f] = float(data[key])
+                    kwargs[f] = check_real(key, data[key], "m")
         missing = [f for f in GEOMETRY_FIELDS[:3] if f not in kwargs]
         if missing:
             raise InputError(f"geometry is missing {', '.join(f + '_m' for f in missing)}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, replace as _dc_replace
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, check_real
 
 #: Canonical parameter order of every CasADi function in the toolkit.
 PARAM_NAMES = (
@@ -48,9 +49,11 @@ class Parameter:
     def check(self, value: float) -> float:
         """Return ``float(value)`` or raise `InputError` if outside the range."""
         try:
-            v = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"parameter {self.name} = {value!r} is not a number") from None
+            v = float(value) if isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) else None
+        except OverflowError:
+            v = None
+        if v is None:  # bools, text, complex, huge integers: check_real says which
+            v = check_real(f"parameter {self.name}", value, self.unit)
         lo_ok = v > self.lower if self.lower_open else v >= self.lower
         hi_ok = v < self.upper if self.upper_open else v <= self.upper
         if not (math.isfinite(v) and lo_ok and hi_ok):
@@ -79,6 +82,19 @@ _SPEC: dict[str, tuple] = {
     "zeta": (0.1, "1", 0.0, 10.0, True, False, "log", "damping ratio of the first bending mode"),
 }
 assert tuple(_SPEC) == PARAM_NAMES
+
+
+#: The documented ``transform`` values of a parameter entry.
+TRANSFORMS = ("log", "linear")
+
+
+def _json_kind(value: Any) -> str:
+    names = {list: "a list", type(None): "null", bool: "a boolean", str: "text", int: "a number", float: "a number"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _range(e: Parameter) -> str:
+    return f"{'(' if e.lower_open else '['}{e.lower:g}, {e.upper:g}{')' if e.upper_open else ']'} {e.unit}"
 
 
 def _reference_entries() -> dict[str, Parameter]:
@@ -214,51 +230,115 @@ class Parameters(Mapping):
         return out
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Parameters":
-        """Inverse of `to_dict`. Also accepts ``{name: value}`` and partial sets
-        (missing names keep their reference entries) and identification result
-        files (``{"parameters": {...}}``)."""
-        if "parameters" in data and isinstance(data["parameters"], Mapping):
+    def from_dict(cls, data: Mapping[str, Any], source: str = "") -> "Parameters":
+        """Inverse of `to_dict`, checked as a file is.
+
+        Also accepts ``{name: value}`` and partial sets (missing names keep
+        their reference entries) and identification result files
+        (``{"parameters": {...}}``).
+
+        Parameters
+        ----------
+        data : mapping
+            The parsed file. Values must be real numbers (no bools, text or
+            complex), ``transform`` one of `TRANSFORMS`, ``free`` a bool;
+            ``lower``/``upper`` may only narrow the physical range of the
+            parameter, never widen it.
+        source : str
+            File name for the messages.
+
+        Returns
+        -------
+        Parameters
+
+        Raises
+        ------
+        ipmc_opt.InputError
+            Naming the file, the parameter and what to fix.
+        """
+        at = f"{source}: " if source else ""
+        if not isinstance(data, Mapping):
+            raise InputError(f"{at}the top level must be an object {{name: value or {{\"value\": ...}}}}; "
+                             f"got {_json_kind(data)}")
+        if "parameters" in data:
+            if not isinstance(data["parameters"], Mapping):
+                raise InputError(f"{at}'parameters' must be an object {{name: ...}}; got {_json_kind(data['parameters'])}")
             data = data["parameters"]
         entries = _reference_entries()
         unknown = [k for k in data if k not in PARAM_NAMES]
         if unknown:
-            raise InputError(f"unknown parameter {', '.join(map(repr, unknown))}; known: {', '.join(PARAM_NAMES)}")
+            raise InputError(f"{at}unknown parameter {', '.join(map(repr, unknown))}; known: {', '.join(PARAM_NAMES)}")
         for n, item in data.items():
-            if isinstance(item, Mapping):
-                kw = {k: item[k] for k in ("value", "lower", "upper", "free", "transform", "lower_open", "upper_open") if k in item}
-                if "value" not in kw:
-                    raise InputError(f"parameter {n} has no 'value'")
-                if "unit" in item and item["unit"] != entries[n].unit:
-                    raise InputError(f"parameter {n} has unit {item['unit']!r}; this toolkit expects {entries[n].unit!r} (SI)")
-                kw["value"] = float(kw["value"])
-                entries[n] = _dc_replace(entries[n], **kw)
-            else:
-                entries[n] = _dc_replace(entries[n], value=item)
-        return cls(entries)
+            ref = entries[n]
+            if not isinstance(item, Mapping):
+                entries[n] = _dc_replace(ref, value=check_real(n, item, ref.unit, where=source))
+                continue
+            if "value" not in item:
+                raise InputError(f"{at}parameter {n} has no 'value'")
+            if "unit" in item and item["unit"] != ref.unit:
+                raise InputError(f"{at}parameter {n} has unit {item['unit']!r}; this toolkit expects {ref.unit!r} (SI)")
+            kw: dict[str, Any] = {"value": check_real(f"{n}.value", item["value"], ref.unit, where=source)}
+            for flag in ("free", "lower_open", "upper_open"):
+                if flag in item:
+                    if not isinstance(item[flag], bool):
+                        raise InputError(f"{at}{n}.{flag} = {item[flag]!r} must be true or false")
+                    kw[flag] = item[flag]
+            if "transform" in item:
+                if item["transform"] not in TRANSFORMS:
+                    raise InputError(f"{at}{n}.transform = {item['transform']!r} is not one of {', '.join(TRANSFORMS)}")
+                kw["transform"] = item["transform"]
+            lo = check_real(f"{n}.lower", item["lower"], ref.unit, where=source) if "lower" in item else ref.lower
+            hi = check_real(f"{n}.upper", item["upper"], ref.unit, where=source) if "upper" in item else ref.upper
+            # a file may narrow the physical range (a fit then stays inside), never widen it
+            if lo < ref.lower or (lo == ref.lower and ref.lower_open and kw.get("lower_open") is False):
+                raise InputError(f"{at}{n}.lower = {item['lower']!r} widens the physical range {_range(ref)}; "
+                                 "bounds in a file may only narrow it")
+            if hi > ref.upper or (hi == ref.upper and ref.upper_open and kw.get("upper_open") is False):
+                raise InputError(f"{at}{n}.upper = {item['upper']!r} widens the physical range {_range(ref)}; "
+                                 "bounds in a file may only narrow it")
+            if lo > hi:
+                raise InputError(f"{at}{n}: lower {lo:g} > upper {hi:g}; the bounds are empty")
+            kw["lower"], kw["upper"] = lo, hi
+            kw["lower_open"] = bool(kw.get("lower_open", False)) or (ref.lower_open and lo == ref.lower)
+            kw["upper_open"] = bool(kw.get("upper_open", False)) or (ref.upper_open and hi == ref.upper)
+            entries[n] = _dc_replace(ref, **kw)
+        try:
+            return cls(entries)
+        except InputError as exc:
+            raise InputError(f"{at}{exc}") from None
 
     def to_json(self, path: str | Path | None = None, indent: int = 2) -> str:
         """Serialise to JSON text; also write it to ``path`` when given."""
-        text = json.dumps(self.to_dict(), indent=indent)
+        text = json.dumps(self.to_dict(), indent=indent, allow_nan=False)
         if path is not None:
-            Path(path).write_text(text + "\n", encoding="utf-8")
+            from .fileio import write_text_atomic
+
+            write_text_atomic(path, text + "\n")
         return text
 
     @classmethod
     def from_json(cls, source: str | Path) -> "Parameters":
         """Read a JSON file (path) or JSON text written by `to_json` or by ``ipmc identify``."""
         text = str(source)
+        name = "JSON text"
         if not text.lstrip().startswith("{"):
             path = Path(source)
+            name = str(path)
             try:
                 text = path.read_text(encoding="utf-8")
             except FileNotFoundError:
                 raise InputError(f"{path}: parameter file does not exist") from None
-            try:
-                return cls.from_dict(json.loads(text))
-            except json.JSONDecodeError as exc:
-                raise InputError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
-        return cls.from_dict(json.loads(text))
+            except IsADirectoryError:
+                raise InputError(f"{path}: is a folder, not a parameter file") from None
+            except UnicodeDecodeError:
+                raise InputError(f"{path}: not UTF-8 text; a parameter file is JSON") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{name}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+        except RecursionError:
+            raise InputError(f"{name}: nested too deeply to be a parameter file") from None
+        return cls.from_dict(data, source=name)
 
     # ---- display ----------------------------------------------------------------
     def __str__(self) -> str:
