@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.errors import MAX_SEGMENTS, check_finite_result, check_integer, parse_number
+from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
 
 __all__ = ["register", "identify_main", "validate_main"]
 
@@ -45,7 +47,7 @@ def register(subparsers) -> None:
     p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
     p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
     p.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="worker processes for --multistart (default 1)")
-    p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
+    p.add_argument("--n-segments", type=_segments, default=10, metavar="N", help=f"model segments (default 10, at most {MAX_SEGMENTS})")
     p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
     p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
                    help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
@@ -61,7 +63,7 @@ def register(subparsers) -> None:
     v.add_argument("--out", metavar="FILE.json", help="also write the NRMSE table as JSON")
     v.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     v.add_argument("--plot", metavar="FIG.png", help="plot data vs prediction with residuals")
-    v.add_argument("--n-segments", type=_positive_int, default=None, metavar="N",
+    v.add_argument("--n-segments", type=_segments, default=None, metavar="N",
                    help="model segments (default: the value in the result file, else 10)")
     v.add_argument("--max-nrmse", type=float, default=None, metavar="X",
                    help="exit with status 1 when any channel's NRMSE exceeds X (e.g. 0.05)")
@@ -75,6 +77,13 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def _segments(text: str) -> int:
+    v = _positive_int(text)
+    if v > MAX_SEGMENTS:
+        raise argparse.ArgumentTypeError(f"{text!r} is more than {MAX_SEGMENTS} segments")
     return v
 
 
@@ -112,39 +121,8 @@ def _parse_assignments(items: list[str], option: str, known: tuple[str, ...]) ->
             raise InputError(f"{option} {item!r} must have the form NAME=VALUE")
         if name not in known:
             raise InputError(f"{option} {item!r}: unknown name {name!r}; known: {', '.join(known)}")
-        try:
-            v = float(value)
-        except ValueError:
-            raise InputError(f"{option} {item!r}: {value!r} is not a number") from None
-        if not math.isfinite(v):
-            raise InputError(f"{option} {item!r}: the value must be finite")
-        out[name] = v
+        out[name] = parse_number(value, name, f"{option} {item!r}")
     return out
-
-
-def _check_output(path: str | None, force: bool, option: str) -> None:
-    if path is None:
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise InputError(f"{option} {path}: is a folder; give a file name")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{option} {path}: folder {parent} does not exist")
-    if p.exists() and not force:
-        raise InputError(f"{option} {path}: file exists; use --force to overwrite it")
-
-
-def _check_plot(path: str | None) -> None:
-    if path is None:
-        return
-    _check_output(path, True, "--plot")
-    from matplotlib.figure import Figure
-
-    formats = Figure().canvas.get_supported_filetypes()
-    suffix = Path(path).suffix.lower().lstrip(".")
-    if suffix not in formats:
-        raise InputError(f"--plot {path}: unknown image format {suffix!r}; use one of {', '.join(sorted(formats))}")
 
 
 def _read_all(paths: list[str]) -> list:
@@ -161,11 +139,16 @@ def identify_main(args: argparse.Namespace) -> int:
     from .fit import IPMCIdentifier
     from .report import plot_fit
 
-    _check_output(args.out, args.force, "--out")
-    _check_plot(args.plot)
+    plan = OutputPlan(args.force)
+    plan.add(args.out, "--out", JSON_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check(inputs=list(args.data) + [args.start])
     free = _parse_free(args.free)
     fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
     sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
+    for name, value in (sigma or {}).items():
+        if not value > 0:
+            raise InputError(f"--sigma {name}={value:g}: a noise sigma must be > 0")
     base = Parameters.from_json(args.start) if args.start else Parameters.reference()
     for name, value in fixed.items():
         try:
@@ -178,9 +161,14 @@ def identify_main(args: argparse.Namespace) -> int:
                          progress=args.multistart > 1 and sys.stderr.isatty())
     est.fit(experiments)
     result = est.result_
-    result.to_json(args.out)
+    # strict JSON: a NaN anywhere in the result is a NumericalError (exit 1), never a written token
+    plan.write_json(args.out, result.to_dict())
     if args.plot:
-        plot_fit(experiments, est.predict(experiments), args.plot, title=f"ipmc identify: {result.solver['status']}")
+        predictions = est.predict(experiments)
+        check_finite_result("model prediction", predictions, cause="the identified parameters do not simulate")
+        plan.write(args.plot, lambda tmp: plot_fit(experiments, predictions, tmp,
+                                                   title=f"ipmc identify: {result.solver['status']}"))
+    plan.commit()
     if not args.quiet:
         print(result)
         print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
@@ -194,12 +182,12 @@ def identify_main(args: argparse.Namespace) -> int:
 def validate_main(args: argparse.Namespace) -> int:
     """Handler of ``ipmc validate``; returns the exit status (0, or 1 above ``--max-nrmse``)."""
     from .fit import predict, validate
-    from ipmc_opt.fileio import write_text_atomic
-
     from .report import plot_fit
 
-    _check_output(args.out, args.force, "--out")
-    _check_plot(args.plot)
+    plan = OutputPlan(args.force)
+    plan.add(args.out, "--out", JSON_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check(inputs=[args.result] + list(args.data))
     if args.max_nrmse is not None and not (args.max_nrmse > 0 and math.isfinite(args.max_nrmse)):
         raise InputError(f"--max-nrmse {args.max_nrmse!r} must be a finite number > 0")
     params = Parameters.from_json(args.result)
@@ -208,14 +196,19 @@ def validate_main(args: argparse.Namespace) -> int:
         n_segments = _segments_of(args.result)
     experiments = _read_all(args.data)
     table = validate(params, experiments, n_segments=n_segments)
+    # a NaN NRMSE would pass any threshold (every comparison with NaN is false): refuse it
+    check_finite_result("NRMSE", table, cause="the prediction did not simulate with these parameters")
     worst = 0.0
     for f, ch in table.items():
         print(f"{f}: " + ", ".join(f"{c} NRMSE {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
         worst = max([worst] + [d["nrmse"] for d in ch.values()])
     if args.out:
-        write_text_atomic(args.out, json.dumps({"result": str(args.result), "n_segments": n_segments, "fit": table}, indent=2) + "\n")
+        plan.write_json(args.out, {"result": str(args.result), "n_segments": n_segments, "fit": table})
     if args.plot:
-        plot_fit(experiments, predict(params, experiments, n_segments=n_segments), args.plot, title="ipmc validate")
+        predictions = predict(params, experiments, n_segments=n_segments)
+        check_finite_result("prediction", predictions, cause="the parameters do not simulate")
+        plan.write(args.plot, lambda tmp: plot_fit(experiments, predictions, tmp, title="ipmc validate"))
+    plan.commit()
     if args.max_nrmse is not None and worst > args.max_nrmse:
         print(f"ipmc validate: largest NRMSE {100 * worst:.3g} % exceeds --max-nrmse {100 * args.max_nrmse:g} %", file=sys.stderr)
         return 1
@@ -223,9 +216,12 @@ def validate_main(args: argparse.Namespace) -> int:
 
 
 def _segments_of(path: str) -> int:
+    """``solver.n_segments`` of a result file (10 when absent), checked: the file is input like any other."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
-        n = int(data.get("solver", {}).get("n_segments", 10))
-        return n if n >= 1 else 10
-    except (OSError, ValueError, AttributeError, TypeError):
+    except (OSError, ValueError, RecursionError):
+        return 10  # Parameters.from_json has already read (or refused) the same file
+    solver = data.get("solver") if isinstance(data, dict) else None
+    if not isinstance(solver, dict) or solver.get("n_segments") is None:
         return 10
+    return check_integer("solver.n_segments", solver["n_segments"], 1, MAX_SEGMENTS, where=str(path))

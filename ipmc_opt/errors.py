@@ -269,7 +269,7 @@ def check_sampling(dt: float, n_samples: int, *, where: str = "") -> None:
     """
     low, high, unit = LIMITS["sampling_rate"]
     rate = 1.0 / dt if dt > 0 else math.inf
-    if not low <= rate <= high:
+    if not low * (1 - 1e-9) <= rate <= high * (1 + 1e-9):  # slack: dt is a mean of rounded times
         hint = ""
         if rate < low and low <= 1e3 * rate <= high:
             hint = " - the times look like milliseconds; name the column time_ms"

@@ -441,7 +441,8 @@ class OutputPlan:
                 allowed = figure_formats
             if allowed is not None and p.suffix.lower() not in allowed:
                 what = f"suffix {p.suffix!r}" if p.suffix else "no suffix"
-                raise InputError(f"{opt} {p}: has {what}; use one of {', '.join(allowed)}")
+                kind = "unknown image format" if out.suffixes == FIGURE else "unknown file type"
+                raise InputError(f"{opt} {p}: {kind} ({what}); use one of {', '.join(allowed)}")
             folder = p.parent if str(p.parent) else Path(".")
             if not folder.is_dir():
                 raise InputError(f"{opt} {p}: folder {folder} does not exist")

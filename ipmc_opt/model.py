@@ -26,7 +26,7 @@ import numpy as np
 from . import equations as eq
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
-from .errors import InputError, check_positive
+from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, check_positive, check_sampling
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
@@ -120,16 +120,16 @@ class IPMCModel:
             geometry = Geometry.reference()
         if not isinstance(geometry, Geometry):
             raise InputError(f"geometry must be an ipmc_opt.Geometry, got {type(geometry).__name__}")
-        if not isinstance(n_segments, (int, np.integer)) or n_segments < 1:
-            raise InputError(f"n_segments = {n_segments!r} is out of range; it must be an integer >= 1")
+        if not isinstance(n_segments, (int, np.integer)) or isinstance(n_segments, bool) or not 1 <= n_segments <= MAX_SEGMENTS:
+            raise InputError(f"n_segments = {n_segments!r} is out of range; it must be an integer in [1, {MAX_SEGMENTS}]")
         if not isinstance(newton_iterations, (int, np.integer)) or newton_iterations < 1:
             raise InputError(f"newton_iterations = {newton_iterations!r} is out of range; it must be an integer >= 1")
         self.geometry = geometry
         self.n = int(n_segments)
         self.newton_iterations = int(newton_iterations)
         self.jit = bool(jit)
-        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
-            raise InputError(f"substeps = {substeps!r} is out of range; it must be an integer >= 1")
+        if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, bool) or not 1 <= substeps <= MAX_SUBSTEPS:
+            raise InputError(f"substeps = {substeps!r} is out of range; it must be an integer in [1, {MAX_SUBSTEPS}]")
         self.substeps = int(substeps)
         self._sims: dict[tuple, ca.Function] = {}
 
@@ -158,7 +158,11 @@ class IPMCModel:
         density and damping.
         """
         dt = check_positive("dt", dt, "s")
-        return max(1, int(math.ceil(self.first_mode_frequency(params, geometry) * dt / max_step - 1e-9)))
+        k = max(1, int(math.ceil(self.first_mode_frequency(params, geometry) * dt / max_step - 1e-9)))
+        if k > MAX_SUBSTEPS:  # unbounded sub-steps would grow the graph (and memory) without limit
+            raise InputError(f"sampling interval {dt:g} s is {k} sub-steps of the strip's first mode "
+                             f"(at most {MAX_SUBSTEPS}); sample the record faster or check the time units")
+        return k
 
     @property
     def carry_size(self) -> int:
@@ -373,6 +377,7 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
         k = int(np.flatnonzero(steps <= 0)[0])
         raise InputError(f"t is not increasing: t[{k + 1}] = {float(t[k + 1])!r} <= t[{k}] = {float(t[k])!r}")
     dt = float((t[-1] - t[0]) / (t.size - 1))
+    check_sampling(dt, t.size)  # physical sampling range and record length (errors.LIMITS)
     worst = float(np.max(np.abs(steps - dt)) / dt)
     if worst > UNIFORM_RTOL:
         k = int(np.argmax(np.abs(steps - dt)))
