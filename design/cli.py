@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from .specs import load_spec
 
@@ -32,41 +31,48 @@ def register(subparsers) -> None:
     p.add_argument("--no-derivative-free", action="store_true",
                    help="skip the differential-evolution comparison (it takes ~100x longer)")
     p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc design``; returns the exit status."""
-    out = Path(args.out)
-    if not out.parent.exists():
-        raise FileNotFoundError(f"--out {args.out}: folder {out.parent} does not exist")
+    from ipmc_opt.errors import check_finite_result
+    from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
+
+    plan = OutputPlan(getattr(args, "force", False))
+    plan.add(args.out, "--out", JSON_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check(inputs=[args.spec])
     spec = load_spec(args.device, args.spec)
     result, device = design(spec, derivative_free=not args.no_derivative_free, seed=args.seed)
+    if result.feasible:  # the result's own converter turns NaN into null: check the numbers that matter first
+        check_finite_result("design result", {"objective": result.objective.get("value"), "x": result.x},
+                            cause="the device model did not evaluate at the optimum")
     data = result.to_dict()
     data["device"] = args.device
     data["spec"] = {"sources": spec.sources, "values": spec.to_dict()}
-    import json
-
-    from ipmc_opt.fileio import write_text_atomic
-
-    write_text_atomic(out, json.dumps(data, indent=2) + "\n")
-    print(result)
+    plan.write_json(args.out, data)  # strict JSON: a NaN in the result is a NumericalError (exit 1)
+    status = 0
     if not result.feasible:
         binding = [c for c in result.conflicting if c not in result.violated]
-        print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
-              f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})", file=sys.stderr)
-        return 1
-    if not result.converged:
-        print(f"ipmc design: IPOPT did not converge ({result.status}); the result is a feasible point, not an optimum",
-              file=sys.stderr)
-        return 1
-    if args.plot:
+        message = (f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
+                   f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})")
+        status = 1
+    elif not result.converged:
+        message = f"ipmc design: IPOPT did not converge ({result.status}); the result is a feasible point, not an optimum"
+        status = 1
+    elif args.plot:
         if args.device == "manipulator":
             from .micromanipulator import plot_design
         else:
             from .micropump import plot_design
-        plot_design(device, result.x, args.plot)
-    return 0
+        plan.write(args.plot, lambda tmp: plot_design(device, result.x, tmp))
+    plan.commit()
+    print(result)
+    if status:
+        print(message, file=sys.stderr)
+    return status
 
 
 def design(spec, *, derivative_free: bool = True, seed: int = 0):

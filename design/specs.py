@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from ipmc_opt.errors import InputError
+from ipmc_opt.errors import LIMITS, MAX_DRIVE_VOLTAGE, MAX_SEGMENTS, InputError, check_integer, check_length, check_range
 
 #: Units accepted per dimension, with their factor to SI.
 UNITS: dict[str, dict[str, float]] = {
@@ -65,6 +65,82 @@ SCHEMAS: dict[str, dict[str, dict[str, str]]] = {
                          "bandwidth_ratio": "dimensionless", "min_efficiency": "dimensionless"},
     },
 }
+
+#: Physical sign and range of every quantity: (section, key) -> (low, high, low_open, high_open), or
+#: "int:low:high" for an integer count, or a `ipmc_opt.errors.LIMITS` key for a strip dimension.
+#: Checked on every spec before a device is built, so an impossible spec is bad input (exit 2),
+#: never "infeasible" (exit 1). Variables: each of min, max and start.
+_INF = math.inf
+PHYSICAL: dict[tuple[str, str], Any] = {
+    ("drive", "voltage_max"): (0.0, MAX_DRIVE_VOLTAGE, True, False),
+    ("drive", "dac_bits"): "int:1:32",
+    ("strip", "thickness"): "thickness",
+    ("strip", "segments"): f"int:1:{MAX_SEGMENTS}",
+    ("mechanism", "hinge_stiffness"): (0.0, _INF, False, True),
+    ("mechanism", "lever_density"): (0.0, _INF, False, True),
+    ("mechanism", "tool_density"): (0.0, _INF, False, True),
+    ("mechanism", "tip_mass"): (0.0, _INF, False, True),
+    ("mechanism", "frame_mass"): (0.0, _INF, False, True),
+    ("membrane", "modulus"): (0.0, _INF, True, True),
+    ("membrane", "poisson"): (-1.0, 0.5, True, True),
+    ("fluid", "back_pressure"): (0.0, _INF, False, True),
+    ("fluid", "cracking_pressure"): (0.0, _INF, False, True),
+    ("fluid", "valve_resistance"): (0.0, _INF, True, True),
+    ("fluid", "chamber_compliance"): (0.0, _INF, False, True),
+    ("variables", "strip_length"): "length",
+    ("variables", "strip_width"): "width",
+    ("variables", "amplitude"): (0.0, MAX_DRIVE_VOLTAGE, True, False),
+    ("variables", "frequency"): (0.0, LIMITS["sampling_rate"][1], True, False),
+    ("requirements", "range"): (0.0, math.pi, True, False),
+    ("requirements", "tip_force"): (0.0, _INF, False, True),
+    ("requirements", "natural_frequency"): (0.0, _INF, False, True),
+    ("requirements", "resolution"): (0.0, _INF, True, True),
+    ("requirements", "reach"): (0.0, _INF, False, True),
+    ("requirements", "envelope_length"): (0.0, _INF, True, True),
+    ("requirements", "envelope_width"): (0.0, _INF, True, True),
+    ("requirements", "envelope_diameter"): (0.0, _INF, True, True),
+    ("requirements", "max_deflection_ratio"): (0.0, _INF, True, True),
+    ("requirements", "bandwidth_ratio"): (0.0, _INF, True, True),
+    ("requirements", "min_efficiency"): (0.0, 1.0, False, False),
+}
+
+
+def check_physical(spec: "Spec") -> None:
+    """Raise `InputError` unless every value of ``spec`` has its physical sign and range (`PHYSICAL`).
+
+    Parameters
+    ----------
+    spec : Spec
+        A parsed specification (SI values).
+    """
+    source = spec.sources[-1] if spec.sources else "<spec>"
+    for section, entries in spec.values.items():
+        for key, value in entries.items():
+            rule = PHYSICAL.get((section, key))
+            if rule is None:
+                continue
+            name = f"{section}.{key}"
+            if section == "variables":
+                for f in _VARIABLE_FIELDS:
+                    if f in value:
+                        _check_rule(rule, value[f], f"{name}.{f}", source)
+            elif isinstance(value, list):
+                for i, v in enumerate(value):
+                    _check_rule(rule, v, f"{name}[{i}]", source)
+            else:
+                _check_rule(rule, value, name, source)
+
+
+def _check_rule(rule: Any, value: float, name: str, source: str) -> None:
+    if isinstance(rule, tuple):
+        low, high, low_open, high_open = rule
+        check_range(f"{name} (SI)", value, low, high, low_open=low_open, high_open=high_open, where=source)
+    elif rule.startswith("int:"):
+        _, low, high = rule.split(":")
+        check_integer(name, value, int(low), int(high), where=source)
+    else:
+        check_length(f"{name} [m]", value, rule, where=source)
+
 
 _VARIABLE_FIELDS = ("min", "max", "start")
 #: Keys that may hold a list of quantities (a discrete choice), as (kind, section, key).
@@ -114,7 +190,9 @@ class Spec:
             values[section][key] = [float(v) for v in value]
         else:
             values[section][key] = float(value)
-        return Spec(self.kind, values, list(self.sources))
+        spec = Spec(self.kind, values, list(self.sources))
+        check_physical(spec)
+        return spec
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain dict of the SI values (for JSON output)."""
@@ -163,7 +241,9 @@ def load_spec(kind: str, path: str | Path | None = None) -> Spec:
                 else:
                     values[section][key] = val
         sources.append(str(path))
-    return Spec(kind, values, sources)
+    spec = Spec(kind, values, sources)
+    check_physical(spec)
+    return spec
 
 
 def spec_from_mapping(kind: str, data: Mapping[str, Any], base: Spec | None = None) -> Spec:
@@ -177,6 +257,7 @@ def spec_from_mapping(kind: str, data: Mapping[str, Any], base: Spec | None = No
                 _check_variable(spec.values[section][key], f"variables.{key}", "<mapping>")
             else:
                 spec.values[section][key] = val
+    check_physical(spec)
     return spec
 
 
