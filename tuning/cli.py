@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 
 from ipmc_opt import InputError
+from ipmc_opt.errors import check_finite_result
+from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
 
-from .cases import CASES, SIZES, plot_case, run_case, write_json
+from .cases import CASES, SIZES, plot_case, run_case
 
 #: Subcommand words that are not cases.
 SPECIAL = ("crosscheck", "stability")
@@ -45,6 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.set_defaults(func=handler)
 
 
@@ -78,19 +80,19 @@ def handler(args: argparse.Namespace) -> int:
     if args.size not in SIZES:
         raise InputError(f"--size {args.size!r}; choose one of {', '.join(SIZES)}")
     seed = _int("--seed", args.seed, 0)
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise InputError(f"--out {args.out!r}: folder {out_dir!r} does not exist")
     if args.plot is not None and case in SPECIAL:
         raise InputError(f"--plot is only available for the cases ({', '.join(CASES)}), not {case!r}")
-    if args.plot is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.plot))):
-        raise InputError(f"--plot {args.plot!r}: its folder does not exist")
+    plan = OutputPlan(getattr(args, "force", False))
+    plan.add(args.out, "--out", JSON_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check()
 
     if case == "crosscheck":
         from .crosscheck import run_crosscheck
 
         data = run_crosscheck(size=args.size, seed=seed)
-        write_json(data, args.out)
+        plan.write_json(args.out, data)
+        plan.commit()
         print(f"ipmc tune crosscheck: wrote {args.out}")
         return 0
     if case == "stability":
@@ -100,15 +102,20 @@ def handler(args: argparse.Namespace) -> int:
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
         extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
         data = stability_study(n_runs=runs, seed=seed, **extra)
-        write_json(data, args.out)
+        plan.write_json(args.out, data)
+        plan.commit()
         print(f"ipmc tune stability: {data['destabilised_runs']} of {data['runs']} seeded runs destabilised the "
               f"loop; wrote {args.out}")
         return 0 if data["destabilised_runs"] == 0 else 1
 
     result = run_case(case, size=args.size, seed=seed)
-    write_json(result.to_dict(), args.out)
+    # the result's converter writes a NaN as null: the criterion must be a number to be reported
+    check_finite_result("tuning criterion", {"initial": result.criterion_initial, "final": result.criterion_final},
+                        cause="the closed loop diverged on the virtual rig")
+    plan.write_json(args.out, result.to_dict())
     if args.plot is not None:
-        plot_case(result, args.plot)
+        plan.write(args.plot, lambda tmp: plot_case(result, tmp))
+    plan.commit()
     print(result)
     ok = result.stable and math.isfinite(result.criterion_final) and result.criterion_final < result.criterion_initial
     return 0 if ok else 1
