@@ -29,6 +29,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ipmc_opt import Geometry, InputError
+from ipmc_opt.errors import LIMITS, check_length
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.fileio import COLUMNS, OUTPUT_CHANNELS, UNITS, atomic_write, csv_table_text, parse_column, write_text_atomic
@@ -216,6 +217,8 @@ def _build(source: str, columns: dict[str, np.ndarray], meta: dict[str, Any], wh
             raise InputError(f"{where.meta(key)}: metadata {key} = {value!r} is not finite")
         if gk[0] in geo:
             raise InputError(f"{where.meta(key)}: metadata gives {gk[0]} twice; keep one of the keys")
+        if gk[0] in LIMITS:  # physical range, with the likely cause ("length_m: 30 - looks like millimetres")
+            check_length(key if gk[1] == 1.0 else f"{key} = {value} -> {gk[0]}_m", v * gk[1], gk[0], where=where.meta(key))
         geo[gk[0]] = v * gk[1]
     missing = [f"{f}_m" for f in GEOMETRY_FIELDS[:3] if f not in geo]
     if missing:
@@ -338,7 +341,8 @@ def read_csv(path: str | os.PathLike) -> Experiment:
         row = []
         for c, cell in enumerate(cells):
             try:
-                v = float(cell)
+                # float() takes "1_0" as 10 (PEP 515 digit separators); a data cell must be a plain number
+                v = float(cell) if "_" not in cell else float("x")
             except ValueError:
                 raise InputError(f"{source}, line {j + 1}: non-numeric value {cell.strip()!r} in column {header[c]}") from None
             if not math.isfinite(v):

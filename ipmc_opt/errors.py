@@ -60,6 +60,16 @@ def _at(where: str) -> str:
     return f"{where}: " if where else ""
 
 
+def _show(value: Any) -> str:
+    """A value as the message shows it: short, and exact for ordinary numbers (30, 0.0002, nan)."""
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and value != 0 and not 1e-4 <= abs(value) < 1e6:
+        return f"{float(value):.6g}"
+    if isinstance(value, np.generic):
+        value = value.item()
+    text = repr(value)
+    return text if len(text) <= 60 else text[:40] + "..." + text[-10:]
+
+
 def _u(unit: str) -> str:
     return f" {unit}" if unit else ""
 
@@ -127,18 +137,18 @@ def check_real(name: str, value: Any, unit: str = "", *, where: str = "") -> flo
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value[()]
     if isinstance(value, (bool, np.bool_)):
-        raise InputError(f"{_at(where)}{name} = {value!r} is a boolean; give a number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is a boolean; give a number{_u(unit)}")
     if isinstance(value, numbers.Complex) and not isinstance(value, numbers.Real):
-        raise InputError(f"{_at(where)}{name} = {value!r} is complex; give a real number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is complex; give a real number{_u(unit)}")
     if not isinstance(value, numbers.Real):
         kind = "text" if isinstance(value, str) else type(value).__name__
-        raise InputError(f"{_at(where)}{name} = {value!r} is {kind}, not a number; give a real number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is {kind}, not a number; give a real number{_u(unit)}")
     try:
         v = float(value)
     except OverflowError:
-        raise InputError(f"{_at(where)}{name} = {value!r} is too large for a floating-point number") from None
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is too large for a floating-point number") from None
     if not math.isfinite(v):
-        raise InputError(f"{_at(where)}{name} = {value!r} is not finite; give a finite number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is not finite; give a finite number{_u(unit)}")
     return v
 
 
@@ -156,7 +166,7 @@ def check_positive(name: str, value: Any, unit: str = "", *, where: str = "") ->
     """
     v = check_real(name, value, unit, where=where)
     if not v > 0.0:
-        raise InputError(f"{_at(where)}{name} = {value!r} is out of range; it must be finite and > 0{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is out of range; it must be finite and > 0{_u(unit)}")
     return v
 
 
@@ -184,7 +194,7 @@ def check_range(name: str, value: Any, low: float, high: float, *, low_open: boo
         lb = "(" if low_open else "["
         rb = ")" if high_open else "]"
         tail = f" - {hint}" if hint else ""
-        raise InputError(f"{_at(where)}{name} = {value!r} is out of range; allowed {lb}{low:g}, {high:g}{rb}{_u(unit)}{tail}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is out of range; allowed {lb}{low:g}, {high:g}{rb}{_u(unit)}{tail}")
     return v
 
 
@@ -206,17 +216,17 @@ def check_integer(name: str, value: Any, low: int = 0, high: int | None = None, 
     int
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise InputError(f"{_at(where)}{name} = {value!r} is not an integer; give a whole number")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is not an integer; give a whole number")
     if isinstance(value, numbers.Integral):
         n = int(value)
     else:
         v = float(value)
         if not (math.isfinite(v) and v == math.floor(v)):
-            raise InputError(f"{_at(where)}{name} = {value!r} is not an integer; give a whole number")
+            raise InputError(f"{_at(where)}{name} = {_show(value)} is not an integer; give a whole number")
         n = int(v)
     if n < low or (high is not None and n > high):
         allowed = f"[{low}, {high}]" if high is not None else f">= {low}"
-        raise InputError(f"{_at(where)}{name} = {value!r} is out of range; allowed {allowed}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is out of range; allowed {allowed}")
     return n
 
 
