@@ -1,0 +1,388 @@
+"""One output policy for every command; NaN never passes; the last line of defence (exit 3).
+
+The commands are run through ``ipmc_cli.main`` (and once through a subprocess);
+where a real numerical failure cannot be provoked cheaply the solver is replaced
+by one returning NaN, so the test checks the command's handling, not the solver.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ipmc_cli
+from ipmc_opt import InputError, Parameters
+from ipmc_opt.errors import NumericalError
+from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan, json_text, jsonable
+
+GEOMETRY = "# length_m: 0.030\n# width_m: 0.005\n# thickness_m: 0.0002\n"
+ROWS = "time_s,voltage_V,current_A\n0.00,0.0,0.0\n0.01,1.0,0.02\n0.02,1.0,0.019\n0.03,1.0,0.018\n"
+SIM = ["simulate", "step", "--duration", "0.05", "--rate", "200", "--n-segments", "3"]
+
+
+def run(argv, capsys):
+    status = ipmc_cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+def no_temporaries(folder: Path) -> bool:
+    return not [p for p in folder.iterdir() if p.name.startswith(".")]
+
+
+@pytest.fixture()
+def files(tmp_path):
+    data = tmp_path / "d.csv"
+    data.write_text(GEOMETRY + ROWS)
+    result = tmp_path / "res.json"
+    result.write_text(Parameters.reference().to_json())
+    spec = tmp_path / "s.toml"
+    spec.write_text("[drive]\nvoltage_max = \"3 V\"\n")
+    return {"data": data, "result": result, "spec": spec}
+
+
+def command(name, files, out, *extra):
+    """argv of each command with output ``out`` (the work after the checks is never reached in these tests)."""
+    return {
+        "simulate": SIM + ["--out", out],
+        "identify": ["identify", files["data"], "--out", out, "--quiet"],
+        "validate": ["validate", files["result"], files["data"], "--out", out],
+        "design": ["design", "pump", "--spec", files["spec"], "--out", out],
+        "tune": ["tune", "position", "--out", out],
+    }[name] + list(extra)
+
+
+COMMANDS = ("simulate", "identify", "validate", "design", "tune")
+
+
+def suffix(name):
+    return ".csv" if name == "simulate" else ".json"
+
+
+# ---------------------------------------------------------------- refused before any work
+@pytest.mark.parametrize("name", COMMANDS)
+def test_existing_output_refused_without_force(name, files, tmp_path, capsys):
+    out = tmp_path / f"r{suffix(name)}"
+    out.write_text("keep me")
+    status, _, err = run(command(name, files, out), capsys)
+    assert status == 2 and "--force" in err and out.name in err, err
+    assert out.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_existing_plot_refused_without_force(name, files, tmp_path, capsys):
+    out, fig = tmp_path / f"r{suffix(name)}", tmp_path / "f.png"
+    fig.write_bytes(b"old figure")
+    status, _, err = run(command(name, files, out, "--plot", fig), capsys)
+    assert status == 2 and "--plot" in err and "--force" in err, err
+    assert fig.read_bytes() == b"old figure" and not out.exists()
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_out_equal_to_plot_refused(name, files, tmp_path, capsys):
+    out = tmp_path / "r.png"
+    status, _, err = run(command(name, files, out, "--plot", out, "--force"), capsys)
+    assert status == 2 and "same file" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("name, key", [("identify", "data"), ("validate", "result"), ("validate", "data"),
+                                       ("design", "spec")])
+def test_output_equal_to_an_input_refused_even_with_force(name, key, files, tmp_path, capsys):
+    before = files[key].read_text()
+    status, _, err = run(command(name, files, files[key], "--force"), capsys)
+    assert status == 2 and "input" in err, err
+    assert files[key].read_text() == before
+
+
+def test_simulate_output_equal_to_its_input_refused(tmp_path, capsys):
+    wave = tmp_path / "w.csv"
+    wave.write_text("time_s,voltage_V\n0,0\n0.01,1\n0.02,1\n")
+    status, _, err = run(["simulate", "csv", "--input", wave, "--out", wave, "--force"], capsys)
+    assert status == 2 and "input" in err
+    assert wave.read_text().startswith("time_s,voltage_V")
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+@pytest.mark.parametrize("bad", ["missing/f.png", "f.xyz", "folder"])
+def test_bad_plot_path_means_no_result_either(name, bad, files, tmp_path, capsys):
+    (tmp_path / "folder").mkdir()
+    out = tmp_path / f"r{suffix(name)}"
+    status, _, err = run(command(name, files, out, "--plot", tmp_path / bad), capsys)
+    assert status == 2 and "--plot" in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists() and no_temporaries(tmp_path)
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_unknown_result_suffix_refused(name, files, tmp_path, capsys):
+    status, _, err = run(command(name, files, tmp_path / "r.txt"), capsys)
+    assert status == 2 and "r.txt" in err and "unknown file type" in err, err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into read-only folders")
+def test_unwritable_folder_refused(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        status, _, err = run(SIM + ["--out", ro / "r.csv"], capsys)
+    finally:
+        ro.chmod(0o700)
+    assert status == 2 and "not writable" in err
+
+
+# ---------------------------------------------------------------- written at the end, together
+def test_simulate_writes_both_outputs_and_force_keeps_the_mode(tmp_path, capsys):
+    out, fig = tmp_path / "r.csv", tmp_path / "f.png"
+    status, _, err = run(SIM + ["--out", out, "--plot", fig], capsys)
+    assert status == 0, err
+    assert out.read_text().count("\n") > 10 and fig.stat().st_size > 1000
+    out.chmod(0o600)
+    fig.chmod(0o640)
+    status, _, err = run(SIM + ["--out", out, "--plot", fig, "--force"], capsys)
+    assert status == 0, err
+    assert stat.S_IMODE(out.stat().st_mode) == 0o600 and stat.S_IMODE(fig.stat().st_mode) == 0o640
+    assert no_temporaries(tmp_path)
+
+
+def test_failing_figure_leaves_no_result(tmp_path, capsys, monkeypatch):
+    import ipmc_opt.cli
+
+    def broken(path, result):
+        Path(path).write_bytes(b"half a figure")
+        raise RuntimeError("the figure broke")
+
+    monkeypatch.setattr(ipmc_opt.cli, "plot_simulation", broken)
+    out, fig = tmp_path / "r.csv", tmp_path / "f.png"
+    status, _, err = run(SIM + ["--out", out, "--plot", fig], capsys)
+    assert status == 3 and "internal error" in err and "the figure broke" in err
+    assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
+
+
+def test_path_claimed_by_a_concurrent_run_is_not_overwritten(tmp_path, capsys, monkeypatch):
+    """Another run creates --out while this one simulates: this one fails, the other's file stays."""
+    import ipmc_opt.cli
+
+    out = tmp_path / "r.csv"
+    real = ipmc_opt.cli.IPMCModel.simulate
+
+    def simulate_while_another_run_finishes(self, *a, **k):
+        out.write_text("the other run's result")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", simulate_while_another_run_finishes)
+    status, _, err = run(SIM + ["--out", out, "--plot", tmp_path / "f.png"], capsys)
+    assert status == 2 and "appeared while this command ran" in err, err
+    assert out.read_text() == "the other run's result"
+    assert not (tmp_path / "f.png").exists() and no_temporaries(tmp_path)
+
+
+def test_output_plan_two_concurrent_plans_only_one_claims(tmp_path):
+    target, fig = tmp_path / "r.json", tmp_path / "f.png"
+    a, b = OutputPlan(), OutputPlan()
+    for plan in (a, b):
+        plan.add(target, "--out", JSON_SUFFIXES)
+        plan.add(fig, "--plot", FIGURE)
+        plan.check()  # both pass: nothing exists yet
+    for plan, who in ((a, "a"), (b, "b")):
+        plan.write_json(target, {"run": who})
+        plan.write(fig, lambda tmp, who=who: Path(tmp).write_text(who))
+    assert a.commit() == [target, fig]
+    with pytest.raises(InputError, match="appeared while this command ran"):
+        b.commit()
+    assert json.loads(target.read_text()) == {"run": "a"} and fig.read_text() == "a"
+    assert no_temporaries(tmp_path)
+
+
+def test_output_plan_rolls_back_its_own_claims(tmp_path):
+    """The second of two outputs is taken meanwhile: the first, already linked, is removed again."""
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    plan = OutputPlan()
+    plan.add(first)
+    plan.add(second)
+    plan.check()
+    plan.write_json(first, {"x": 1})
+    plan.write_json(second, {"x": 2})
+    second.write_text("someone else")
+    with pytest.raises(InputError):
+        plan.commit()
+    assert not first.exists() and second.read_text() == "someone else" and no_temporaries(tmp_path)
+
+
+def test_output_plan_discards_on_garbage_collection_and_context_exit(tmp_path):
+    plan = OutputPlan()
+    plan.add(tmp_path / "a.json")
+    plan.check()
+    plan.write_json(tmp_path / "a.json", {"x": 1})
+    assert not no_temporaries(tmp_path)
+    del plan
+    assert no_temporaries(tmp_path) and not (tmp_path / "a.json").exists()
+    with pytest.raises(ZeroDivisionError):
+        with OutputPlan() as plan:
+            plan.add(tmp_path / "b.json")
+            plan.check()
+            plan.write_json(tmp_path / "b.json", {"x": 1})
+            1 / 0
+    assert no_temporaries(tmp_path) and not (tmp_path / "b.json").exists()
+
+
+def test_output_plan_refuses_unregistered_writes(tmp_path):
+    plan = OutputPlan()
+    plan.check()
+    with pytest.raises(RuntimeError, match="not registered"):
+        plan.write_text(tmp_path / "x.json", "{}")
+
+
+# ---------------------------------------------------------------- NaN never passes
+@pytest.mark.parametrize("data, where", [
+    ({"a": float("nan")}, "result.a"),
+    ({"fit": {"f.csv": {"current_A": {"nrmse": np.float64("inf")}}}}, "result.fit.f.csv.current_A.nrmse"),
+    ({"x": np.array([1.0, np.nan])}, "result.x[1]"),
+    ([1.0, (2.0, -np.inf)], "result[1][1]"),
+])
+def test_jsonable_refuses_non_finite_numbers(data, where):
+    with pytest.raises(NumericalError, match=where.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
+        json_text(data)
+
+
+def test_jsonable_converts_numpy_and_writes_strict_json():
+    data = {"a": np.float32(1.5), "b": np.arange(3), "c": (True, None, "s"), "d": np.bool_(True), "e": Path("x")}
+    assert jsonable(data) == {"a": 1.5, "b": [0, 1, 2], "c": [True, None, "s"], "d": True, "e": "x"}
+    assert json.loads(json_text(data))["b"] == [0, 1, 2]
+    with pytest.raises(TypeError):
+        jsonable({"z": 1j})
+
+
+def _nan_simulation(self, t, voltage, params, *a, **k):
+    from ipmc_opt.model import SimulationResult
+
+    result = _nan_simulation.real(self, t, voltage, params, *a, **k)
+    fields = {f: getattr(result, f) for f in result.__dataclass_fields__}
+    fields["displacement"] = np.full_like(result.displacement, np.nan)
+    return SimulationResult(**fields)
+
+
+def test_simulate_with_a_nan_response_exits_1_without_a_file(tmp_path, capsys, monkeypatch):
+    import ipmc_opt.cli
+
+    _nan_simulation.real = ipmc_opt.cli.IPMCModel.simulate
+    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", _nan_simulation)
+    out = tmp_path / "r.csv"
+    status, _, err = run(SIM + ["--out", out, "--plot", tmp_path / "f.png"], capsys)
+    assert status == 1 and "numerical failure" in err and "displacement" in err and "nan" in err, err
+    assert not out.exists() and no_temporaries(tmp_path)
+
+
+def test_validate_nan_nrmse_fails_max_nrmse_and_writes_no_json(files, tmp_path, capsys, monkeypatch):
+    import identification.fit
+
+    monkeypatch.setattr(identification.fit, "validate",
+                        lambda params, exps, n_segments: {"d.csv": {"current_A": {"nrmse": float("nan")}}})
+    out = tmp_path / "v.json"
+    status, _, err = run(["validate", files["result"], files["data"], "--out", out, "--max-nrmse", "0.05"], capsys)
+    assert status == 1 and "NRMSE" in err and "nan" in err, err
+    assert not out.exists() and no_temporaries(tmp_path)
+
+
+def test_design_with_a_nan_objective_exits_1_without_a_file(files, tmp_path, capsys, monkeypatch):
+    import design.cli
+
+    class Result:
+        feasible = converged = True
+        objective = {"name": "flow", "value": float("nan")}
+        x = np.array([1.0, 2.0])
+
+    monkeypatch.setattr(design.cli, "design", lambda spec, **k: (Result(), None))
+    out = tmp_path / "r.json"
+    status, _, err = run(["design", "pump", "--out", out], capsys)
+    assert status == 1 and "objective" in err, err
+    assert not out.exists()
+
+
+def test_tune_with_a_nan_criterion_exits_1_without_a_file(tmp_path, capsys, monkeypatch):
+    import tuning.cli
+
+    class Result:
+        criterion_initial, criterion_final = 1.0, float("nan")
+
+    monkeypatch.setattr(tuning.cli, "run_case", lambda case, size, seed: Result())
+    out = tmp_path / "r.json"
+    status, _, err = run(["tune", "position", "--out", out], capsys)
+    assert status == 1 and "criterion" in err and "diverged" in err, err
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- the last line of defence
+@pytest.fixture()
+def failing(monkeypatch):
+    """Make ``ipmc simulate`` raise ``exc`` once its checks passed."""
+    import ipmc_opt.cli
+
+    def install(exc):
+        def raise_it(*a, **k):
+            raise exc
+
+        monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", raise_it)
+
+    return install
+
+
+@pytest.mark.parametrize("exc, status, needles", [
+    (TypeError("unsupported operand"), 3, ["internal error: TypeError: unsupported operand", "--debug"]),
+    (KeyError("x"), 3, ["internal error: KeyError"]),
+    (MemoryError("Unable to allocate 47.7 GiB for an array with shape (80000, 80000)"), 3,
+     ["out of memory", "47.7 GiB"]),
+    (OverflowError("math range error"), 2, ["too large", "units"]),
+    (RecursionError("maximum recursion depth exceeded"), 2, ["nested too deeply"]),
+    (NumericalError("x = nan is not finite"), 1, ["numerical failure", "x = nan"]),
+])
+def test_unexpected_exceptions_become_one_line(exc, status, needles, failing, tmp_path, capsys):
+    failing(exc)
+    code, _, err = run(SIM + ["--out", tmp_path / "r.csv"], capsys)
+    assert code == status, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_real_memory_error_reports_the_size(monkeypatch, tmp_path, capsys):
+    import ipmc_opt.cli
+
+    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", lambda *a, **k: np.ones((10**7, 10**7)))
+    code, _, err = run(SIM + ["--out", tmp_path / "r.csv"], capsys)
+    assert code == 3 and "out of memory" in err and "TiB" in err, err
+
+
+@pytest.mark.parametrize("how", ["flag-before", "flag-after", "env"])
+def test_debug_shows_the_traceback(how, failing, tmp_path, capsys, monkeypatch):
+    failing(TypeError("boom"))
+    argv = SIM + ["--out", tmp_path / "r.csv"]
+    if how == "flag-before":
+        argv = ["--debug"] + argv
+    elif how == "flag-after":
+        argv = argv + ["--debug"]
+    else:
+        monkeypatch.setenv("IPMC_DEBUG", "1")
+    code, _, err = run(argv, capsys)
+    assert code == 3 and "Traceback" in err and "TypeError: boom" in err
+
+
+def test_entry_point_in_a_subprocess(tmp_path):
+    """The real interpreter entry: bad input is one line and exit 2, a hostile params file too."""
+    params = tmp_path / "p.json"
+    params.write_text("[" * 100000 + "]" * 100000)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    for extra, needle in ((["--rate", "nan"], "rate"), (["--params", str(params)], "nested too deeply")):
+        proc = subprocess.run([sys.executable, "-m", "ipmc_cli"] + SIM + ["--out", str(tmp_path / "r.csv")] + extra,
+                              capture_output=True, text=True, env=env, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "r.csv").exists()
