@@ -70,6 +70,10 @@ def _show(value: Any) -> str:
     return text if len(text) <= 60 else text[:40] + "..." + text[-10:]
 
 
+def _in(unit: str) -> str:
+    return f" in {unit}" if unit and unit != "1" else ""
+
+
 def _u(unit: str) -> str:
     return f" {unit}" if unit else ""
 
@@ -137,18 +141,18 @@ def check_real(name: str, value: Any, unit: str = "", *, where: str = "") -> flo
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value[()]
     if isinstance(value, (bool, np.bool_)):
-        raise InputError(f"{_at(where)}{name} = {_show(value)} is a boolean; give a number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is a boolean; give a number{_in(unit)}")
     if isinstance(value, numbers.Complex) and not isinstance(value, numbers.Real):
-        raise InputError(f"{_at(where)}{name} = {_show(value)} is complex; give a real number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is complex; give a real number{_in(unit)}")
     if not isinstance(value, numbers.Real):
         kind = "text" if isinstance(value, str) else type(value).__name__
-        raise InputError(f"{_at(where)}{name} = {_show(value)} is {kind}, not a number; give a real number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is {kind}, not a number; give a real number{_in(unit)}")
     try:
         v = float(value)
     except OverflowError:
         raise InputError(f"{_at(where)}{name} = {_show(value)} is too large for a floating-point number") from None
     if not math.isfinite(v):
-        raise InputError(f"{_at(where)}{name} = {_show(value)} is not finite; give a finite number{_u(unit)}")
+        raise InputError(f"{_at(where)}{name} = {_show(value)} is not finite; give a finite number{_in(unit)}")
     return v
 
 
@@ -180,6 +184,8 @@ def check_range(name: str, value: Any, low: float, high: float, *, low_open: boo
         As for `check_real`.
     low, high : float
         The range; closed unless ``low_open`` / ``high_open``.
+    low_open, high_open : bool
+        Exclude the end point itself.
     hint : str
         Likely cause appended to the message when the value is out of range.
 
