@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ipmc_opt import Geometry, InputError
-from ipmc_opt.errors import LIMITS, check_length
+from ipmc_opt.errors import LIMITS, as_real_array, check_length
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.fileio import COLUMNS, OUTPUT_CHANNELS, UNITS, atomic_write, csv_table_text, parse_column, write_text_atomic
@@ -95,7 +95,7 @@ class Experiment:
         for name, values in dict(self.channels).items():
             if name not in OUTPUT_CHANNELS:
                 raise InputError(f"{where}channel {name!r} is not a canonical output; allowed {', '.join(OUTPUT_CHANNELS)}")
-            v = np.asarray(values, dtype=float)
+            v = as_real_array(f"{where}channel {name}", values)
             if v.shape != self.t.shape:
                 raise InputError(f"{where}channel {name} has shape {v.shape} but t has shape {self.t.shape}; they must match")
             bad = np.flatnonzero(~np.isfinite(v))

@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = [
     "InputError", "NumericalError", "LIMITS", "MAX_SAMPLES", "MAX_SEGMENTS", "MAX_SUBSTEPS", "MAX_DRIVE_VOLTAGE",
-    "check_real", "check_positive", "check_range", "check_integer", "check_length", "check_sampling",
+    "as_real_array", "check_real", "check_positive", "check_range", "check_integer", "check_length", "check_sampling",
     "check_finite_result", "parse_number",
 ]
 
@@ -154,6 +154,44 @@ def check_real(name: str, value: Any, unit: str = "", *, where: str = "") -> flo
     if not math.isfinite(v):
         raise InputError(f"{_at(where)}{name} = {_show(value)} is not finite; give a finite number{_in(unit)}")
     return v
+
+
+def as_real_array(name: str, values: Any, *, where: str = "") -> np.ndarray:
+    """``values`` as a float array, refusing complex, boolean and text data (NumPy would drop or coerce them).
+
+    ``np.asarray(z, dtype=float)`` silently discards the imaginary part of a
+    complex array and turns True into 1.0; a measured or simulated record
+    must be real numbers.
+
+    Parameters
+    ----------
+    name : str
+        Name of the data (for the message).
+    values : array_like
+        The data.
+    where : str
+        Where it came from.
+
+    Returns
+    -------
+    ndarray
+        Float array (finite values are not enforced here).
+    """
+    arr = np.asarray(values)
+    if arr.dtype.kind == "c":
+        raise InputError(f"{_at(where)}{name} is complex ({arr.dtype}); give real numbers")
+    if arr.dtype.kind == "b":
+        raise InputError(f"{_at(where)}{name} holds booleans; give real numbers")
+    if arr.dtype.kind in "OUS":
+        flat = arr.ravel()
+        for k, v in enumerate(flat):
+            if isinstance(v, (bool, np.bool_, str, bytes)) or (isinstance(v, numbers.Complex) and not isinstance(v, numbers.Real)) \
+                    or not isinstance(v, numbers.Number):
+                raise InputError(f"{_at(where)}{name}[{k}] = {_show(v)} is not a real number")
+    try:
+        return np.asarray(arr, dtype=float)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"{_at(where)}{name} is not an array of real numbers ({exc})") from None
 
 
 def check_positive(name: str, value: Any, unit: str = "", *, where: str = "") -> float:

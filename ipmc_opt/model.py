@@ -26,7 +26,7 @@ import numpy as np
 from . import equations as eq
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
-from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, check_positive, check_sampling
+from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check_positive, check_sampling
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
@@ -360,8 +360,8 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
     Returns ``(t, voltage, dt)`` as float arrays and the mean step [s].
     Raises `InputError` naming the argument, value and allowed range.
     """
-    t = np.asarray(t, dtype=float)
-    u = np.asarray(voltage, dtype=float)
+    t = as_real_array("t", t)  # complex or boolean records are refused, not silently coerced
+    u = as_real_array("voltage", voltage)
     if t.ndim != 1 or t.size < 2:
         raise InputError(f"t must be a 1-D array of at least 2 sample times; got shape {t.shape}")
     if u.shape != t.shape:

@@ -246,3 +246,20 @@ def test_check_helpers_pass_good_values():
     assert parse_number(" 1.5e-3 ") == 1.5e-3
     check_sampling(1e-3, 1000)
     check_sampling(1.0, 2)  # exactly 1 Hz is allowed
+
+
+@pytest.mark.parametrize("bad, needle", [
+    (lambda t: t * 1j, "complex"),
+    (lambda t: t > 0.004, "booleans"),
+    (lambda t: [str(x) for x in t], "not a real number"),
+])
+def test_records_refuse_complex_boolean_and_text_samples(bad, needle):
+    from identification.data import Experiment
+
+    t = np.arange(10) * 1e-3
+    with pytest.raises(InputError, match=needle):
+        IPMCModel(Geometry.reference(), n_segments=3).simulate(t, bad(t))
+    with pytest.raises(InputError, match=needle):
+        Experiment(Geometry.reference(), t, np.zeros(10), {"current_A": bad(t)})
+    with pytest.raises(InputError, match=needle):
+        Experiment(Geometry.reference(), bad(t) if needle != "booleans" else t > 0, np.zeros(10), {"current_A": t})
