@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ipmc_opt import InputError, Parameters
-from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
+from ipmc_opt.fileio import json_text, save_figure_atomic, write_text_atomic
 
 __all__ = ["ParameterEstimate", "IdentificationResult", "plot_fit"]
 
@@ -130,7 +130,7 @@ class IdentificationResult:
 
     def to_json(self, path: str | os.PathLike | None = None, indent: int = 2) -> str:
         """JSON text of `to_dict`; written atomically to ``path`` when given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
+        text = json_text(self.to_dict(), indent)  # strict: a NaN is a NumericalError, never a token
         if path is not None:
             write_text_atomic(path, text)
         return text

@@ -146,16 +146,16 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: 
         raise
 
 
+def _write_utf8(tmp: str, text: str) -> None:
+    with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    atomic_write(path, write, Path(path).suffix)
+    atomic_write(path, lambda tmp: _write_utf8(tmp, text), Path(path).suffix)
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
@@ -501,14 +501,7 @@ class OutputPlan:
         text : str
             The content.
         """
-
-        def writer(tmp: str) -> None:
-            with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-
-        self.write(path, writer)
+        self.write(path, lambda tmp: _write_utf8(tmp, text))
 
     def write_json(self, path: str | os.PathLike, data: Any) -> None:
         """Stage strict JSON of ``data`` (`json_text`) for ``path``; NaN raises `NumericalError`.

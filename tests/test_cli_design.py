@@ -36,6 +36,10 @@ def test_design_manipulator_writes_result_and_plot(tmp_path, capsys):
 @pytest.mark.parametrize("text, needle", [
     ('[requirements]\nrange = "7 degrees"\n', "unknown unit 'degrees'"),
     ('[requirements]\nspeed = "1 Hz"\n', "unknown key requirements.speed"),
+    # physically impossible values are bad input (exit 2), not an "infeasible" design (exit 1)
+    ("[drive]\ndac_bits = 1e300\n", "drive.dac_bits = 1e+300 is out of range"),
+    ("[strip]\nsegments = 2.5\n", "strip.segments = 2.5 is not an integer"),
+    ('[mechanism]\ntip_mass = "-1 mg"\n', "mechanism.tip_mass"),
 ])
 def test_bad_spec_exits_2_with_one_line(tmp_path, capsys, text, needle):
     spec = tmp_path / "bad.toml"

@@ -196,17 +196,6 @@ def test_design_specs_outside_physics_are_input_errors(kind, data, needle):
         spec_from_mapping(kind, data)
 
 
-@pytest.mark.parametrize("body, needle", [
-    ("[drive]\ndac_bits = 1e9\n", "dac_bits"),
-    ("[strip]\nsegments = 2.5\n", "segments"),
-])
-def test_design_cli_absurd_spec_exits_2_not_infeasible(body, needle, tmp_path, capsys):
-    spec = tmp_path / "s.toml"
-    spec.write_text(body)
-    status, _, err = run(["design", "manipulator", "--spec", spec, "--out", tmp_path / "r.json"], capsys)
-    assert_refused(status, err, [needle, "s.toml"], tmp_path)
-
-
 def test_default_specs_pass_the_physical_checks():
     assert load_spec("manipulator")["drive"]["dac_bits"] == 12
     assert 0 < load_spec("pump")["membrane"]["poisson"] < 0.5
