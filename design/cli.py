@@ -37,13 +37,15 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc design``; returns the exit status."""
-    from ipmc_opt.errors import check_finite_result
+    from ipmc_opt.errors import InputError, check_finite_result
     from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
 
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
     plan.check(inputs=[args.spec])
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: a seed must be an integer >= 0")
     spec = load_spec(args.device, args.spec)
     result, device = design(spec, derivative_free=not args.no_derivative_free, seed=args.seed)
     if result.feasible:  # the result's own converter turns NaN into null: check the numbers that matter first

@@ -76,6 +76,9 @@ def waveform(kind: str, amplitude: float, frequency: float, duration: float, rat
         v = np.where(on, amplitude, 0.0)
     else:
         frequency = check_positive("frequency", frequency, "Hz")
+        if frequency > rate / 2:  # above Nyquist the samples alias to another wave
+            raise InputError(f"frequency = {frequency:g} Hz is above half the sampling rate ({rate / 2:g} Hz); "
+                             "raise --rate or lower --frequency")
         phase = 2 * np.pi * frequency * (t - delay)
         if kind == "sine":
             v = np.where(on, amplitude * np.sin(phase), 0.0)

@@ -85,9 +85,12 @@ def test_waveform_csv_refuses_duplicates_underscores_nan(text, needle, tmp_path)
     (["--n-segments", "100000"], ["--n-segments", "100000"]),
     (["--set", "c_A=1_0"], ["c_A", "underscore"]),
     (["--set", "c_A=-5"], ["c_A", "-5"]),
+    (["sine", "--frequency", "300", "--rate", "200"], ["frequency", "half the sampling rate"]),
+    (["square", "--frequency", "-1"], ["frequency", "> 0"]),
 ])
 def test_simulate_hostile_options_exit_2(args, needles, tmp_path, capsys):
-    status, _, err = run(["simulate", "step", "--duration", "0.05", "--out", tmp_path / "o.csv"] + args, capsys)
+    wave, rest = (args[:1], args[1:]) if args[0] in ("sine", "square") else (["step"], args)
+    status, _, err = run(["simulate"] + wave + ["--duration", "0.05", "--out", tmp_path / "o.csv"] + rest, capsys)
     assert_refused(status, err, needles, tmp_path)
 
 
@@ -194,6 +197,16 @@ def test_validate_does_not_trust_n_segments_of_a_result_file(tmp_path, capsys):
 def test_design_specs_outside_physics_are_input_errors(kind, data, needle):
     with pytest.raises(InputError, match=needle.replace(".", r"\.")):
         spec_from_mapping(kind, data)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["design", "pump", "--seed", "-1"], "--seed"),
+    (["tune", "stability", "--runs", "1000000"], "--runs"),
+    (["tune", "position", "--seed", "-3"], "--seed"),
+])
+def test_design_and_tune_options_out_of_range_exit_2(argv, needle, tmp_path, capsys):
+    status, _, err = run(argv + ["--out", tmp_path / "r.json"], capsys)
+    assert_refused(status, err, [needle], tmp_path)
 
 
 def test_default_specs_pass_the_physical_checks():

@@ -386,3 +386,20 @@ def test_entry_point_in_a_subprocess(tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "r.csv").exists()
+
+
+def test_two_concurrent_processes_cannot_both_claim_an_output(tmp_path):
+    """Two ``ipmc simulate`` processes with the same --out: exactly one succeeds, the file is whole."""
+    out = tmp_path / "r.csv"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    argv = [sys.executable, "-m", "ipmc_cli"] + SIM + ["--out", str(out)]
+    procs = [subprocess.Popen(argv + ["--amplitude", a], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env) for a in ("1", "2")]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    loser = next(err for code, err in results if code == 2)
+    assert "exists" in loser or "appeared while this command ran" in loser
+    text = out.read_text()
+    assert text.startswith("# sample: simulated") and text.endswith("\n")
+    assert no_temporaries(tmp_path)

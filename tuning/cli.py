@@ -50,13 +50,18 @@ def register(subparsers) -> None:
     p.set_defaults(func=handler)
 
 
-def _int(name: str, text: str, low: int) -> int:
+#: Seeded runs of the stability study at most (each is a full tuning run).
+MAX_RUNS = 10_000
+
+
+def _int(name: str, text: str, low: int, high: int | None = None) -> int:
     try:
         v = int(text)
     except (TypeError, ValueError):
         raise InputError(f"{name} = {text!r} is not an integer") from None
-    if v < low:
-        raise InputError(f"{name} = {v} is out of range; it must be >= {low}")
+    if v < low or (high is not None and v > high):
+        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise InputError(f"{name} = {v} is out of range; it must be {allowed}")
     return v
 
 
@@ -98,7 +103,7 @@ def handler(args: argparse.Namespace) -> int:
     if case == "stability":
         from .cases.position import stability_study
 
-        runs = _int("--runs", args.runs, 1)
+        runs = _int("--runs", args.runs, 1, MAX_RUNS)
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
         extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
         data = stability_study(n_runs=runs, seed=seed, **extra)
