@@ -403,3 +403,19 @@ def test_two_concurrent_processes_cannot_both_claim_an_output(tmp_path):
     text = out.read_text()
     assert text.startswith("# sample: simulated") and text.endswith("\n")
     assert no_temporaries(tmp_path)
+
+
+def test_real_divergence_is_exit_1_for_simulate_and_validate(tmp_path, capsys):
+    """V_0 = 1 uV is admissible but sinh(3 V / 1 uV) overflows: the model returns NaN, nothing is written."""
+    data = tmp_path / "d.csv"
+    assert run(SIM + ["--out", data], capsys)[0] == 0
+    status, _, err = run(SIM + ["--set", "V_0=1e-6", "--amplitude", "3", "--out", tmp_path / "n.csv",
+                                "--plot", tmp_path / "n.png"], capsys)
+    assert status == 1 and "numerical failure" in err and "current" in err and "nan" in err, err
+    assert not (tmp_path / "n.csv").exists() and not (tmp_path / "n.png").exists()
+    params = tmp_path / "p.json"
+    Parameters.reference().replace(V_0=1e-6).to_json(params)
+    out = tmp_path / "v.json"
+    status, _, err = run(["validate", params, data, "--n-segments", "3", "--max-nrmse", "0.05", "--out", out], capsys)
+    assert status == 1 and "NRMSE" in err and "nan" in err, err
+    assert not out.exists() and no_temporaries(tmp_path)
