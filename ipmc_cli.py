@@ -73,7 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     int
     """
     debug, argv = _debug_requested(list(sys.argv[1:] if argv is None else argv))
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except Exception as exc:  # a subcommand module that does not import is an internal error too
+        if debug:
+            traceback.print_exc()
+        print(f"ipmc: internal error: {type(exc).__name__}: {_one_line(exc)} - rerun with --debug for the traceback",
+              file=sys.stderr)
+        return 3
     args = parser.parse_args(argv)
     name = f"ipmc {args.command}"
 

@@ -161,8 +161,8 @@ class Parameters(Mapping):
         """Narrow the admissible range of one parameter (a fit then stays inside)."""
         self._check_names([name])
         e = self.entries[name]
-        lo = e.lower if lower is None else max(float(lower), e.lower)
-        hi = e.upper if upper is None else min(float(upper), e.upper)
+        lo = e.lower if lower is None else max(check_real(f"{name} lower", lower, e.unit), e.lower)
+        hi = e.upper if upper is None else min(check_real(f"{name} upper", upper, e.unit), e.upper)
         if lo > hi:
             raise InputError(f"bounds for {name} are empty: [{lo:g}, {hi:g}]")
         new = _dc_replace(e, lower=lo, upper=hi, lower_open=e.lower_open and lo == e.lower, upper_open=e.upper_open and hi == e.upper)

@@ -419,3 +419,13 @@ def test_real_divergence_is_exit_1_for_simulate_and_validate(tmp_path, capsys):
     status, _, err = run(["validate", params, data, "--n-segments", "3", "--max-nrmse", "0.05", "--out", out], capsys)
     assert status == 1 and "NRMSE" in err and "nan" in err, err
     assert not out.exists() and no_temporaries(tmp_path)
+
+
+def test_a_subcommand_module_that_does_not_import_is_exit_3(monkeypatch, capsys):
+    def broken():
+        raise AttributeError("module 'x' has no attribute 'y'")
+
+    monkeypatch.setattr(ipmc_cli, "build_parser", broken)
+    status = ipmc_cli.main(["simulate", "step", "--out", "x.csv"])
+    err = capsys.readouterr().err
+    assert status == 3 and "internal error: AttributeError" in err and len(err.strip().splitlines()) == 1
