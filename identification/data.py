@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ipmc_opt import Geometry, InputError
-from ipmc_opt.errors import LIMITS, as_real_array, check_length
+from ipmc_opt.errors import LIMITS, MAX_DRIVE_VOLTAGE, as_real_array, check_length
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.fileio import COLUMNS, OUTPUT_CHANNELS, UNITS, atomic_write, csv_table_text, parse_column, write_text_atomic
@@ -236,6 +236,12 @@ def _build(source: str, columns: dict[str, np.ndarray], meta: dict[str, Any], wh
         msg = re.sub(r"np\.float64\(([^)]*)\)", r"\1", str(exc))
         msg = re.sub(r"\bt\[", "time[", msg).replace("t is not", "time is not").replace("t must be", "time must be")
         raise InputError(f"{where.row(k)}: {msg}") from None
+    k = int(np.argmax(np.abs(u)))
+    if abs(u[k]) > MAX_DRIVE_VOLTAGE:  # a real strip is destroyed long before; usually a unit slip
+        hint = "looks like millivolts; name the column voltage_mV" if abs(u[k]) * 1e-3 <= MAX_DRIVE_VOLTAGE else \
+            "check the voltage column"
+        raise InputError(f"{where.row(k)}: voltage {u[k]:g} V in column {column_names.get('voltage_V', 'voltage_V')} "
+                         f"is beyond +-{MAX_DRIVE_VOLTAGE:g} V - {hint}")
     return Experiment(geometry=geometry, t=t, voltage=u, channels=outputs, metadata=rest, source=source)
 
 

@@ -50,6 +50,7 @@ def assert_refused(status, err, needles, folder):
      ["voltage_V", "voltage_mV"]),
     (GEOMETRY + "time_s,voltage_V,current_A\n0,0,0\n1e6,1,1e-3\n2e6,1,1e-3\n", ["sampling", "1e+06 s"]),
     (GEOMETRY + "time_s,voltage_V,current_A\n0,0,0\n10,1,1e-3\n20,1,1e-3\n", ["sampling", "milliseconds"]),
+    (GEOMETRY + ROWS.replace("0.02,1.0,", "0.02,1500,"), ["line 7", "1500 V", "millivolts"]),
 ])
 def test_hostile_data_files_exit_2(text, needles, tmp_path, capsys):
     data = tmp_path / "d.csv"
