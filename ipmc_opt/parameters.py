@@ -86,6 +86,10 @@ assert tuple(_SPEC) == PARAM_NAMES
 
 #: The documented ``transform`` values of a parameter entry.
 TRANSFORMS = ("log", "linear")
+#: Fields a parameter entry of a file may have: those of `Parameters.to_dict` and of an
+#: ``ipmc identify`` result (``stderr``, ``ci95``, read but not used).
+ENTRY_FIELDS = ("value", "unit", "lower", "upper", "free", "transform", "lower_open", "upper_open", "description",
+                "stderr", "ci95", "start")
 
 
 def _json_kind(value: Any) -> str:
@@ -273,6 +277,9 @@ class Parameters(Mapping):
             if not isinstance(item, Mapping):
                 entries[n] = _dc_replace(ref, value=check_real(n, item, ref.unit, where=source))
                 continue
+            unknown_fields = [k for k in item if k not in ENTRY_FIELDS]
+            if unknown_fields:  # a misspelt "lowr" must not be dropped silently
+                raise InputError(f"{at}parameter {n}: unknown field {unknown_fields[0]!r}; allowed {', '.join(ENTRY_FIELDS)}")
             if "value" not in item:
                 raise InputError(f"{at}parameter {n} has no 'value'")
             if "unit" in item and item["unit"] != ref.unit:

@@ -112,6 +112,7 @@ HOSTILE_PARAMS = [
     ('{"c_A": NaN}', "not finite"),
     ('{"c_A": 1' + "0" * 400 + "}", "too large"),
     ('{"c_A": {"value": 50, "lower": 1, "upper": 40}}', "out of range"),
+    ('{"c_A": {"value": 36, "lowr": 1}}', "unknown field 'lowr'"),
 ]
 
 
