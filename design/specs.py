@@ -271,7 +271,10 @@ def parse_quantity(text: Any, dimension: str, where: str) -> float:
         raise InputError(f"{where} = {text!r} is not a quantity; write a number with a unit, e.g. "
                          f"\"1 {next(iter(allowed))}\"")
     if isinstance(text, (int, float)):
-        value, unit = float(text), ""
+        try:
+            value, unit = float(text), ""
+        except OverflowError:
+            raise InputError(f"{where} = {str(text)[:20]}... is too large for a floating-point number") from None
     elif isinstance(text, str):
         m = _QUANTITY.match(text)
         if not m:
@@ -303,6 +306,8 @@ def _read_toml(path: Path) -> dict:
         return tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not a valid TOML file ({exc})") from None
+    except RecursionError:
+        raise InputError(f"{path}: nested too deeply to be a specification") from None
 
 
 def _allowed(schema: dict, section: str | None = None) -> str:

@@ -40,6 +40,8 @@ def test_design_manipulator_writes_result_and_plot(tmp_path, capsys):
     ("[drive]\ndac_bits = 1e300\n", "drive.dac_bits = 1e+300 is out of range"),
     ("[strip]\nsegments = 2.5\n", "strip.segments = 2.5 is not an integer"),
     ('[mechanism]\ntip_mass = "-1 mg"\n', "mechanism.tip_mass"),
+    ("[drive]\ndac_bits = 1" + "0" * 400 + "\n", "too large"),
+    ("[drive]\nvoltage_max = " + "[" * 100000 + "]" * 100000 + "\n", "nested too deeply"),
 ])
 def test_bad_spec_exits_2_with_one_line(tmp_path, capsys, text, needle):
     spec = tmp_path / "bad.toml"
