@@ -14,7 +14,6 @@ standard error and interval.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ipmc_opt import InputError, Parameters
-from ipmc_opt.fileio import json_text, save_figure_atomic, write_text_atomic
+from ipmc_opt.fileio import JSONResultMixin, save_figure_atomic
 
 __all__ = ["ParameterEstimate", "IdentificationResult", "plot_fit"]
 
@@ -70,7 +69,7 @@ class ParameterEstimate:
 
 
 @dataclass
-class IdentificationResult:
+class IdentificationResult(JSONResultMixin):
     """Outcome of `identification.IPMCIdentifier.fit`.
 
     Attributes
@@ -127,13 +126,6 @@ class IdentificationResult:
             "solver": _jsonable(self.solver),
             "warnings": [str(w) for w in self.warnings],
         }
-
-    def to_json(self, path: str | os.PathLike | None = None, indent: int = 2) -> str:
-        """JSON text of `to_dict`; written atomically to ``path`` when given."""
-        text = json_text(self.to_dict(), indent)  # strict: a NaN is a NumericalError, never a token
-        if path is not None:
-            write_text_atomic(path, text)
-        return text
 
     def __str__(self) -> str:
         s = self.solver
