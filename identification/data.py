@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ipmc_opt import Geometry, InputError
-from ipmc_opt.errors import LIMITS, MAX_DRIVE_VOLTAGE, as_real_array, check_length
+from ipmc_opt.errors import LIMITS, MAX_DRIVE_VOLTAGE, as_real_array, check_length, check_sampling
 from ipmc_opt.geometry import GEOMETRY_FIELDS
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.fileio import COLUMNS, OUTPUT_CHANNELS, UNITS, atomic_write, csv_table_text, parse_column, write_text_atomic
@@ -88,7 +88,10 @@ class Experiment:
         if not isinstance(self.geometry, Geometry):
             raise InputError(f"{where}geometry must be an ipmc_opt.Geometry; got {type(self.geometry).__name__}")
         try:
-            self.t, self.voltage, _ = check_time_and_input(self.t, self.voltage)
+            self.t, self.voltage, dt = check_time_and_input(self.t, self.voltage)
+            # a measured record: sampled 1 Hz - 1 MHz, at most MAX_SAMPLES (errors.LIMITS); the
+            # model itself takes any grid (the design devices step at seconds)
+            check_sampling(dt, self.t.size)
         except InputError as exc:
             raise InputError(f"{where}{exc}") from None
         chans = {}

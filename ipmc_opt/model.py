@@ -26,7 +26,7 @@ import numpy as np
 from . import equations as eq
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
-from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check_positive, check_sampling
+from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check_positive
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
@@ -377,7 +377,6 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
         k = int(np.flatnonzero(steps <= 0)[0])
         raise InputError(f"t is not increasing: t[{k + 1}] = {float(t[k + 1])!r} <= t[{k}] = {float(t[k])!r}")
     dt = float((t[-1] - t[0]) / (t.size - 1))
-    check_sampling(dt, t.size)  # physical sampling range and record length (errors.LIMITS)
     worst = float(np.max(np.abs(steps - dt)) / dt)
     if worst > UNIFORM_RTOL:
         k = int(np.argmax(np.abs(steps - dt)))
