@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import (LIMITS, MAX_DRIVE_VOLTAGE, MAX_SAMPLES, MAX_SEGMENTS, InputError, check_finite_result,
-                     check_integer, check_positive, check_range, check_real, parse_number)
+                     check_integer, check_positive, check_range, check_real, check_sampling, parse_number)
 from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_waveform_csv, write_text_atomic
 from .geometry import Geometry
 from .model import IPMCModel, SimulationResult
@@ -141,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.input:
             raise InputError("waveform 'csv' needs --input FILE.csv with time_s and voltage_V columns")
         t, v = read_waveform_csv(args.input)
+        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
     else:
         t, v = waveform(args.waveform, args.amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
     peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")

@@ -59,6 +59,13 @@ def test_hostile_data_files_exit_2(text, needles, tmp_path, capsys):
     assert_refused(status, err, needles + ["d.csv"], tmp_path)
 
 
+def test_simulate_waveform_csv_sampled_outside_the_range_exits_2(tmp_path, capsys):
+    f = tmp_path / "w.csv"
+    f.write_text("time_s,voltage_V\n0,0\n25,1\n50,1\n")
+    status, _, err = run(["simulate", "csv", "--input", f, "--out", tmp_path / "o.csv"], capsys)
+    assert_refused(status, err, ["w.csv", "sampling interval 25 s"], tmp_path)
+
+
 @pytest.mark.parametrize("text, needle", [
     ("time_s,voltage_V,voltage_mV\n0,0,0\n0.1,1,1\n", "voltage_mV"),
     ("time_s,voltage_V\n0,0\n0.1,1_0\n", "underscore"),
