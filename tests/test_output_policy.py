@@ -429,3 +429,25 @@ def test_a_subcommand_module_that_does_not_import_is_exit_3(monkeypatch, capsys)
     status = ipmc_cli.main(["simulate", "step", "--out", "x.csv"])
     err = capsys.readouterr().err
     assert status == 3 and "internal error: AttributeError" in err and len(err.strip().splitlines()) == 1
+
+
+def test_identify_with_a_nan_in_its_result_exits_1_without_files(tmp_path, capsys, monkeypatch):
+    """A NaN anywhere in the result (here an NRMSE) is refused by the strict writer: exit 1, no JSON, no figure."""
+    import identification.fit
+
+    data = tmp_path / "d.csv"
+    assert run(SIM + ["--duration", "0.3", "--out", data], capsys)[0] == 0
+    real_fit = identification.fit.IPMCIdentifier.fit
+
+    def fit_then_spoil(self, experiments):
+        out = real_fit(self, experiments)
+        channel = next(iter(self.result_.fit["d.csv"]))
+        self.result_.fit["d.csv"][channel]["nrmse"] = float("nan")
+        return out
+
+    monkeypatch.setattr(identification.fit.IPMCIdentifier, "fit", fit_then_spoil)
+    out, fig = tmp_path / "r.json", tmp_path / "r.png"
+    status, _, err = run(["identify", data, "--out", out, "--plot", fig, "--free", "c_A", "--n-segments", "3",
+                          "--quiet"], capsys)
+    assert status == 1 and "numerical failure" in err and "nrmse = nan" in err, err
+    assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
