@@ -75,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     debug, argv = _debug_requested(list(sys.argv[1:] if argv is None else argv))
     try:
         parser = build_parser()
+    except KeyboardInterrupt:
+        print("ipmc: interrupted", file=sys.stderr)
+        return 130
     except Exception as exc:  # a subcommand module that does not import is an internal error too
         if debug:
             traceback.print_exc()

@@ -451,3 +451,28 @@ def test_identify_with_a_nan_in_its_result_exits_1_without_files(tmp_path, capsy
                           "--quiet"], capsys)
     assert status == 1 and "numerical failure" in err and "nrmse = nan" in err, err
     assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
+
+
+def test_ctrl_c_during_the_work_writes_nothing(tmp_path):
+    """SIGINT to a running ``ipmc simulate``: exit 130, no result, no figure, no temporary file.
+
+    The child says "ready" once ``ipmc_cli`` is imported; from then on an interrupt
+    anywhere (building the parser, simulating, staging) must end in 130. CasADi
+    finishes its current call before Python sees the signal, so the run can last
+    until the simulation returns (a few seconds).
+    """
+    import signal
+    import time
+
+    out, fig = tmp_path / "r.csv", tmp_path / "r.png"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    argv = ["simulate", "step", "--duration", "100", "--n-segments", "10", "--out", str(out), "--plot", str(fig)]
+    code = f"import sys, ipmc_cli; print('ready', flush=True); sys.exit(ipmc_cli.main({argv!r}))"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 130 and "interrupted" in err, err
+    assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
