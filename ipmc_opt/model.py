@@ -26,7 +26,7 @@ import numpy as np
 from . import equations as eq
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
-from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check_positive
+from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check_positive, check_real
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
@@ -277,7 +277,7 @@ class IPMCModel:
     def _check_x0(self, x0) -> np.ndarray:
         if x0 is None:
             return np.zeros(self.n_states)
-        x0 = np.asarray(x0, dtype=float).ravel()
+        x0 = as_real_array("x0", x0).ravel()
         if x0.shape != (self.n_states,) or not np.all(np.isfinite(x0)):
             raise InputError(f"x0 must be {self.n_states} finite values (2n + 8 for n = {self.n}); got shape {x0.shape}")
         return x0
@@ -386,13 +386,7 @@ def check_time_and_input(t, voltage) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def _check_voltage(voltage) -> float:
-    try:
-        V = float(voltage)
-    except (TypeError, ValueError):
-        raise InputError(f"voltage = {voltage!r} is not a number [V]") from None
-    if not np.isfinite(V):
-        raise InputError(f"voltage = {voltage!r} is not finite; it must be a finite number [V]")
-    return V
+    return check_real("voltage", voltage, "V")  # bools, text and complex refused, not coerced
 
 
 def as_parameter_vector(params) -> np.ndarray:

@@ -274,3 +274,12 @@ def test_records_refuse_complex_boolean_and_text_samples(bad, needle):
         Experiment(Geometry.reference(), t, np.zeros(10), {"current_A": bad(t)})
     with pytest.raises(InputError, match=needle):
         Experiment(Geometry.reference(), bad(t) if needle != "booleans" else t > 0, np.zeros(10), {"current_A": t})
+
+
+@pytest.mark.parametrize("voltage", [1j, True, "1", float("nan")])
+def test_steady_state_and_linearize_refuse_non_real_voltages(voltage):
+    model = IPMCModel(Geometry.reference(), n_segments=3)
+    with pytest.raises(InputError, match="voltage"):
+        model.steady_state(voltage)
+    with pytest.raises(InputError, match="voltage"):
+        model.linearize(voltage=voltage)
