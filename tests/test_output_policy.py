@@ -476,3 +476,25 @@ def test_ctrl_c_during_the_work_writes_nothing(tmp_path):
     _, err = proc.communicate(timeout=240)
     assert proc.returncode == 130 and "interrupted" in err, err
     assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
+
+
+def test_special_files_are_never_replaced(tmp_path, capsys):
+    status, _, err = run(SIM + ["--out", tmp_path / "r.csv", "--plot", "/dev/null",
+                                "--force"], capsys)
+    assert status == 2 and "/dev/null" in err, err
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_library_writers_are_atomic_strict_and_keep_the_mode(tmp_path):
+    from ipmc_opt.fileio import write_json_atomic
+
+    path = tmp_path / "p.json"
+    path.write_text("{}")
+    path.chmod(0o640)
+    Parameters.reference().to_json(path)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+    assert Parameters.from_json(path)["c_A"] == Parameters.reference()["c_A"]
+    with pytest.raises(NumericalError):
+        write_json_atomic(path, {"x": float("nan")})
+    assert Parameters.from_json(path)["c_A"] == Parameters.reference()["c_A"]  # untouched by the failed write
+    assert no_temporaries(tmp_path)
