@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 import traceback
 
 from ipmc_opt.errors import NumericalError
@@ -61,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
 
     Exit statuses: 0 success, 1 numerical failure or non-convergence, 2 bad
     input, 3 internal error (one line; ``--debug`` or ``IPMC_DEBUG=1`` prints
-    the traceback), 130 interrupted.
+    the traceback), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM); an
+    interrupted or terminated run writes no output.
 
     Parameters
     ----------
@@ -73,6 +76,32 @@ def main(argv: list[str] | None = None) -> int:
     int
     """
     debug, argv = _debug_requested(list(sys.argv[1:] if argv is None else argv))
+    previous = _on_sigterm(_raise_terminated)
+    try:
+        return _main(debug, argv)
+    except _Terminated:
+        print("ipmc: terminated", file=sys.stderr)
+        return 143
+    finally:
+        _on_sigterm(previous)
+
+
+class _Terminated(BaseException):
+    """SIGTERM as an exception, so the output plan discards its staged files on the way out."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
+def _on_sigterm(handler: object) -> object:
+    """Install ``handler`` for SIGTERM (main thread only); return the previous one."""
+    if handler is None or threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _main(debug: bool, argv: list[str]) -> int:
     try:
         parser = build_parser()
     except KeyboardInterrupt:

@@ -453,11 +453,13 @@ def test_identify_with_a_nan_in_its_result_exits_1_without_files(tmp_path, capsy
     assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
 
 
-def test_ctrl_c_during_the_work_writes_nothing(tmp_path):
-    """SIGINT to a running ``ipmc simulate``: exit 130, no result, no figure, no temporary file.
+@pytest.mark.slow
+@pytest.mark.parametrize("signame, status, word", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated")])
+def test_interrupt_or_terminate_during_the_work_writes_nothing(signame, status, word, tmp_path):
+    """SIGINT / SIGTERM to a running ``ipmc simulate``: exit 130 / 143, no result, no figure, no temporary file.
 
-    The child says "ready" once ``ipmc_cli`` is imported; from then on an interrupt
-    anywhere (building the parser, simulating, staging) must end in 130. CasADi
+    The child says "ready" once every module is imported; from then on a signal
+    anywhere (parsing, checking, simulating, staging) must end the run. CasADi
     finishes its current call before Python sees the signal, so the run can last
     until the simulation returns (a few seconds).
     """
@@ -467,14 +469,16 @@ def test_ctrl_c_during_the_work_writes_nothing(tmp_path):
     out, fig = tmp_path / "r.csv", tmp_path / "r.png"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     argv = ["simulate", "step", "--duration", "100", "--n-segments", "10", "--out", str(out), "--plot", str(fig)]
-    code = f"import sys, ipmc_cli; print('ready', flush=True); sys.exit(ipmc_cli.main({argv!r}))"
+    # everything imported first: Python drops a KeyboardInterrupt raised inside an import lock callback
+    code = ("import sys, ipmc_cli, matplotlib.figure; ipmc_cli.build_parser(); print('ready', flush=True); "
+            f"sys.exit(ipmc_cli.main({argv!r}))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, signame))
     _, err = proc.communicate(timeout=240)
-    assert proc.returncode == 130 and "interrupted" in err, err
+    assert proc.returncode == status and word in err, err
     assert not out.exists() and not fig.exists() and no_temporaries(tmp_path)
 
 
