@@ -100,21 +100,35 @@ def test_2dof_uses_three_experiments_and_tunes_set_point_weights():
     plant = DiscretePlant([0.05, 0.04], [1.0, -1.6, 0.7, 0.0], dt=1.0)
     ctrl = PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5)
     assert experiments_per_iteration(ctrl) == 3
-    t = IFTTuner(plant, ctrl, np.ones(100), reference_model=([0.1], [1.0, -0.9]), free=["b", "c"]).fit(3)
+    t = IFTTuner(plant, ctrl, np.ones(100), reference_model=([0.1], [1.0, -0.9]), free=["b", "c"],
+                 gradient_experiment="reference", tol=0.0).fit(3)
     assert t.experiments_ == 3 * 3 + 1
     assert np.allclose(t.controller_.parameters[:3], [0.8, 0.15, 0.4])  # C_y untouched
     assert t.criterion_ < t.initial_criterion_
+    # Input injection: with only b, c free dN_y/drho = 0, so one injection experiment per iteration; y is
+    # linear in (b, c), so the Gauss-Newton step is exact and the second gradient reports convergence.
+    assert experiments_per_iteration(ctrl, "injection", free=[3, 4], reference=np.ones(100)) == 2
+    inj = IFTTuner(plant, ctrl, np.ones(100), reference_model=([0.1], [1.0, -0.9]), free=["b", "c"]).fit(3)
+    assert inj.gradient_experiment_ == "injection" and inj.status_ == "converged"
+    assert [h.experiments_used for h in inj.history_] == [2, 2]
+    assert inj.criterion_ <= t.criterion_ * (1 + 1e-9)
 
 
 def test_non_minimum_phase_start_is_refused_and_steps_are_rejected():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="not minimum phase"):
-        IFTTuner(plant, PI(1.0, -0.5, 1.0), np.ones(50), reference_model=ORACLE_MODEL).fit(1)
-    # gamma = 3 from (0.3, 0.005) jumps to a PI with its zero outside the unit circle: rejected, halved.
-    t = IFTTuner(plant, PI(0.3, 0.005, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0).fit(3)
+        IFTTuner(plant, PI(1.0, -0.5, 1.0), np.ones(50), reference_model=ORACLE_MODEL,
+                 gradient_experiment="reference").fit(1)
+    # gamma = 3 from (0.3, 0.005) jumps to a PI with its zero outside the unit circle: rejected, damped.
+    t = IFTTuner(plant, PI(0.3, 0.005, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0,
+                 gradient_experiment="reference").fit(3)
     flags = [f for h in t.history_ for f in h.flags]
     assert "rejected_nonminimum_phase" in flags
     assert all(PI(*h.parameters, 1.0).is_minimum_phase() for h in t.history_)
+    # The input-injection route (the default) needs no 1/C filter: the same start and steps are legal.
+    t = IFTTuner(plant, PI(0.3, 0.005, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0).fit(3)
+    assert t.gradient_experiment_ == "injection"
+    assert not any(f == "rejected_nonminimum_phase" for h in t.history_ for f in h.flags)
 
 
 def test_unstable_steps_rejected_and_unstable_start_refused():
@@ -160,17 +174,18 @@ def test_nan_in_measured_data_is_an_error():
 
 
 def test_bad_tuner_input():
+    # Validation happens in fit() (the constructor only stores its arguments).
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="sampling periods differ"):
-        IFTTuner(plant, PI(0.1, 0.01, 0.5), np.ones(50))
+        IFTTuner(plant, PI(0.1, 0.01, 0.5), np.ones(50)).fit(1)
     with pytest.raises(InputError, match="gradient"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), gradient="magic")
+        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), gradient="magic").fit(1)
     with pytest.raises(InputError, match="free"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), free=["kd"])
+        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), free=["kd"]).fit(1)
     with pytest.raises(InputError, match="bounds"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), bounds={"kp": (0.2, 0.3)})
+        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), bounds={"kp": (0.2, 0.3)}).fit(1)
     with pytest.raises(InputError, match="reference"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.array([1.0, np.nan, 1.0]))
+        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.array([1.0, np.nan, 1.0])).fit(1)
 
 
 def test_bounds_and_trust_region_constrain_the_steps():
