@@ -75,7 +75,8 @@ from .tuner import (MAX_SAMPLES, TunerCore, check_real, check_reference_model, c
                     output_noise, resolve_random_state)
 
 __all__ = ["IterationRecord", "IFTTuner", "ift_sensitivities", "ift_gradient", "constrained_step",
-           "experiments_per_iteration", "InjectionPlan", "injection_plan", "injection_sensitivities"]
+           "experiments_per_iteration", "InjectionPlan", "injection_plan", "injection_sensitivities",
+           "minimum_phase_twin"]
 
 
 def _check_data(e: ExperimentData, what: str) -> None:
@@ -142,7 +143,11 @@ class InjectionPlan:
     dp : list of ndarray
         P_k / (D / D_r) (q^-1) for each free k.
     need_error, need_reference : bool
-        Whether the w_e = D^-1 (r - y1) and w_r = D_r^-1 r experiments are needed.
+        Whether the w_e and w_r experiments are needed.
+    pre_e, pre_r : ndarray
+        Minimum-phase prefilters N_0 of the injected signals (`minimum_phase_twin`
+        of N_y and N_r): w_e = N_0e D^-1 (r - y1), and the sensitivities are
+        filtered by 1/N_0e afterwards.
     """
 
     den: np.ndarray
@@ -151,6 +156,47 @@ class InjectionPlan:
     dp: list
     need_error: bool
     need_reference: bool
+    pre_e: np.ndarray = field(default_factory=lambda: np.ones(1))
+    pre_r: np.ndarray = field(default_factory=lambda: np.ones(1))
+
+
+def minimum_phase_twin(p, radius: float = 0.995) -> np.ndarray:
+    """The minimum-phase polynomial with the same magnitude on the unit circle as ``p`` (q^-1 coefficients).
+
+    Zeros outside the unit circle are mirrored to ``1/conj(z)`` (gain |z|
+    kept), zeros on or very near it moved to ``radius``, the delay dropped.
+    Used as the prefilter N_0 of the injected signal: any N_0 with a stable
+    inverse gives the exact sensitivities (``N_0`` is applied before the
+    experiment and ``1/N_0`` after it), and ``|N_0| = |N|`` gives the noise
+    level of the classical (1/C) route, whose filter 1/N attenuates noise where
+    the controller's gain is high, without needing N itself minimum phase.
+
+    Parameters
+    ----------
+    p : array_like
+        Coefficients of q^0, q^-1, ...
+    radius : float, optional
+        Largest modulus of a zero of the result.
+
+    Returns
+    -------
+    ndarray
+        q^-1 coefficients with a non-zero leading one (``[1.0]`` for a zero polynomial).
+    """
+    p = np.asarray(p, float)
+    nz = np.flatnonzero(np.abs(p) > 1e-14 * max(float(np.max(np.abs(p))) if p.size else 0.0, 1e-300))
+    if nz.size == 0:
+        return np.ones(1)
+    p = p[nz[0]:nz[-1] + 1]
+    if p.size == 1:
+        return p.copy()
+    z = np.roots(p)
+    mag = np.abs(z)
+    gain = float(p[0]) * float(np.prod(np.maximum(mag, 1.0)))
+    z = np.where(mag > 1.0, 1.0 / np.conj(z), z)
+    m = np.abs(z)
+    z = np.where(m > radius, z * (radius / np.maximum(m, 1e-300)), z)
+    return gain * np.real(np.poly(z))
 
 
 def injection_plan(controller: Controller, free: Sequence[int] | None, reference) -> InjectionPlan | None:
@@ -201,7 +247,9 @@ def injection_plan(controller: Controller, free: Sequence[int] | None, reference
                 dp = [_pdiv_root(p, x) for p in dp]
         if bad_roots(den_r):
             return None
-    return InjectionPlan(den=den, den_r=den_r, dny=dny, dp=dp, need_error=need_error, need_reference=need_reference)
+    nr, ny = controller.numerators_q()
+    return InjectionPlan(den=den, den_r=den_r, dny=dny, dp=dp, need_error=need_error, need_reference=need_reference,
+                         pre_e=minimum_phase_twin(ny), pre_r=minimum_phase_twin(nr))
 
 
 class _Injected:
@@ -236,16 +284,22 @@ class _InjectedRunner:
         return self.runner.step(r_k, y_k) + (float(self._w[k]) if k < self._w.size else 0.0)
 
 
-def _scale_to(target_peak: float, w: np.ndarray) -> float:
-    peak = float(np.max(np.abs(w)))
-    if peak == 0.0 or not np.isfinite(peak):
+def _scale_to(target_peak: float, w: np.ndarray, gain: float = 1.0) -> float:
+    """Scale of an injected signal so that the plant input it causes peaks at ``target_peak``.
+
+    ``gain`` is the ratio (peak plant input)/(peak injected signal) seen in the
+    previous injection experiment (1 before the first: the injected signal
+    itself at the target peak, the conservative choice).
+    """
+    peak = float(np.max(np.abs(w))) * gain
+    if peak == 0.0 or not np.isfinite(peak) or not target_peak > 0:
         return 1.0
-    return target_peak / peak if target_peak > 0 else 1.0
+    return target_peak / peak
 
 
 def injection_sensitivities(run, controller: Controller, reference, normal: ExperimentData,
-                            free: Sequence[int] | None = None, plan: InjectionPlan | None = None
-                            ) -> tuple[np.ndarray, np.ndarray, list]:
+                            free: Sequence[int] | None = None, plan: InjectionPlan | None = None,
+                            gains: dict | None = None) -> tuple[np.ndarray, np.ndarray, list]:
     """dy/drho and du/drho from input-injection gradient experiments (no 1/C filter).
 
     Parameters
@@ -264,6 +318,13 @@ def injection_sensitivities(run, controller: Controller, reference, normal: Expe
         Parameter indices (default all).
     plan : InjectionPlan, optional
         From `injection_plan` (computed when omitted; must not be None).
+    gains : dict, optional
+        Carried between iterations and updated in place: per injected signal,
+        (peak plant input)/(peak injected signal) of the last experiment. The
+        injection is scaled so that the plant input peaks at the normal
+        experiment's peak drive: a larger excitation than the injected signal
+        alone would suggest (the loop attenuates low frequencies), hence less
+        noise in the estimate, but within the drive range the rig already used.
 
     Returns
     -------
@@ -283,18 +344,23 @@ def injection_sensitivities(run, controller: Controller, reference, normal: Expe
     dy = np.zeros((r.size, n_free))
     du = np.zeros((r.size, n_free))
     exps = []
-    for need, w, polys in ((plan.need_error, q_filter([1.0], plan.den, r - normal.y), plan.dny),
-                           (plan.need_reference, q_filter([1.0], plan.den_r, r), plan.dp)):
+    gains = {} if gains is None else gains
+    for key, need, w, polys, pre in (
+            ("error", plan.need_error, q_filter(plan.pre_e, plan.den, r - normal.y), plan.dny, plan.pre_e),
+            ("reference", plan.need_reference, q_filter(plan.pre_r, plan.den_r, r), plan.dp, plan.pre_r)):
         if not need:
             continue
-        a = _scale_to(peak, w)
+        a = _scale_to(peak, w, gains.get(key, 1.0))
         e = run(zero, _Injected(controller, a * w), "gradient")
         exps.append(e)
+        pw = float(np.max(np.abs(a * w)))
+        if pw > 0 and np.isfinite(pw):
+            gains[key] = float(np.max(np.abs(e.u))) / pw
         y, u = e.y / a, e.u / a
         for k, p in enumerate(polys):
             if np.any(p != 0.0):
-                dy[:, k] += q_filter(p, [1.0], y)
-                du[:, k] += q_filter(p, [1.0], u)
+                dy[:, k] += q_filter(p, pre, y)
+                du[:, k] += q_filter(p, pre, u)
     return dy, du, exps
 
 
@@ -727,7 +793,7 @@ class IFTTuner(TunerCore):
     def _experiment_gradient(self, ctrl: Controller, e1: ExperimentData, flags: list) -> CriterionGradient:
         if self.gradient_experiment_ == "injection":
             run = lambda ref, c, kind: self._experiment(ref, c, kind)  # noqa: E731
-            dy, du, exps = injection_sensitivities(run, ctrl, self._r, e1, self._free)
+            dy, du, exps = injection_sensitivities(run, ctrl, self._r, e1, self._free, gains=self._gains)
             if any(e.saturated for e in exps) and "saturated" not in flags:
                 flags.append("saturated")
             return criterion_gradient(e1.y, e1.u, self._yd, dy, du, settings=self._settings)
@@ -742,10 +808,15 @@ class IFTTuner(TunerCore):
         return ift_gradient(ctrl, exps, self._yd, free=self._free, settings=self._settings)
 
     def _criterion_sigma(self, e1: ExperimentData | None) -> float:
-        """Noise level of J from the normal experiment (the output noise is the least seen so far)."""
+        """Noise level of J from the normal experiment.
+
+        The sensor's noise level is the same in every experiment and `output_noise`
+        errs low (towards none) where the loop's own response dominates, so the
+        largest estimate so far is the best one.
+        """
         if e1 is None:
             return 0.0
-        self._sigma_y = min(self._sigma_y, output_noise(e1.y))
+        self._sigma_y = max(self._sigma_y, output_noise(e1.y))
         yd = 0.0 if self._yd is None else self._yd
         res = self._settings.filter_y(np.asarray(e1.y, float) - yd)[self._mask]
         return criterion_noise(res, self._sigma_y)
@@ -776,7 +847,8 @@ class IFTTuner(TunerCore):
         self._rng = resolve_random_state(self.random_state, self.seed, self.rng, "IFTTuner")
         self._count = 0
         self._reset_status()
-        self._sigma_y = np.inf
+        self._sigma_y = 0.0
+        self._gains: dict = {}
         ctrl = self.controller
         self.gradient_experiment_ = self._route(ctrl)
         need_mp = self.gradient_experiment_ == "reference"

@@ -183,7 +183,9 @@ def output_noise(y: np.ndarray) -> float:
     Hence ``sigma^2 = max(0, -mean(d_t d_{t+1})) / 4`` errs towards no noise on a
     noise-free loop (so a real increase of J is never excused as noise there)
     and is unbiased where the noise dominates the second differences (near
-    the optimum of a noisy loop, where it matters).
+    the optimum of a noisy loop, where it matters). The mean is taken over
+    blocks of 16 samples and the median over the blocks, so the loop's few
+    sharp transients (the first samples after a step) do not mask the noise.
 
     Parameters
     ----------
@@ -199,7 +201,10 @@ def output_noise(y: np.ndarray) -> float:
     if y.size < 5:
         return 0.0
     d = np.diff(y, 2)
-    c1 = float(np.mean(d[:-1] * d[1:]))
+    prod = d[:-1] * d[1:]
+    nb = max(prod.size // 16, 1)
+    blocks = [b.mean() for b in np.array_split(prod, nb)]
+    c1 = float(np.median(blocks))
     return float(np.sqrt(max(-c1, 0.0) / 4.0))
 
 
