@@ -45,7 +45,7 @@ def test_online_gradient_equals_the_periodic_gradient_on_an_lti_loop():
 
 def test_online_ift_lowers_the_criterion_on_an_lti_loop():
     tuner = OnlineIFT(_plant(noise=0.01), PI(0.2, 0.1, dt=1.0), R, reference_model=TD, step_size=1.0,
-                      trust_region=1.0, seed=2).fit(6)
+                      trust_region=1.0, random_state=2).fit(6)
     assert tuner.criterion_ < 0.2 * tuner.initial_criterion_
     assert len(tuner.history_) == 6 and tuner.periods_ == 1 + 18 + 1
     assert "online IFT" in str(tuner)
@@ -63,16 +63,19 @@ def test_online_ift_tracks_a_drying_strip():
 
 
 def test_online_bad_input():
+    # Validation happens in fit() (the constructor only stores its arguments).
     with pytest.raises(InputError, match="1-DOF"):
-        OnlineIFT(_plant(), PID2DOF(0.2, 0.1, 0.0, dt=1.0), R)
+        OnlineIFT(_plant(), PID2DOF(0.2, 0.1, 0.0, dt=1.0), R).fit(1)
     with pytest.raises(InputError, match="trust_region"):
-        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, trust_region=0)
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, trust_region=0).fit(1)
     with pytest.raises(InputError, match="sampling periods"):
-        OnlineIFT(_plant(), PI(0.2, 0.1, dt=0.5), R)
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=0.5), R).fit(1)
     with pytest.raises(InputError, match="updates"):
         OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R).fit(-1)
     with pytest.raises(InputError, match="bounds"):
-        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, bounds={"kp": (0.5, 1.0)})
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, bounds={"kp": (0.5, 1.0)}).fit(1)
+    with pytest.raises(InputError, match="not stable"):
+        OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, reference_model=([0.1], [1.0, -1.1])).fit(1)
 
 
 def test_online_gradient_is_unbiased_with_noise():
@@ -80,7 +83,7 @@ def test_online_gradient_is_unbiased_with_noise():
     ref = OnlineIFT(_plant(), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0, settle_periods=2,
                     backtracking=False).fit(1).history_[0].gradient
     est = np.array([OnlineIFT(_plant(noise=0.05), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0,
-                              settle_periods=2, backtracking=False, seed=s).fit(1).history_[0].gradient
+                              settle_periods=2, backtracking=False, random_state=s).fit(1).history_[0].gradient
                     for s in range(60)])
     # IFT is unbiased for the gradient of E[J] = J_noise-free + sigma^2/2 sum_k s_k^2,
     # s the impulse response of the sensitivity S = 1/(1 + C G) (white output noise).

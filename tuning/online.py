@@ -25,9 +25,11 @@ is then the exact gradient of the periodic-steady-state criterion. ``s = 0``
 (3 periods per update) is cheaper and approximate for loops much faster
 than the period.
 
-The step is the box- and trust-region-constrained Gauss-Newton step of
-`tuning.ift.constrained_step`, checked for minimum phase and closed-loop
-stability on the model before the new gains take over at a period boundary.
+The step is the damped, box- and trust-region-constrained Gauss-Newton step
+of the shared tuner core (`tuning.tuner`), checked for minimum phase (the
+(1/C) filters above need it) and closed-loop stability on the model before
+the new gains take over at a period boundary; an inadmissible proposal only
+raises the damping and costs no period.
 The controller's memory is kept across the gain change (bumpless: only its
 coefficients change), and the plant state carries on from period to period,
 so a slowly drifting plant (a drying strip) is tracked as it drifts.
@@ -45,8 +47,8 @@ from ipmc_opt import InputError
 
 from .controllers import Controller, q_filter, q_from_z
 from .criterion import CriterionSettings, criterion, criterion_gradient
-from .ift import constrained_step
 from .plants import check_reference, check_same_dt
+from .tuner import TunerCore, check_real, check_reference_model, resolve_random_state
 
 __all__ = ["OnlineIFT", "OnlineRecord"]
 
@@ -121,7 +123,7 @@ class _Running:
         self.controller = controller
 
 
-class OnlineIFT:
+class OnlineIFT(TunerCore):
     """Online Iterative Feedback Tuning of a 1-DOF controller on a periodic reference.
 
     Parameters
@@ -159,8 +161,10 @@ class OnlineIFT:
         Comparing adjacent periods keeps plant drift from triggering it.
     backtrack_tolerance : float, optional
         Relative rise of J tolerated before backtracking (default 0.1: the plant drifts).
+    random_state : int or numpy.random.Generator, optional
+        Noise source of the plant's periods.
     seed : int, optional
-        Noise seed.
+        Deprecated alias of ``random_state``.
 
     Attributes
     ----------
@@ -173,12 +177,14 @@ class OnlineIFT:
         J of every period run at a normal reference, in order.
     normal_periods_ : list of int
         0-based period number of each entry of ``criterion_trace_``.
+    status_ : str
+        ``"max_iterations"`` (all updates run) or ``"stalled"`` (no admissible step).
     """
 
     def __init__(self, plant, controller: Controller, period_reference: Sequence[float], reference_model=None,
                  weight_u: float = 0.0, window=None, step_size: float = 0.5, bounds: dict | None = None,
                  trust_region: float = 0.3, model=None, warmup_periods: int = 1, settle_periods: int = 0, backtracking: bool = True,
-                 backtrack_tolerance: float = 0.1, seed=None) -> None:
+                 backtrack_tolerance: float = 0.1, random_state=None, seed=None) -> None:
         self.plant = plant
         self.controller = controller
         self.period_reference = period_reference
@@ -193,8 +199,8 @@ class OnlineIFT:
         self.settle_periods = settle_periods
         self.backtracking = backtracking
         self.backtrack_tolerance = backtrack_tolerance
+        self.random_state = random_state
         self.seed = seed
-        self._validate()
 
     def _validate(self) -> None:
         if not isinstance(self.controller, Controller) or self.controller.two_dof:
@@ -203,13 +209,15 @@ class OnlineIFT:
         check_same_dt(self.plant, self.controller)
         self._r = check_reference(self.period_reference, "period_reference")
         self._settings = CriterionSettings(self.weight_u, None, None, self.window)
+        check_real("period_reference", self.period_reference)
         if self.reference_model is None:
             self._yd = self._r.copy()
         else:
-            b, a = q_from_z(*self.reference_model, name="reference_model")
+            b, a = q_from_z(*check_reference_model(self.reference_model), name="reference_model")
             # Periodic steady state of T_d: filter several periods, keep the last.
             reps = 6
             self._yd = q_filter(b, a, np.tile(self._r, reps))[-self._r.size:]
+        check_real("step_size", self.step_size)
         try:
             gamma = float(self.step_size)
         except (TypeError, ValueError):
@@ -222,16 +230,10 @@ class OnlineIFT:
             raise InputError(f"warmup_periods = {self.warmup_periods!r} must be an integer >= 0")
         if not isinstance(self.settle_periods, (int, np.integer)) or self.settle_periods < 0:
             raise InputError(f"settle_periods = {self.settle_periods!r} must be an integer >= 0")
-        names = self.controller.parameter_names
-        n = len(names)
-        self._lo, self._hi = np.full(n, -np.inf), np.full(n, np.inf)
-        for k, (lo, hi) in (self.bounds or {}).items():
-            if k not in names:
-                raise InputError(f"bounds name {k!r} is not a parameter; choose from {names}")
-            self._lo[names.index(k)], self._hi[names.index(k)] = float(lo), float(hi)
-        rho0 = self.controller.parameters
-        if np.any(rho0 < self._lo) or np.any(rho0 > self._hi):
-            raise InputError(f"the starting parameters {dict(zip(names, rho0))} lie outside the bounds")
+        if self.bounds is not None and not isinstance(self.bounds, dict):
+            raise InputError(f"bounds = {self.bounds!r} must be {{name: (lo, hi)}}")
+        self._setup_core(self.controller, self.bounds, self.trust_region)
+        self._free = list(range(len(self.controller.parameter_names)))
 
     # ---- running -----------------------------------------------------------------------
     def _period(self, reference, kind: str):
@@ -259,29 +261,13 @@ class OnlineIFT:
     def _J(self, e) -> float:
         return criterion(e.y, e.u, self._yd, settings=self._settings)
 
-    def _admissible(self, ctrl: Controller) -> str | None:
-        if not ctrl.is_minimum_phase():
-            return "rejected_nonminimum_phase"
-        if self.model is not None and not self.model.is_closed_loop_stable(ctrl):
-            return "rejected_unstable"
-        return None
-
-    def _propose(self, rho, grad, R, gamma, flags):
-        lim = self.trust_region * np.maximum(np.abs(rho), np.abs(self.controller.parameters))
-        lim = np.where(lim > 0, lim, np.inf)
-        lo = np.maximum(self._lo - rho, -lim)
-        hi = np.minimum(self._hi - rho, lim)
-        for _ in range(8):
-            d = constrained_step(grad, R, gamma, lo, hi)
-            cand = self.controller.with_parameters(rho + d)
-            why = self._admissible(cand)
-            if why is None:
-                return cand, d
-            if why not in flags:
-                flags.append(why)
-            gamma *= 0.5
-        flags.append("step_rejected")
-        return self.controller.with_parameters(rho), np.zeros_like(rho)
+    def _propose_online(self, rho, grad, R, gamma, flags):
+        # The (1/C) gradient filters of the periods need minimum-phase controllers.
+        cand, d, _ = self._propose(rho, grad, R, gamma, 0.0, flags, self._free, True, self.model, 8)
+        if cand is None:
+            self.status_ = "stalled"
+            return self.controller.with_parameters(rho), np.zeros_like(rho)
+        return cand, d
 
     def fit(self, updates: int = 5) -> "OnlineIFT":
         """Run the loop for ``updates`` gain updates (``3 + 3 s`` periods each) after the warm-up.
@@ -299,7 +285,8 @@ class OnlineIFT:
         if not isinstance(updates, (int, np.integer)) or updates < 0:
             raise InputError(f"updates = {updates!r} must be an integer >= 0")
         self._validate()
-        self._rng = np.random.default_rng(self.seed)
+        self._rng = resolve_random_state(self.random_state, self.seed, None, "OnlineIFT")
+        self._reset_status()
         self._state = None
         self.periods_ = 0
         ctrl = self.controller
@@ -335,7 +322,7 @@ class OnlineIFT:
                 flags.append("backtracked")
                 gamma *= 0.5
                 p_rho, p_J, p_grad, p_R = prev
-                ctrl, d = self._propose(p_rho, p_grad, p_R, gamma, flags)
+                ctrl, d = self._propose_online(p_rho, p_grad, p_R, gamma, flags)
                 d = ctrl.parameters - rho
                 history.append(OnlineRecord(it, start, rho, JA, JC, None, d, gamma, self.periods_, flags))
                 self._loop.retune(ctrl)
@@ -354,7 +341,7 @@ class OnlineIFT:
             # pass for a bad step.
             prev = (rho, JC, cg.gradient, cg.gauss_newton)
             gamma = float(self.step_size)
-            ctrl, d = self._propose(rho, cg.gradient, cg.gauss_newton, gamma, flags)
+            ctrl, d = self._propose_online(rho, cg.gradient, cg.gauss_newton, gamma, flags)
             history.append(OnlineRecord(it, start, rho, JA, JC, cg.gradient, d, gamma, self.periods_, flags))
             self._loop.retune(ctrl)
         # One more normal period at the final gains: the criterion the tuning ends with.
@@ -371,7 +358,8 @@ class OnlineIFT:
         """JSON-ready summary of the run."""
         if not hasattr(self, "history_"):
             raise InputError("OnlineIFT has not run yet; call fit(updates) first")
-        return {"initial_criterion": self.initial_criterion_, "final_criterion": self.criterion_,
+        return {"status": self.status_, "initial_criterion": self.initial_criterion_,
+                "final_criterion": self.criterion_,
                 "periods": self.periods_, "controller": self.controller_.to_dict(),
                 "criterion_trace": self.criterion_trace_.tolist(), "history": [h.to_dict() for h in self.history_]}
 

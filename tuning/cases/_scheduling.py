@@ -67,7 +67,7 @@ def schedule_case(*, case: str, size: str, seed: int, rig, controller: Controlle
     names = controller.parameter_names
     amps = np.asarray(amplitudes, float)
     tune = lambda r, s: IFTTuner(rig, controller, r, reference_model=reference_model, step_size=1.0,  # noqa: E731
-                                 trust_region=trust_region, bounds=bounds, model=nominal, seed=s).fit(iterations)
+                                 trust_region=trust_region, bounds=bounds, model=nominal, random_state=s).fit(iterations)
     tuners, summaries, per_amp, history = [], [], [], []
     for i, A in enumerate(amps):
         tu = tune(reference(A), seed + i)

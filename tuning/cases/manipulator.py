@@ -214,21 +214,21 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments.
     rig.input_disturbance = step(DISTURBANCE, 0.2, T)
     c0 = PID2DOF(*START, b=1.0, c=0.0, dt=DT, tf=TF)
-    dr = IFTTuner(rig, c0, np.zeros(_n(T)), reference_model=None, free=("kp", "ki", "kd"), seed=seed,
+    dr = IFTTuner(rig, c0, np.zeros(_n(T)), reference_model=None, free=("kp", "ki", "kd"), random_state=seed,
                   **{**common, "bounds": BOUNDS}).fit(it)
     # 2. Set point: (b, c) for the step, no disturbance.
     rig.input_disturbance = None
     sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("b", "c"),
-                  seed=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
+                  random_state=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
     two = sp.controller_
     # 2b. The same C_y with a free set-point numerator instead of the weights.
     cf = PIDSetPointFilter(*dr.controller_.parameters[:3], dt=DT, tf=TF)
     spf = IFTTuner(rig, cf, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("r0", "r1"),
-                   seed=seed + 3, **common).fit(it)
+                   random_state=seed + 3, **common).fit(it)
     # 3. The 1-DOF PID on the combined criterion.
     r, d = combined(T)
     rig.input_disturbance = d
-    one_tuner = IFTTuner(rig, PID(*START, dt=DT, tf=TF), r, reference_model=reference_model(), seed=seed + 2,
+    one_tuner = IFTTuner(rig, PID(*START, dt=DT, tf=TF), r, reference_model=reference_model(), random_state=seed + 2,
                          **{**common, "bounds": {k: BOUNDS[k] for k in ("kp", "ki", "kd")}}).fit(it)
     one = one_tuner.controller_
 

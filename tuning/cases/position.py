@@ -104,7 +104,7 @@ def make_rig(seed: int, segments: int = 8, noise_std: float = NOISE, **kwargs) -
 
 def _tuner(rig: VirtualRig, r: np.ndarray, seed: int, start=START) -> IFTTuner:
     return IFTTuner(rig, PID(*start, dt=DT, tf=0.05), r, reference_model=reference_model(), step_size=1.0,
-                    trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), seed=seed)
+                    trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), random_state=seed)
 
 
 def run(size: str = "ci", seed: int = 0) -> CaseResult:

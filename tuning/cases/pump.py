@@ -127,7 +127,7 @@ def reference_model(dt: float = DT, tau: float = TAU_D):
 
 def _online(rig, r, seed, updates, start=START) -> OnlineIFT:
     return OnlineIFT(rig, PI(*start, dt=DT), r, reference_model=reference_model(), step_size=0.5,
-                     trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), seed=seed).fit(updates)
+                     trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), random_state=seed).fit(updates)
 
 
 def run(size: str = "ci", seed: int = 0) -> CaseResult:
