@@ -43,15 +43,25 @@ def test_manipulator_case():
     assert stages["disturbance_rejection"]["criterion_final"] < stages["disturbance_rejection"]["criterion_initial"]
     assert stages["set_point"]["criterion_final"] < stages["set_point"]["criterion_initial"]
     assert d["controller"]["final"]["type"] == "PID2DOF"
-    ev = d["details"]["evaluation_combined_record"]
+    ev = d["details"]["evaluation_noise_free"]
     assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned", "2-DOF set-point filter tuned"} == set(ev)
     # DR first, then a free set-point part: better than the 1-DOF PID on the 1-DOF's own criterion.
     assert ev["2-DOF set-point filter tuned"]["J"] < ev["1-DOF tuned"]["J"]
     assert ev["2-DOF set-point filter tuned"]["J_disturbance"] < ev["1-DOF tuned"]["J_disturbance"]
-    # 2-DOF IFT: 3 experiments per gradient iteration (1 for a backtracking one).
+    # With the sensitivity-peak limit the DR criterion is well posed: the weighted 2-DOF PID of the book's
+    # procedure beats the 1-DOF PID on the DR and on the SP record, and b, c end inside their bounds.
+    cmp_ = d["comparison"]
+    assert set(cmp_) >= {"alternative", "tuned", "start"}
+    assert cmp_["tuned"]["J_DR"] <= cmp_["alternative"]["J_DR"] and cmp_["tuned"]["J_SP"] < cmp_["alternative"]["J_SP"]
+    assert cmp_["tuned"]["J_combined"] < cmp_["alternative"]["J_combined"] < cmp_["start"]["J_combined"]
+    assert max(cmp_["tuned"]["Ms"], cmp_["alternative"]["Ms"]) <= d["details"]["sensitivity_peak_limit"] + 1e-9
+    b, c = d["controller"]["final"]["parameters"]["b"], d["controller"]["final"]["parameters"]["c"]
+    assert 0.0 < b < 3.0 and -2.0 < c < 3.0
+    # DR with r = 0 needs one injection experiment per iteration (2 with the normal one, 1 for a backtrack).
     dr = [h for h in d["history"] if h["stage"] == "DR"]
     steps = np.diff([0] + [h["experiments_total"] for h in dr])
-    assert set(steps[:-1].tolist()) <= {1, 3} and 3 in steps.tolist() and steps[-1] == 1
+    assert set(steps[:-1].tolist()) <= {1, 2} and 2 in steps.tolist()
+    assert "comparison" in d and "alternative / tuned" in str(res)
 
 
 def test_finger_case():

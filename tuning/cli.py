@@ -7,8 +7,11 @@
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical). Exit status 0 when the tuned controller improved the criterion and
-the loop stayed stable (for ``stability``: no run destabilised), 1 otherwise,
+surgical). Every case prints and writes (under ``comparison``) the tuned
+controller against the best simpler alternative and the start on the same
+noise-free evaluation experiments. Exit status 0 when the tuned controller
+improved the criterion and the loop stayed stable (for ``stability``: no run
+destabilised), 1 otherwise or when a tuner stalled (with a one-line message),
 2 for bad input (the dispatcher prints the one-line message).
 """
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 
 from ipmc_opt import InputError
 
@@ -110,5 +114,8 @@ def handler(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot_case(result, args.plot)
     print(result)
+    if result.status == "stalled":
+        print(f"ipmc tune {case}: {result.status_message or 'the tuning stalled'}", file=sys.stderr)
+        return 1
     ok = result.stable and math.isfinite(result.criterion_final) and result.criterion_final < result.criterion_initial
     return 0 if ok else 1

@@ -45,7 +45,7 @@ from ipmc_opt import InputError
 from .controllers import Controller, q_roots
 
 __all__ = ["TunerCore", "resolve_random_state", "damped_step", "criterion_noise", "output_noise", "check_real",
-           "check_reference_model", "STATUSES"]
+           "check_reference_model", "STATUSES", "SensitivityLimit"]
 
 #: Final statuses of a tuning run.
 STATUSES = ("converged", "max_iterations", "stalled")
@@ -367,3 +367,80 @@ class TunerCore:
             self.status_message_ = (f"{owner}: the final criterion {j1:.6g} is no better than the start {j0:.6g} "
                                     "(within its noise level)")
             warnings.warn(self.status_message_, UserWarning, stacklevel=3)
+
+
+class SensitivityLimit:
+    """A model whose admissibility check also bounds the sensitivity peak ``Ms = max |1/(1 + G C_y)|``.
+
+    A criterion such as pure disturbance rejection can have its optimum at
+    the stability margin (an integral gain as large as the loop tolerates):
+    well defined mathematically, useless on a real rig, where the model is
+    wrong by more than that margin. Requiring ``Ms <= ms_max`` on the model
+    (2, i.e. a gain margin of at least 2 and a phase margin of at least 29 deg,
+    is the classical choice) makes such a criterion well posed. The tuner
+    rejects proposals beyond the limit before any experiment (flag
+    ``rejected_unstable``) exactly as it rejects unstable ones.
+
+    Parameters
+    ----------
+    model : object
+        The model: ``is_closed_loop_stable(controller)`` and either
+        ``frequency_response(f_hz)`` or ``linearization()`` -> (A, B, C).
+    ms_max : float, optional
+        Largest sensitivity peak allowed (default 2).
+    n_frequencies : int, optional
+        Frequencies of the grid up to Nyquist (log-spaced; default 400).
+    """
+
+    def __init__(self, model, ms_max: float = 2.0, n_frequencies: int = 400) -> None:
+        if not (isinstance(ms_max, (int, float)) and 1.0 < ms_max < np.inf):
+            raise InputError(f"ms_max = {ms_max!r} must be a number > 1 (|S| = 1 is the open loop)")
+        self.model = model
+        self.ms_max = float(ms_max)
+        nyq = 0.5 / float(model.dt)
+        self._f = np.logspace(np.log10(nyq) - 4, np.log10(nyq), n_frequencies)
+        self._G = None
+
+    def __getattr__(self, name):
+        if name in ("model", "_G", "_f", "ms_max"):
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+    def plant_response(self) -> np.ndarray:
+        """G at the grid frequencies (computed once)."""
+        if self._G is None:
+            if hasattr(self.model, "frequency_response"):
+                self._G = np.asarray(self.model.frequency_response(self._f))
+            else:
+                A, B, C = self.model.linearization()
+                z = np.exp(2j * np.pi * self._f * float(self.model.dt))
+                eye = np.eye(A.shape[0])
+                self._G = np.array([(C @ np.linalg.solve(zk * eye - A, B)).item() for zk in z])
+        return self._G
+
+    def sensitivity_peak(self, controller: Controller) -> float:
+        """``max |S|`` over the grid for the feedback part C_y of ``controller``.
+
+        Parameters
+        ----------
+        controller : Controller
+
+        Returns
+        -------
+        float
+        """
+        c = controller.frequency_response(self._f)["C_y"]
+        return float(np.max(np.abs(1.0 / (1.0 + self.plant_response() * c))))
+
+    def is_closed_loop_stable(self, controller: Controller) -> bool:
+        """Stable on the model and ``Ms <= ms_max``.
+
+        Parameters
+        ----------
+        controller : Controller
+
+        Returns
+        -------
+        bool
+        """
+        return bool(self.model.is_closed_loop_stable(controller) and self.sensitivity_peak(controller) <= self.ms_max)

@@ -37,7 +37,8 @@ import numpy as np
 from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
 
-__all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary"]
+__all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary",
+           "comparison_table", "worst_status", "noise_free"]
 
 #: Case name -> (module, one-line description).
 CASES = {
@@ -111,6 +112,16 @@ class CaseResult:
     traces : dict
         Time records for figures (not serialised): panel title -> dict with
         ``t`` and labelled series.
+    status : str
+        Worst tuner status of the case: ``"stalled"`` if any tuning stalled,
+        else ``"max_iterations"`` or ``"converged"``.
+    status_message : str
+        The stalled tuner's message ("" otherwise).
+    comparison : dict
+        ``{"alternative": {...}, "tuned": {...}, "start": {...}}``: criteria of
+        the tuned controller, of the best simpler alternative and of the start
+        on the same noise-free evaluation experiments (see `comparison_table`);
+        ``"alternative"`` names itself under ``"name"``.
     """
 
     case: str
@@ -132,6 +143,9 @@ class CaseResult:
     units: dict = field(default_factory=dict)
     seconds: float = 0.0
     traces: dict = field(default_factory=dict, repr=False)
+    status: str = "max_iterations"
+    status_message: str = ""
+    comparison: dict = field(default_factory=dict)
 
     @property
     def improvement(self) -> float:
@@ -151,6 +165,8 @@ class CaseResult:
             "criterion": {"initial": self.criterion_initial, "final": self.criterion_final,
                           "improvement_ratio": self.improvement, "unit": self.units.get("criterion", "")},
             "experiments": self.experiments,
+            "status": self.status, "status_message": self.status_message,
+            "comparison": self.comparison,
             "stability": {"closed_loop_stable_on_model": self.closed_loop_stable,
                           "applied_controllers_stable_on_model": self.applied_stable,
                           "rejected_iterations": self.rejected_iterations,
@@ -176,9 +192,79 @@ class CaseResult:
                  f"(x{self.improvement:.3g} better) {self.units.get('criterion', '')}",
                  f"  experiments {self.experiments}; stable on model: {self.stable}; rejected steps: "
                  f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
-                 "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items()),
-                 f"  {self.seconds:.1f} s"]
+                 "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items())]
+        if self.comparison:
+            lines += comparison_table(self.comparison)
+        if self.status_message:
+            lines.append(f"  {self.status_message}")
+        lines.append(f"  {self.seconds:.1f} s")
         return "\n".join(lines)
+
+
+def comparison_table(comparison: dict) -> list[str]:
+    """Lines of a small table: tuned vs the best simpler alternative vs the start, one column per criterion.
+
+    Parameters
+    ----------
+    comparison : dict
+        ``{"alternative": {...}, "tuned": {...}, "start": {...}}``; every entry
+        maps criterion names to values (``"name"`` labels the row).
+
+    Returns
+    -------
+    list of str
+    """
+    rows = [("tuned", comparison["tuned"]), ("alternative", comparison["alternative"]),
+            ("start", comparison["start"])]
+    keys = [k for k, v in comparison["tuned"].items() if k != "name" and isinstance(v, (int, float))]
+    out = ["  noise-free evaluation " + comparison.get("evaluation", "")]
+    out.append("  " + f"{'':<34}" + "".join(f"{k:>14}" for k in keys))
+    for label, row in rows:
+        name = f"{label}: {row.get('name', '')}"[:34]
+        out.append("  " + f"{name:<34}" + "".join(f"{row[k]:>14.4g}" for k in keys))
+    alt = comparison["alternative"]
+    ratios = [f"{k} x{alt[k] / comparison['tuned'][k]:.3g}" for k in keys if comparison["tuned"][k] > 0]
+    out.append("  alternative / tuned: " + ", ".join(ratios))
+    return out
+
+
+def worst_status(summaries) -> tuple[str, str]:
+    """The case status from its tuners' summaries: stalled beats max_iterations beats converged.
+
+    Parameters
+    ----------
+    summaries : sequence of dict
+        `tuner_summary` results.
+
+    Returns
+    -------
+    status, message : str
+    """
+    order = {"stalled": 0, "max_iterations": 1, "converged": 2}
+    worst = min(summaries, key=lambda s: order.get(s.get("status", "max_iterations"), 1))
+    return worst.get("status", "max_iterations"), worst.get("status_message", "")
+
+
+def noise_free(rig):
+    """A noise-free copy of a rig (same strip, same clock) for evaluation experiments.
+
+    The comparisons of the cases run every controller on the same noise-free
+    experiments, so their numbers differ by the controllers only; the copy
+    leaves the rig itself (its clock, its experiment count) untouched.
+
+    Parameters
+    ----------
+    rig : plant with ``noise_std``
+
+    Returns
+    -------
+    plant
+    """
+    import copy
+
+    twin = copy.copy(rig)
+    twin.noise_std = 0.0
+    return twin
 
 
 def tuner_summary(tuner, model) -> dict:
@@ -197,7 +283,7 @@ def tuner_summary(tuner, model) -> dict:
         Keys ``criterion_initial``, ``criterion_final``, ``experiments``,
         ``closed_loop_stable``, ``applied_stable``, ``rejected_iterations``, ``unstable_iterations``,
         ``saturated``, ``saturated_iterations``, ``controller_initial``,
-        ``controller_final``, ``history`` (the `CaseResult` fields).
+        ``controller_final``, ``history`` (the `CaseResult` fields), ``status``, ``status_message``.
     """
     hist = tuner.history_
     rejected = [h.iteration for h in hist if any(f.startswith("rejected") or f == "step_rejected" for f in h.flags)]
@@ -217,6 +303,8 @@ def tuner_summary(tuner, model) -> dict:
         "saturated_iterations": sat,
         "controller_initial": tuner.controller.to_dict(),
         "controller_final": tuner.controller_.to_dict(),
+        "status": getattr(tuner, "status_", "max_iterations"),
+        "status_message": getattr(tuner, "status_message_", ""),
         "history": [{"iteration": h.iteration, "criterion": h.criterion,
                      "parameters": dict(zip(names, np.asarray(h.parameters, float).tolist())),
                      "experiments_total": h.experiments_total, "gamma": h.gamma, "flags": list(h.flags)}

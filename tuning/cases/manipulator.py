@@ -12,27 +12,34 @@ a -0.3 V step on the drive (an external torque on the tool).
 
 Procedure (tuning.md, micromanipulator):
 
-1. **DR**: the feedback part C_y (kp, ki, kd of `PID2DOF`) by classical
-   2-DOF IFT (3 experiments per iteration) for disturbance rejection: r = 0,
-   y_d = 0, the input disturbance in the normal experiments;
+1. **DR**: the feedback part C_y (kp, ki, kd of `PID2DOF`) by classical IFT
+   for disturbance rejection: r = 0, y_d = 0, the input disturbance in the
+   normal experiments (with r = 0 the input-injection gradient needs one
+   experiment, not two);
 2. **SP**: then the set-point weights (b, c) for tracking a 5 deg set-point
    move (a 0.3 s cosine ramp) against a first-order reference model, C_y held;
 3. **1-DOF**: a PID tuned by classical IFT on the *same* criterion, i.e. on a
    record that holds both tasks (the step, then the disturbance), starting
-   from the same gains.
+   from the same gains, under the same robustness limit.
 
 2b. the same C_y with a free set-point numerator (`PIDSetPointFilter`)
     instead of the weights, tuned on the same set-point record.
 
-Every criterion has the same small input-increment term
-``lambda (L_u u)^2`` with ``L_u = 1 - q^-1`` (penalising voltage steps, not the
-voltage that holds the disturbance off). Both controllers are finally
-evaluated on the combined record. The DR gains end at the nominal model's
-stability margin (the safeguard rejects the steps beyond it) or, for most
-strips (seeds), at a very large integral gain; the set-point weights b, c of
-`PID2DOF` cannot undo the overshoot such an integral gives (it acts on
-r - y), so the weighted 2-DOF PID can lose to the 1-DOF PID on the
-combined criterion, while the free set-point numerator beats both.
+Why b and c used to end at 0 and 2.2 (the bound of b and a large c): the DR
+criterion alone has its optimum at an integral gain as large as the loop
+tolerates (ki ~ 270 V/(rad s), a sensitivity peak Ms ~ 5.6 on the nominal
+model, caused by the strip's rising response near 10 Hz). Such a C_y gives a
+large overshoot on any set-point move (its integral acts on r - y), and the
+only thing the weights can do against it is to remove the proportional kick
+(b -> 0). That DR criterion is ill posed for a real rig. The fix is the
+robustness term the book's DR stage needs: every proposal of the DR stage
+(and of the 1-DOF tuning, for a fair comparison) must keep ``Ms <= 2`` on the
+nominal model (`tuning.tuner.SensitivityLimit`, checked before any
+experiment). Every criterion has the same small input-increment term
+``lambda (L_u u)^2`` with ``L_u = 1 - q^-1``. The comparison evaluates the
+start, the 2-DOF and the 1-DOF controllers on the same noise-free records: a
+DR record (r = 0, the disturbance step) and an SP record (the set-point move),
+each with the same weights.
 """
 
 from __future__ import annotations
@@ -47,7 +54,8 @@ from ..controllers import PID, PID2DOF, q_filter, q_from_z
 from ..criterion import criterion
 from ..ift import IFTTuner
 from ..rig import StaticLoad, VirtualRig
-from . import CaseResult, tuner_summary
+from ..tuner import SensitivityLimit
+from . import CaseResult, noise_free, tuner_summary, worst_status
 from ._references import first_order_model, cosine_step
 
 DT = 0.02                   # sampling period [s] (50 Hz)
@@ -61,6 +69,7 @@ BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 500.0), "kd": (0.0, 2.0), "b": (0.0, 3.
 TF = 0.1                    # derivative filter [s]
 WEIGHT_U = 3e-3             # weight lambda of the input-increment term [rad^2/V^2]
 L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1: penalise voltage increments, not the held voltage
+MS_MAX = 2.0                # largest sensitivity peak on the nominal model (gain margin >= 2, phase margin >= 29 deg)
 SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
          "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
 
@@ -208,15 +217,16 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     T = cfg["seconds"]
     rig = make_rig(seed, cfg["segments"])
     nominal = rig.nominal_plant()
+    robust = SensitivityLimit(nominal, MS_MAX)
     it = cfg["iterations"]
     common = dict(step_size=1.0, trust_region=1.0, bounds=None, model=nominal, weight_u=WEIGHT_U, L_u=L_U)
 
-    # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments.
+    # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments; Ms <= MS_MAX.
     rig.input_disturbance = step(DISTURBANCE, 0.2, T)
     c0 = PID2DOF(*START, b=1.0, c=0.0, dt=DT, tf=TF)
     dr = IFTTuner(rig, c0, np.zeros(_n(T)), reference_model=None, free=("kp", "ki", "kd"), random_state=seed,
-                  **{**common, "bounds": BOUNDS}).fit(it)
-    # 2. Set point: (b, c) for the step, no disturbance.
+                  **{**common, "bounds": BOUNDS, "model": robust}).fit(it)
+    # 2. Set point: (b, c) for the step, no disturbance (C_y, hence Ms, unchanged).
     rig.input_disturbance = None
     sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("b", "c"),
                   random_state=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
@@ -225,26 +235,37 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     cf = PIDSetPointFilter(*dr.controller_.parameters[:3], dt=DT, tf=TF)
     spf = IFTTuner(rig, cf, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("r0", "r1"),
                    random_state=seed + 3, **common).fit(it)
-    # 3. The 1-DOF PID on the combined criterion.
+    # 3. The 1-DOF PID on the combined criterion, same robustness limit.
     r, d = combined(T)
     rig.input_disturbance = d
     one_tuner = IFTTuner(rig, PID(*START, dt=DT, tf=TF), r, reference_model=reference_model(), random_state=seed + 2,
-                         **{**common, "bounds": {k: BOUNDS[k] for k in ("kp", "ki", "kd")}}).fit(it)
+                         **{**common, "bounds": {k: BOUNDS[k] for k in ("kp", "ki", "kd")}, "model": robust}).fit(it)
     one = one_tuner.controller_
+    rig.input_disturbance = None
 
-    # Evaluation on the combined record (both tasks), on the rig.
+    # Evaluation on the same noise-free experiments: the combined record, a DR record and an SP record.
+    bench = noise_free(rig)
+    w = {"weight_u": WEIGHT_U, "L_u": L_U}
     yd = q_filter(*q_from_z(*reference_model()), r)
     half = np.arange(r.size) >= _n(T)
+    r_sp = step(STEP, 0.1, T, RAMP)
+    yd_sp = q_filter(*q_from_z(*reference_model()), r_sp)
+    d_dr = step(DISTURBANCE, 0.2, T)
     evals = {}
     for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one),
                         ("2-DOF set-point filter tuned", spf.controller_)):
-        e = rig.run(r, ctrl)
-        w = {"weight_u": WEIGHT_U, "L_u": L_U}
+        bench.input_disturbance = d
+        e = bench.run(r, ctrl)
+        bench.input_disturbance = d_dr
+        e_dr = bench.run(np.zeros(_n(T)), ctrl)
+        bench.input_disturbance = None
+        e_sp = bench.run(r_sp, ctrl)
         evals[label] = {"J": criterion(e.y, e.u, yd, **w), "J_set_point": criterion(e.y, e.u, yd, window=~half, **w),
                         "J_disturbance": criterion(e.y, e.u, yd, window=half, **w),
+                        "J_DR": criterion(e_dr.y, e_dr.u, None, **w), "J_SP": criterion(e_sp.y, e_sp.u, yd_sp, **w),
+                        "Ms": robust.sensitivity_peak(ctrl),
                         "peak_disturbance_deviation_rad": float(np.max(np.abs(e.y - yd)[half])),
-                        "saturated": bool(e.saturated), "y": e.y, "u": e.u}
-    rig.input_disturbance = None
+                        "saturated": bool(e.saturated or e_dr.saturated or e_sp.saturated), "y": e.y, "u": e.u}
     s_dr, s_sp, s_one, s_spf = (tuner_summary(t, nominal) for t in (dr, sp, one_tuner, spf))
     history = ([{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]])
     for i, h in enumerate(history):
@@ -264,30 +285,42 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                                          "2-DOF set-point filter": evals["2-DOF set-point filter tuned"]["u"]}},
     }
     strip = lambda e: {k: v for k, v in e.items() if k not in ("y", "u")}  # noqa: E731
+    crit = lambda name, e: {"name": name, "J_DR": e["J_DR"], "J_SP": e["J_SP"], "J_combined": e["J"],  # noqa: E731
+                            "Ms": e["Ms"]}
+    comparison = {"evaluation": "(DR record: r = 0, -0.3 V input step; SP record: 5 deg move; same weights)",
+                  "tuned": crit("2-DOF PID, DR then SP", evals["2-DOF tuned"]),
+                  "alternative": crit("1-DOF PID, same criterion", evals["1-DOF tuned"]),
+                  "start": crit("start PID", evals["2-DOF start"]),
+                  "set_point_filter": crit("2-DOF, free set-point numerator", evals["2-DOF set-point filter tuned"])}
     load = rig.mechanism
     details = {
         "mechanics": {"lever_arm_m": load.lever_arm, "hinge_stiffness_N_m_per_rad": load.hinge_stiffness,
                       "strip": rig.geometry.to_dict()},
         "dt_s": DT, "noise_std_rad": NOISE, "set_point_step_rad": STEP, "input_disturbance_V": DISTURBANCE,
-        "desired_time_constant_s": TAU_D,
+        "desired_time_constant_s": TAU_D, "sensitivity_peak_limit": MS_MAX,
         "stages": {
             "disturbance_rejection": {"free": ["kp", "ki", "kd"], "criterion_initial": s_dr["criterion_initial"],
-                                      "criterion_final": s_dr["criterion_final"], "experiments": s_dr["experiments"]},
+                                      "criterion_final": s_dr["criterion_final"], "experiments": s_dr["experiments"],
+                                      "status": s_dr["status"]},
             "set_point": {"free": ["b", "c"], "criterion_initial": s_sp["criterion_initial"],
-                          "criterion_final": s_sp["criterion_final"], "experiments": s_sp["experiments"]},
+                          "criterion_final": s_sp["criterion_final"], "experiments": s_sp["experiments"],
+                          "status": s_sp["status"]},
             "one_dof": {"criterion_initial": s_one["criterion_initial"], "criterion_final": s_one["criterion_final"],
                         "experiments": s_one["experiments"], "controller": s_one["controller_final"],
-                        "closed_loop_stable": s_one["closed_loop_stable"]},
+                        "closed_loop_stable": s_one["closed_loop_stable"], "status": s_one["status"]},
             "set_point_filter": {"free": ["r0", "r1"], "criterion_initial": s_spf["criterion_initial"],
                                  "criterion_final": s_spf["criterion_final"], "experiments": s_spf["experiments"],
                                  "controller": s_spf["controller_final"],
-                                 "closed_loop_stable": s_spf["closed_loop_stable"]}},
-        "evaluation_combined_record": {k: strip(v) for k, v in evals.items()},
+                                 "closed_loop_stable": s_spf["closed_loop_stable"], "status": s_spf["status"]}},
+        "evaluation_noise_free": {k: strip(v) for k, v in evals.items()},
         "one_dof_over_two_dof": evals["1-DOF tuned"]["J"] / evals["2-DOF tuned"]["J"],
+        "one_dof_over_two_dof_DR": evals["1-DOF tuned"]["J_DR"] / evals["2-DOF tuned"]["J_DR"],
+        "one_dof_over_two_dof_SP": evals["1-DOF tuned"]["J_SP"] / evals["2-DOF tuned"]["J_SP"],
         "one_dof_over_two_dof_set_point_filter": evals["1-DOF tuned"]["J"] / evals["2-DOF set-point filter tuned"]["J"],
-        "evaluation_experiments": 3,
+        "evaluation_experiments": 3 * len(evals),
     }
     summaries = (s_dr, s_sp, s_one)
+    status, message = worst_status(summaries)
     sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
     return CaseResult(case="manipulator", size=size, seed=seed,
                       criterion_initial=evals["2-DOF start"]["J"], criterion_final=evals["2-DOF tuned"]["J"],
@@ -298,5 +331,5 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                       unstable_iterations=sum(s["unstable_iterations"] for s in summaries),
                       saturated=bool(sat) or any(s["saturated"] for s in summaries), saturated_iterations=sat,
                       controller_initial=c0.to_dict(), controller_final=two.to_dict(), history=history,
-                      details=details, traces=traces,
-                      units={"output": "rad", "criterion": "rad^2 (combined set-point + disturbance record)"})
+                      details=details, traces=traces, status=status, status_message=message, comparison=comparison,
+                      units={"output": "rad", "criterion": "rad^2 (noise-free combined set-point + disturbance record)"})
