@@ -68,13 +68,27 @@ def test_finger_case():
     res = run_case("finger", "ci", seed=0)
     d = _check(res, 10)
     sched = d["details"]["schedule"]
-    assert sched["status"] == "optimal" and sched["degree"] == 2
+    assert d["details"]["fitted_schedule"]["status"] == "optimal" and sched["degree"] == 2
+    assert sched["status"].startswith("IFT-tuned")
     cmp_ = d["details"]["comparison"]
     assert len(cmp_["per_amplitude"]) == 5
     assert cmp_["sum_normalised_scheduled"] > 0 and cmp_["sum_normalised_single"] > 0
     # The gain falls with the angle, so the tuned proportional gain rises with the amplitude.
     kp = sched["tuning_points"]["gains"]["kp"]
     assert kp[-1] > kp[0]
+    _check_schedule_comparison(d)
+
+
+def _check_schedule_comparison(d):
+    # Noise-free evaluation: the schedule, tuned by IFT on its coefficients from the better of the cvxpy fit
+    # and the constant best single controller, does not lose to that controller on the summed criterion,
+    # and every amplitude where it loses is reported.
+    cmp_ = d["comparison"]
+    assert cmp_["tuned"]["J_sum_all"] <= cmp_["alternative"]["J_sum_all"] < cmp_["start"]["J_sum_all"]
+    assert cmp_["tuned"]["J_sum_tuning_points"] <= cmp_["alternative"]["J_sum_tuning_points"]
+    per = d["details"]["comparison"]["per_amplitude"]
+    assert cmp_["schedule_loses_at"] == [p["amplitude"] for p in per if p["scheduled"] > p["single"]]
+    assert d["details"]["schedule_tuning"]["criterion_final"] <= d["details"]["schedule_tuning"]["criterion_initial"]
 
 
 def test_surgical_case():
@@ -86,6 +100,8 @@ def test_surgical_case():
     assert cut[0]["cut_depth_m"] == 0.0 and cut[-1]["cut_depth_m"] > 0  # below / above the cutting threshold
     for c in cut:
         assert c["final_force_N"] == pytest.approx(c["commanded_force_N"], rel=0.05)
+    _check_schedule_comparison(d)
+    assert d["comparison"]["alternative"]["J_sum_all"] > 1.5 * d["comparison"]["tuned"]["J_sum_all"]
 
 
 @pytest.mark.slow

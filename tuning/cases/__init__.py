@@ -218,10 +218,11 @@ def comparison_table(comparison: dict) -> list[str]:
             ("start", comparison["start"])]
     keys = [k for k, v in comparison["tuned"].items() if k != "name" and isinstance(v, (int, float))]
     out = ["  noise-free evaluation " + comparison.get("evaluation", "")]
-    out.append("  " + f"{'':<34}" + "".join(f"{k:>14}" for k in keys))
+    width = [max(12, len(k) + 2) for k in keys]
+    out.append("  " + f"{'':<40}" + "".join(f"{k:>{w}}" for k, w in zip(keys, width)))
     for label, row in rows:
-        name = f"{label}: {row.get('name', '')}"[:34]
-        out.append("  " + f"{name:<34}" + "".join(f"{row[k]:>14.4g}" for k in keys))
+        name = f"{label}: {row.get('name', '')}"[:39]
+        out.append("  " + f"{name:<40}" + "".join(f"{row[k]:>{w}.4g}" for k, w in zip(keys, width)))
     alt = comparison["alternative"]
     ratios = [f"{k} x{alt[k] / comparison['tuned'][k]:.3g}" for k in keys if comparison["tuned"][k] > 0]
     out.append("  alternative / tuned: " + ", ".join(ratios))
