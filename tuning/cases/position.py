@@ -24,12 +24,12 @@ import numpy as np
 import ipmc_opt
 from ipmc_opt import InputError
 
-from ..controllers import PID
+from ..controllers import PI, PID
 from ..criterion import criterion
 from ..ift import IFTTuner
 from ..plants import IPMCPlant
 from ..rig import VirtualRig
-from . import CaseResult, tuner_summary
+from . import CaseResult, noise_free, tuner_summary, worst_status
 from ._references import first_order_model
 
 DT = 0.01            # sampling period [s] (100 Hz)
@@ -102,9 +102,11 @@ def make_rig(seed: int, segments: int = 8, noise_std: float = NOISE, **kwargs) -
                       noise_std=noise_std, seed=seed, **kwargs)
 
 
-def _tuner(rig: VirtualRig, r: np.ndarray, seed: int, start=START) -> IFTTuner:
-    return IFTTuner(rig, PID(*start, dt=DT, tf=0.05), r, reference_model=reference_model(), step_size=1.0,
-                    trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), random_state=seed)
+def _tuner(rig: VirtualRig, r: np.ndarray, seed: int, start=START, controller=None) -> IFTTuner:
+    ctrl = PID(*start, dt=DT, tf=0.05) if controller is None else controller
+    bounds = {k: v for k, v in BOUNDS.items() if k in ctrl.parameter_names}
+    return IFTTuner(rig, ctrl, r, reference_model=reference_model(), step_size=1.0,
+                    trust_region=0.5, bounds=bounds, model=rig.nominal_plant(), random_state=seed)
 
 
 def run(size: str = "ci", seed: int = 0) -> CaseResult:
@@ -128,14 +130,17 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     r = reference(cfg["seconds"])
     tuner = _tuner(rig, r, seed).fit(cfg["iterations"])
     summary = tuner_summary(tuner, rig.nominal_plant())
+    # The simpler alternative: a PI from the same start, tuned the same way on the same rig.
+    pi = _tuner(rig, r, seed + 1, controller=PI(START[0], START[1], dt=DT)).fit(cfg["iterations"])
     # Evaluation runs (not part of the tuning count) for the figure and the split criterion.
     yd = _desired(r)
     t = np.arange(r.size) * DT
     sine = t >= 2.0
     step = (t >= 0.1) & ~sine
     evals = {}
-    for label, ctrl in (("initial", tuner.controller), ("tuned", tuner.controller_)):
-        e = rig.run(r, ctrl)
+    bench = noise_free(rig)  # the same noise-free experiment for every controller
+    for label, ctrl in (("initial", tuner.controller), ("tuned", tuner.controller_), ("PI tuned", pi.controller_)):
+        e = bench.run(r, ctrl)
         evals[label] = {"y": e.y, "u": e.u,
                         "J_step": criterion(e.y, e.u, yd, window=step),
                         "J_sine": criterion(e.y, e.u, yd, window=sine),
@@ -146,7 +151,9 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                       "seconds": cfg["seconds"], "dt_s": DT},
         "desired_time_constant_s": TAU_D,
         "noise_std_m": NOISE,
-        "evaluation_experiments": 2,
+        "evaluation_experiments": 3, "evaluation_noise_free": True,
+        "pi_alternative": {"experiments": pi.experiments_, "status": pi.status_,
+                           "controller": pi.controller_.to_dict()},
         "evaluation": {k: {m: v[m] for m in ("J_step", "J_sine", "rms_error_m", "max_voltage_V")}
                        for k, v in evals.items()},
         "rig": {"perturbation": rig.perturbation, "drift_per_drift_time": rig.drift, "drift_time_s": rig.drift_time,
@@ -160,8 +167,15 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
         "drive voltage [V]": {"t": t, "ylabel": "u [V]",
                               "series": {"initial PID": evals["initial"]["u"], "tuned PID": evals["tuned"]["u"]}},
     }
+    row = lambda name, k: {"name": name, "J_step": evals[k]["J_step"], "J_sine": evals[k]["J_sine"],  # noqa: E731
+                           "rms_error_m": evals[k]["rms_error_m"]}
+    comparison = {"evaluation": "(the tuning record: step then sinusoid)", "tuned": row("PID", "tuned"),
+                  "alternative": row("PI, tuned the same way", "PI tuned"), "start": row("start PID", "initial")}
+    status, message = worst_status([summary])
+    summary.pop("status"), summary.pop("status_message")
     return CaseResult(case="position", size=size, seed=seed, details=details, traces=traces,
-                      units={"output": "m", "criterion": "m^2"}, **summary)
+                      units={"output": "m", "criterion": "m^2"}, status=status, status_message=message,
+                      comparison=comparison, **summary)
 
 
 def _desired(r: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from ..controllers import PI
 from ..criterion import criterion
 from ..online import OnlineIFT, _Running
 from ..rig import StaticLoad, VirtualRig
-from . import CaseResult
+from . import CaseResult, noise_free
 from ._references import first_order_model
 
 DT = 0.05                  # sampling period [s] (20 Hz)
@@ -199,7 +199,14 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                       applied_stable=applied_stable, rejected_iterations=rejected, unstable_iterations=unstable,
                       saturated=bool(sat_iters), saturated_iterations=sat_iters,
                       controller_initial=last.controller.to_dict(), controller_final=last.controller_.to_dict(),
-                      history=history, details=details, traces=traces,
+                      history=history, details=details, traces=traces, status=last.status_,
+                      comparison={"evaluation": "(dried strip at the end of the drift run, 0.1 Hz 300 um, last of "
+                                                "3 periods)",
+                                  "tuned": {"name": "online IFT, gains tracked while drying",
+                                            "J": drift["noise_free_end"]["online"]},
+                                  "alternative": {"name": "gains tuned before drying, frozen",
+                                                  "J": drift["noise_free_end"]["frozen"]},
+                                  "start": {"name": "start PI", "J": drift["noise_free_end"]["start"]}},
                       units={"output": "m", "criterion": "m^2 (sum over the four references)"})
 
 
@@ -229,7 +236,9 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
     dict
         ``J_end_online``, ``J_end_frozen`` (J of the last normal period),
         ``ratio_frozen_over_online``, ``gains_start``, ``gains_end_online``,
-        ``online_trace`` / ``frozen_trace`` (J of every normal period).
+        ``online_trace`` / ``frozen_trace`` (J of every normal period),
+        ``noise_free_end`` (J of the online, frozen and starting gains on a
+        noise-free copy of the dried strip).
     """
     r = period_reference(frequency, amplitude)
     fresh = make_rig(seed, segments, drift={})
@@ -250,7 +259,14 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
     # Normal periods of the online run: warm-up, then A and C of each update, then the final one.
     online_trace = online.criterion_trace_
     frozen_normal = np.asarray(frozen_trace)[online.normal_periods_]
-    return {"drop": drop, "run_time_s": run_time, "updates": updates,
+    # Noise-free comparison on the dried strip (a fresh noise-free copy of the online rig at its final clock
+    # for each controller): three periods from rest, J of the last (periodic steady state).
+    def periodic_J(ctrl):
+        e = noise_free(rigs[0]).run(np.tile(r, 3), ctrl)
+        return float(criterion(e.y[-r.size:], e.u[-r.size:], online.y_desired))
+    noise_free_end = {"online": periodic_J(online.controller_), "frozen": periodic_J(PI(*start, dt=DT)),
+                      "start": periodic_J(PI(*START, dt=DT))}
+    return {"noise_free_end": noise_free_end,"drop": drop, "run_time_s": run_time, "updates": updates,
             "J_end_online": float(online_trace[-1]), "J_end_frozen": float(frozen_normal[-1]),
             "ratio_frozen_over_online": float(frozen_normal[-1] / online_trace[-1]),
             "gains_start": dict(zip(("kp", "ki"), map(float, start))),
