@@ -78,3 +78,26 @@ def test_crosscheck_subcommand(tmp_path, capsys):
     d = json.loads(out.read_text())
     assert "max_rel_diff_ift_vs_ad" in d["lti_noise_free"] and "max_rel_diff_ift_vs_ad" in d["ipmc_model"]
     assert {"classical", "algorithmic"} <= set(d["experiments_to_target"])
+
+
+def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
+    # A case whose tuner stalled: the result is written, the table printed, and the exit status is 1
+    # with a one-line message naming the cause.
+    import tuning.cli as cli
+    from tuning.cases import CaseResult
+
+    res = CaseResult(case="position", size="ci", seed=0, criterion_initial=1.0, criterion_final=0.5, experiments=3,
+                     closed_loop_stable=True, applied_stable=True, rejected_iterations=5, unstable_iterations=0,
+                     saturated=False, saturated_iterations=[], controller_initial={}, controller_final={},
+                     history=[], status="stalled",
+                     status_message="IFTTuner stalled: the measured criterion rose after every step (5 rejections)",
+                     comparison={"tuned": {"name": "PID", "J": 0.5}, "alternative": {"name": "PI", "J": 0.6},
+                                 "start": {"name": "start", "J": 1.0}})
+    monkeypatch.setattr(cli, "run_case", lambda case, size, seed: res)
+    out = tmp_path / "r.json"
+    code, stdout, err = _run(["tune", "position", "--out", str(out)], capsys)
+    assert code == 1
+    assert err.count("\n") == 1 and "stalled: the measured criterion rose" in err
+    d = json.loads(out.read_text())
+    assert d["status"] == "stalled" and set(d["comparison"]) == {"tuned", "alternative", "start"}
+    assert "alternative / tuned: J x1.2" in stdout

@@ -95,7 +95,7 @@ def test_saturating_reference_is_flagged(model):
     e = rig.run(big, PI(200.0, 2000.0, dt=DT))
     assert e.saturated and e.n_saturated > 0
     assert np.max(np.abs(e.u_applied)) <= 3.0 + 1e-12
-    tuner = IFTTuner(rig, PI(200.0, 2000.0, dt=DT), big, model=rig.nominal_plant(), seed=0).fit(1)
+    tuner = IFTTuner(rig, PI(200.0, 2000.0, dt=DT), big, model=rig.nominal_plant(), random_state=0).fit(1)
     assert "saturated" in tuner.history_[0].flags
 
 

@@ -266,6 +266,8 @@ class _Injected:
         self._w = np.asarray(w, float)
 
     def __getattr__(self, name):
+        if name == "controller":  # not set yet (copy/unpickle): no recursion
+            raise AttributeError(name)
         return getattr(self.controller, name)
 
     def start(self):

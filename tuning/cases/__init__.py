@@ -229,7 +229,7 @@ def comparison_table(comparison: dict) -> list[str]:
     return out
 
 
-def worst_status(summaries) -> tuple[str, str]:
+def worst_status(summaries: list[dict] | tuple[dict, ...]) -> tuple[str, str]:
     """The case status from its tuners' summaries: stalled beats max_iterations beats converged.
 
     Parameters
@@ -246,7 +246,7 @@ def worst_status(summaries) -> tuple[str, str]:
     return worst.get("status", "max_iterations"), worst.get("status_message", "")
 
 
-def noise_free(rig):
+def noise_free(rig: object) -> object:
     """A noise-free copy of a rig (same strip, same clock) for evaluation experiments.
 
     The comparisons of the cases run every controller on the same noise-free
