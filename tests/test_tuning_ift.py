@@ -58,6 +58,7 @@ def test_ift_equals_ad_and_finite_differences_on_a_noise_free_lti_loop(ctrl):
     assert LTI.is_closed_loop_stable(ctrl)
     out = gradient_triplet(LTI, ctrl, r, y_d, weight_u=0.01)
     assert out["rel_diff_ift_vs_ad"] < 1e-10
+    assert out["rel_diff_injection_vs_ad"] < 1e-10
     assert out["rel_diff_ad_vs_fd"] < 1e-6
 
 

@@ -31,7 +31,7 @@ from ipmc_opt import InputError
 from .closed_loop import closed_loop
 from .controllers import PI, PID, PID2DOF, Controller, q_filter, q_from_z
 from .criterion import criterion, criterion_gradient
-from .ift import IFTTuner, ift_gradient
+from .ift import IFTTuner, ift_gradient, injection_sensitivities
 from .plants import DiscretePlant, IPMCPlant
 
 __all__ = ["run_crosscheck", "gradient_triplet", "expected_criterion_gradient", "experiments_to_reach",
@@ -94,11 +94,17 @@ def gradient_triplet(plant, ctrl: Controller, r: np.ndarray, y_d: np.ndarray | N
     Returns
     -------
     dict
-        ``ift``, ``ad``, ``fd`` gradients (lists) and the three pairwise
-        relative differences.
+        ``ift`` (reference route, (1/C) filters), ``ift_injection`` (input
+        injection, `tuning.ift.injection_sensitivities`), ``ad``, ``fd``
+        gradients (lists) and the pairwise relative differences.
     """
     rng = np.random.default_rng(0)
-    g_ift = ift_gradient(ctrl, _experiments(plant, ctrl, r, rng), y_d, weight_u=weight_u).gradient
+    exps = _experiments(plant, ctrl, r, rng)
+    g_ift = ift_gradient(ctrl, exps, y_d, weight_u=weight_u).gradient
+    e1 = exps[0]
+    run = lambda ref, c, kind: plant.run(ref, c, rng=rng, experiment=kind)  # noqa: E731
+    dy, du, _ = injection_sensitivities(run, ctrl, r, e1)
+    g_inj = criterion_gradient(e1.y, e1.u, y_d, dy, du, weight_u=weight_u).gradient
     res = closed_loop(plant, ctrl, r.size).simulate(ctrl.parameters, r, v=getattr(plant, "disturbance", None),
                                                     d=getattr(plant, "input_disturbance", None),
                                                     sensitivities=True)
@@ -115,9 +121,9 @@ def gradient_triplet(plant, ctrl: Controller, r: np.ndarray, y_d: np.ndarray | N
             J.append(criterion(e.y, e.u, y_d, weight_u=weight_u))
         g_fd[i] = (J[0] - J[1]) / (2 * h)
     return {"controller": ctrl.to_dict()["parameters"], "type": type(ctrl).__name__,
-            "ift": g_ift.tolist(), "ad": g_ad.tolist(), "fd": g_fd.tolist(),
+            "ift": g_ift.tolist(), "ift_injection": g_inj.tolist(), "ad": g_ad.tolist(), "fd": g_fd.tolist(),
             "rel_diff_ift_vs_ad": rel_diff(g_ift, g_ad), "rel_diff_ad_vs_fd": rel_diff(g_fd, g_ad),
-            "rel_diff_ift_vs_fd": rel_diff(g_ift, g_fd)}
+            "rel_diff_ift_vs_fd": rel_diff(g_ift, g_fd), "rel_diff_injection_vs_ad": rel_diff(g_inj, g_ad)}
 
 
 def expected_criterion_gradient(plant: DiscretePlant, ctrl: Controller, r: np.ndarray, y_d: np.ndarray | None,
