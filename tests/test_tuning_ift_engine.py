@@ -246,3 +246,24 @@ def test_random_state_and_deprecated_aliases():
         IFTTuner(plant, *args, random_state=1, seed=2, **kw).fit(1)
     with pytest.warns(DeprecationWarning):
         OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), seed=1).fit(1)
+
+
+def test_noise_level_from_repeated_experiments():
+    # y = T r + S v: the repeat estimate measures the noise as it reaches y, std(S v) = sigma ||s||_2.
+    sigma = 0.05
+    plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=sigma)
+    ctrl = PI(0.1, 0.01, 1.0)
+    b, a = q_from_z([1.0], [1.0, -0.9])
+    num = q_mul(b, ctrl.numerators_q()[1])
+    den = q_add(q_mul(a, [1.0, -1.0]), num)
+    s = signal.lfilter(q_mul(a, [1.0, -1.0]), den, np.r_[1.0, np.zeros(399)])
+    expected = sigma * np.sqrt(np.sum(s ** 2))
+    levels = []
+    for seed in range(5):
+        t = IFTTuner(plant, ctrl, np.ones(400), reference_model=([0.2], [1.0, -0.8]), noise_estimate="repeat",
+                     random_state=seed).fit(1)
+        levels.append(t.noise_level_)
+    assert np.median(levels) == pytest.approx(expected, rel=0.1)
+    d = IFTTuner(plant, ctrl, np.ones(400), reference_model=([0.2], [1.0, -0.8]), random_state=0).fit(1)
+    assert d.experiments_ == 3 and t.experiments_ == 4  # the repeat costs one experiment
+    assert d.noise_level_ == pytest.approx(sigma, rel=0.3)  # the data estimate sees the sensor noise

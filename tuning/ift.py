@@ -628,6 +628,14 @@ class IFTTuner(TunerCore):
         the stochastic-approximation sequence of `tuning.tuner`.
     gamma_floor : float, optional
         Smallest step size as a fraction of gamma_0 (default 1e-3).
+    noise_estimate : {"data", "repeat"}, optional
+        How the output noise level behind the noise-aware acceptance is
+        found: ``"data"`` (default) from each normal experiment
+        (`tuning.tuner.output_noise`, no extra experiment); ``"repeat"`` runs
+        the first normal experiment twice and takes ``std(y_a - y_b)/sqrt(2)``:
+        the deterministic response cancels exactly, so this measures the
+        noise as it reaches y (through the loop's sensitivity), at the cost
+        of one experiment.
     random_state : int or numpy.random.Generator, optional
         Noise source passed to the plant's experiments.
     seed, rng : optional
@@ -650,6 +658,8 @@ class IFTTuner(TunerCore):
         Why it stalled, or that the result is no better than the start ("" otherwise).
     gradient_experiment_ : str
         The classical gradient route used ("injection" or "reference"; "model" for the model routes).
+    noise_level_ : float
+        Output noise level used by the acceptance test (same unit as y).
     """
 
     def __init__(self, plant, controller: Controller, reference, reference_model=None, weight_u: float = 0.0,
@@ -657,8 +667,8 @@ class IFTTuner(TunerCore):
                  bounds=None, trust_region=None, backtracking: bool = True, model=None,
                  free: Sequence[str] | None = None, measure_on_plant: bool = True, max_halvings: int = 8,
                  gradient_experiment: str = "auto", tol: float = 1e-9, patience: int = 5,
-                 noise_ratio: float = 0.01, gamma_floor: float = 1e-3, random_state=None, seed=None,
-                 rng=None) -> None:
+                 noise_ratio: float = 0.01, gamma_floor: float = 1e-3, noise_estimate: str = "data",
+                 random_state=None, seed=None, rng=None) -> None:
         self.plant = plant
         self.controller = controller
         self.reference = reference
@@ -681,6 +691,7 @@ class IFTTuner(TunerCore):
         self.patience = patience
         self.noise_ratio = noise_ratio
         self.gamma_floor = gamma_floor
+        self.noise_estimate = noise_estimate
         self.random_state = random_state
         self.seed = seed
         self.rng = rng
@@ -716,6 +727,8 @@ class IFTTuner(TunerCore):
         self._mask = window_mask(self.window, self._r.size)
         if self.gradient not in ("classical", "algorithmic", "hybrid"):
             raise InputError(f"gradient = {self.gradient!r}; choose 'classical', 'algorithmic' or 'hybrid'")
+        if self.noise_estimate not in ("data", "repeat"):
+            raise InputError(f"noise_estimate = {self.noise_estimate!r}; choose 'data' or 'repeat'")
         if self.gradient_experiment not in ("auto", "injection", "reference"):
             raise InputError(f"gradient_experiment = {self.gradient_experiment!r}; choose 'auto', 'injection' "
                              "or 'reference'")
@@ -818,7 +831,8 @@ class IFTTuner(TunerCore):
         """
         if e1 is None:
             return 0.0
-        self._sigma_y = max(self._sigma_y, output_noise(e1.y))
+        if self.noise_estimate == "data":
+            self._sigma_y = max(self._sigma_y, output_noise(e1.y))
         yd = 0.0 if self._yd is None else self._yd
         res = self._settings.filter_y(np.asarray(e1.y, float) - yd)[self._mask]
         return criterion_noise(res, self._sigma_y)
@@ -890,6 +904,9 @@ class IFTTuner(TunerCore):
                 if e1.saturated:
                     flags.append("saturated")
                 J = criterion(e1.y, e1.u, self._yd, settings=self._settings)
+                if it == 0 and self.noise_estimate == "repeat":
+                    e_rep = self._experiment(self._r, ctrl, "normal")
+                    self._sigma_y = float(np.std(e_rep.y - e1.y)) / np.sqrt(2.0)
             sigma_J = self._criterion_sigma(e1) if measure else 0.0
             cg = None
             if model_route and not final:
@@ -984,6 +1001,7 @@ class IFTTuner(TunerCore):
         self.criterion_ = float(J)
         self.experiments_ = self._count
         self.initial_criterion_ = float(history[0].criterion)
+        self.noise_level_ = float(self._sigma_y)
         self._warn_if_not_better("IFTTuner", self.initial_criterion_, self.criterion_,
                                  2.0 * history[0].criterion_noise)
         return self
