@@ -245,7 +245,10 @@ def test_random_state_and_deprecated_aliases():
     with pytest.raises(InputError, match="only random_state"):
         IFTTuner(plant, *args, random_state=1, seed=2, **kw).fit(1)
     with pytest.warns(DeprecationWarning):
-        OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), seed=1).fit(1)
+        on = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), seed=1).fit(1)
+    assert on.to_dict()["status"] == "max_iterations"
+    b2 = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), random_state=1).fit(1)
+    assert np.array_equal(on.controller_.parameters, b2.controller_.parameters)
 
 
 def test_noise_level_from_repeated_experiments():

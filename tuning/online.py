@@ -265,7 +265,8 @@ class OnlineIFT(TunerCore):
         # The (1/C) gradient filters of the periods need minimum-phase controllers.
         cand, d, _ = self._propose(rho, grad, R, gamma, 0.0, flags, self._free, True, self.model, 8)
         if cand is None:
-            self.status_ = "stalled"
+            if self.status_ != "stalled":
+                self._declare_stall("OnlineIFT", "no admissible gain update: " + self._stall_cause())
             return self.controller.with_parameters(rho), np.zeros_like(rho)
         return cand, d
 
@@ -358,7 +359,8 @@ class OnlineIFT(TunerCore):
         """JSON-ready summary of the run."""
         if not hasattr(self, "history_"):
             raise InputError("OnlineIFT has not run yet; call fit(updates) first")
-        return {"status": self.status_, "initial_criterion": self.initial_criterion_,
+        return {"status": self.status_, "status_message": self.status_message_,
+                "initial_criterion": self.initial_criterion_,
                 "final_criterion": self.criterion_,
                 "periods": self.periods_, "controller": self.controller_.to_dict(),
                 "criterion_trace": self.criterion_trace_.tolist(), "history": [h.to_dict() for h in self.history_]}
