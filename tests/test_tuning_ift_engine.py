@@ -4,7 +4,6 @@ The optima are computed here with scipy on the noise-free (or expected) criterio
 """
 
 import json
-import warnings
 
 import numpy as np
 import pytest
