@@ -157,7 +157,9 @@ def test_backtracking_halves_gamma_when_J_increases():
 
 def test_saturation_is_flagged():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0, input_limit=0.05)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(60), reference_model=ORACLE_MODEL).fit(1)
+    # The saturated step is no better than the start: the tuner reverts and says so.
+    with pytest.warns(UserWarning, match="no better than the start"):
+        t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(60), reference_model=ORACLE_MODEL).fit(1)
     assert "saturated" in t.history_[0].flags
 
 
