@@ -43,28 +43,52 @@ def test_manipulator_case():
     assert stages["disturbance_rejection"]["criterion_final"] < stages["disturbance_rejection"]["criterion_initial"]
     assert stages["set_point"]["criterion_final"] < stages["set_point"]["criterion_initial"]
     assert d["controller"]["final"]["type"] == "PID2DOF"
-    ev = d["details"]["evaluation_combined_record"]
+    ev = d["details"]["evaluation_noise_free"]
     assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned", "2-DOF set-point filter tuned"} == set(ev)
     # DR first, then a free set-point part: better than the 1-DOF PID on the 1-DOF's own criterion.
     assert ev["2-DOF set-point filter tuned"]["J"] < ev["1-DOF tuned"]["J"]
     assert ev["2-DOF set-point filter tuned"]["J_disturbance"] < ev["1-DOF tuned"]["J_disturbance"]
-    # 2-DOF IFT: 3 experiments per gradient iteration (1 for a backtracking one).
+    # With the sensitivity-peak limit the DR criterion is well posed: the weighted 2-DOF PID of the book's
+    # procedure beats the 1-DOF PID on the DR and on the SP record, and b, c end inside their bounds.
+    cmp_ = d["comparison"]
+    assert set(cmp_) >= {"alternative", "tuned", "start"}
+    assert cmp_["tuned"]["J_DR"] <= cmp_["alternative"]["J_DR"] and cmp_["tuned"]["J_SP"] < cmp_["alternative"]["J_SP"]
+    assert cmp_["tuned"]["J_combined"] < cmp_["alternative"]["J_combined"] < cmp_["start"]["J_combined"]
+    assert max(cmp_["tuned"]["Ms"], cmp_["alternative"]["Ms"]) <= d["details"]["sensitivity_peak_limit"] + 1e-9
+    b, c = d["controller"]["final"]["parameters"]["b"], d["controller"]["final"]["parameters"]["c"]
+    assert 0.0 < b < 3.0 and -2.0 < c < 3.0
+    # DR with r = 0 needs one injection experiment per iteration (2 with the normal one, 1 for a backtrack).
     dr = [h for h in d["history"] if h["stage"] == "DR"]
     steps = np.diff([0] + [h["experiments_total"] for h in dr])
-    assert set(steps[:-1].tolist()) <= {1, 3} and 3 in steps.tolist() and steps[-1] == 1
+    assert set(steps[:-1].tolist()) <= {1, 2} and 2 in steps.tolist()
+    assert "comparison" in d and "alternative / tuned" in str(res)
 
 
 def test_finger_case():
     res = run_case("finger", "ci", seed=0)
     d = _check(res, 10)
     sched = d["details"]["schedule"]
-    assert sched["status"] == "optimal" and sched["degree"] == 2
+    assert d["details"]["fitted_schedule"]["status"] == "optimal" and sched["degree"] == 2
+    assert sched["status"].startswith("IFT-tuned")
     cmp_ = d["details"]["comparison"]
     assert len(cmp_["per_amplitude"]) == 5
     assert cmp_["sum_normalised_scheduled"] > 0 and cmp_["sum_normalised_single"] > 0
     # The gain falls with the angle, so the tuned proportional gain rises with the amplitude.
     kp = sched["tuning_points"]["gains"]["kp"]
     assert kp[-1] > kp[0]
+    _check_schedule_comparison(d)
+
+
+def _check_schedule_comparison(d):
+    # Noise-free evaluation: the schedule, tuned by IFT on its coefficients from the better of the cvxpy fit
+    # and the constant best single controller, does not lose to that controller on the summed criterion,
+    # and every amplitude where it loses is reported.
+    cmp_ = d["comparison"]
+    assert cmp_["tuned"]["J_sum_all"] <= cmp_["alternative"]["J_sum_all"] < cmp_["start"]["J_sum_all"]
+    assert cmp_["tuned"]["J_sum_tuning_points"] <= cmp_["alternative"]["J_sum_tuning_points"]
+    per = d["details"]["comparison"]["per_amplitude"]
+    assert cmp_["schedule_loses_at"] == [p["amplitude"] for p in per if p["scheduled"] > p["single"]]
+    assert d["details"]["schedule_tuning"]["criterion_final"] <= d["details"]["schedule_tuning"]["criterion_initial"]
 
 
 def test_surgical_case():
@@ -76,6 +100,8 @@ def test_surgical_case():
     assert cut[0]["cut_depth_m"] == 0.0 and cut[-1]["cut_depth_m"] > 0  # below / above the cutting threshold
     for c in cut:
         assert c["final_force_N"] == pytest.approx(c["commanded_force_N"], rel=0.05)
+    _check_schedule_comparison(d)
+    assert d["comparison"]["alternative"]["J_sum_all"] > 1.5 * d["comparison"]["tuned"]["J_sum_all"]
 
 
 @pytest.mark.slow
