@@ -26,7 +26,7 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("device", choices=("manipulator", "pump"), help="device to design")
     p.add_argument("--spec", metavar="FILE", help="TOML specification overriding the defaults "
-                   "(design/specs/manipulator.toml or pump.toml)")
+                   "(design/spec_files/manipulator.toml or pump.toml)")
     p.add_argument("--out", metavar="RESULT.json", required=True, help="result file (JSON)")
     p.add_argument("--plot", metavar="FIG.png", help="figure of the optimum (range/workspace or flow curves)")
     p.add_argument("--no-derivative-free", action="store_true",

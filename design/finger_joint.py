@@ -33,10 +33,10 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt.errors import InputError, check_positive, check_range
-from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, accumulated, _voltage_array, check_state, static_function
+from .device import SampledDevice
+from .strip import StripActuator, _voltage_array, static_function
 
 #: Order of the mechanism vector ``m`` the finger's CasADi functions take.
 FINGER_FIELDS = ("lever_arm", "joint_stiffness", "joint_damping", "inertia", "finger_length", "tip_force")
@@ -109,7 +109,7 @@ class FingerResponse:
         return {k: np.asarray(v).tolist() for k, v in asdict(self).items()}
 
 
-class FingerJoint:
+class FingerJoint(SampledDevice):
     """IPMC-driven rotary finger joint.
 
     Parameters
@@ -130,7 +130,16 @@ class FingerJoint:
         Fingertip force F_tip [N] opposing positive phi (default 0).
     large_deflection : bool, optional
         Drive with the large-deflection tip position (default True).
+
+    Notes
+    -----
+    A `design.device.SampledDevice`: state = strip step state + (phi, phi'),
+    constants = `m_vector`, outputs `outputs`.
     """
+
+    outputs = ("angle", "angular_velocity", "contact_force", "current")
+    output_units = ("rad", "rad/s", "N", "A")
+    substeps = SUBSTEPS
 
     def __init__(self, strip: StripActuator, lever_arm: float = 8e-3, joint_stiffness: float = 1e-6,
                  joint_damping: float = 5e-7, inertia: float = 3e-8, finger_length: float = 20e-3,
@@ -205,64 +214,32 @@ class FingerJoint:
         F = st.k_b * (y_drive - self.lever_arm * math.sin(angle))
         return (F * self.lever_arm * math.cos(angle) - self.joint_stiffness * angle) / self.finger_length
 
-    # ---- dynamics ------------------------------------------------------------------
-    @property
-    def n_states(self) -> int:
-        """Plant state length: strip step state + (phi, phi')."""
-        return self.strip.n_step_states + 2
+    # ---- dynamics (the `SampledDevice` protocol) ---------------------------------------
+    def structure(self) -> tuple:
+        """Segments, Newton iterations of the strip and the deflection law."""
+        return (self.strip.n_segments, self.strip.model.newton_iterations, self.large_deflection)
 
-    def initial_state(self) -> np.ndarray:
-        """Rest state of the plant."""
-        return np.zeros(self.n_states)
-
-    def step_function(self) -> ca.Function:
-        """Closed-loop plant step ``(x, u, m[6], p[13], g[5], dt) -> (x_next, y)``.
+    @staticmethod
+    def build_step(n: int, iterations: int, large: bool) -> ca.Function:
+        """Plant step ``(x, u, m[6], p[13], g[5], dt) -> (x_next, y)``, ``y`` = `outputs`.
 
         ``y = [phi, phi', F, current]`` at the *start* of the interval; phi
         depends only on the state, so a controller can read ``y[0]`` at
-        sample k and then choose ``u`` for the same sample. Pure SX, ready for
-        ``mapaccum`` or a sample-by-sample loop.
+        sample k and then choose ``u`` for the same sample. Pure SX.
         """
-        return _finger_step(self.strip.n_segments, self.strip.model.newton_iterations, self.large_deflection)
+        return _finger_step(n, iterations, large)
+
+    def constants(self) -> np.ndarray:
+        """Mechanism vector ``m`` in `FINGER_FIELDS` order."""
+        return self.m_vector
 
     @property
     def natural_frequency(self) -> float:
         """Small-angle natural frequency of the finger on the strip, sqrt((k_b r_j^2 + k_j)/J_f) [rad/s]."""
         return math.sqrt((self.strip.k_b * self.lever_arm**2 + self.joint_stiffness) / self.inertia)
 
-    def check_step(self, dt: float) -> None:
-        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the finger's sub-steps.
-
-        The finger is integrated with `SUBSTEPS` semi-implicit Euler steps per
-        sample, accurate while ``omega dt / SUBSTEPS`` stays below about 1.
-        """
-        ratio = self.natural_frequency * dt / SUBSTEPS
-        if ratio > 1.0:
-            raise InputError(f"dt = {dt:g} s is too long for the finger dynamics (natural frequency "
-                             f"{self.natural_frequency:.3g} rad/s); use dt <= {SUBSTEPS / self.natural_frequency:.3g} s")
-
-    def output_function(self) -> ca.Function:
-        """Measured output of the plant state, ``(x, m, p, g) -> [phi, phi', F]`` (no step taken)."""
-        return _finger_output(self.strip.n_segments, self.strip.model.newton_iterations, self.large_deflection)
-
-    def simulate(self, t, voltage, x0: np.ndarray | None = None) -> FingerResponse:
-        """Open-loop time response to a sampled voltage (zero-order hold).
-
-        Parameters
-        ----------
-        t : array_like
-            Uniform sample times [s].
-        voltage : array_like
-            Voltage at each sample [V].
-        x0 : ndarray, optional
-            Initial plant state (default rest).
-        """
-        t, u, dt = check_time_and_input(t, voltage)
-        self.check_step(dt)
-        x0 = check_state(x0, self.n_states)
-        acc = accumulated(self.step_function(), t.size)
-        _, Y = acc(x0, u[None, :], self.m_vector, self.strip.p_vector, self.strip.g_vector, dt)
-        Y = np.asarray(Y)
+    def _response(self, t, u, Y, x_final, **options) -> FingerResponse:
+        super()._response(t, u, Y, x_final, **options)  # rejects unknown options
         return FingerResponse(t=t, voltage=u, angle=Y[0], angular_velocity=Y[1], contact_force=Y[2], current=Y[3])
 
 
@@ -323,16 +300,3 @@ def _finger_step(n: int, iterations: int, large: bool) -> ca.Function:
     return ca.Function("finger_step", [x, u, m, p, g, dt],
                        [ca.vertcat(xs_next, phi, w), ca.vertcat(x[ns], x[ns + 1], F0, current)],
                        ["x", "u", "m", "p", "g", "dt"], ["x_next", "y"])
-
-
-@lru_cache(maxsize=None)
-def _finger_output(n: int, iterations: int, large: bool) -> ca.Function:
-    step = _finger_step(n, iterations, large)
-    x = ca.SX.sym("x", step.size1_in(0))
-    m = ca.SX.sym("m", len(FINGER_FIELDS))
-    p = ca.SX.sym("p", len(PARAM_NAMES))
-    g = ca.SX.sym("g", 5)
-    # The outputs at the sample instant depend on the state only; the SX graph keeps
-    # just what they need, so this costs far less than a step.
-    _, y = step(x, 0, m, p, g, 1.0)
-    return ca.Function("finger_output", [x, m, p, g], [y[:3]], ["x", "m", "p", "g"], ["y"])

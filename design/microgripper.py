@@ -34,6 +34,7 @@ from ipmc_opt import equations as eq
 from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.parameters import PARAM_NAMES
 
+from .device import SampledDevice
 from .strip import StripActuator, _voltage_array
 
 
@@ -107,7 +108,7 @@ class GripperDesign:
         ])
 
 
-class Microgripper:
+class Microgripper(SampledDevice):
     """Two opposed IPMC strips gripping an object.
 
     Parameters
@@ -121,16 +122,30 @@ class Microgripper:
     tip_stiffness : float, optional
         Stiffness k_t of a compliant tool tip between strip and jaw [N/m];
         None (default) for a rigid tip.
+    object_size : float, optional
+        Size s of the gripped object in the sampled plant (`step_function`) [m] (default 0).
+
+    Notes
+    -----
+    A `design.device.SampledDevice`: both jaws are driven with the same
+    voltage and are alike, so one strip state carries the pair; the jaws are
+    quasi-static (read from the strip state through the contact law),
+    constants ``[g_0, s, k_o, k_t]`` (k <= 0: rigid); the output ``current`` is
+    drawn by both strips together.
     """
 
+    outputs = ("grip_force", "jaw_travel", "current")
+    output_units = ("N", "m", "A")
+
     def __init__(self, strip: StripActuator, gap: float, object_stiffness: float | None = None,
-                 tip_stiffness: float | None = None) -> None:
+                 tip_stiffness: float | None = None, object_size: float = 0.0) -> None:
         if not isinstance(strip, StripActuator):
             raise InputError(f"strip must be a design.StripActuator, got {type(strip).__name__}")
         self.strip = strip
         self.gap = check_positive("gap", gap, "m")
         self.object_stiffness = None if object_stiffness is None else check_positive("object_stiffness", object_stiffness, "N/m")
         self.tip_stiffness = None if tip_stiffness is None else check_positive("tip_stiffness", tip_stiffness, "N/m")
+        self.object_size = check_range("object_size", object_size, 0.0, math.inf, unit="m")
 
     def __repr__(self) -> str:
         return (f"Microgripper(gap={self.gap!r}, object_stiffness={self.object_stiffness!r}, "
@@ -172,6 +187,28 @@ class Microgripper:
         """Grip force [N] on the grid ``voltages`` x ``sizes`` (rows: voltage)."""
         V, S = np.meshgrid(np.asarray(voltages, float), np.asarray(sizes, float), indexing="ij")
         return self.grip_force(V, S)
+
+    # ---- dynamics (the `SampledDevice` protocol) ---------------------------------------
+    def constants(self) -> np.ndarray:
+        """``[g_0, s, k_o, k_t]`` (SI; -1 marks a rigid object or tip)."""
+        return np.array([self.gap, self.object_size, -1.0 if self.object_stiffness is None else self.object_stiffness,
+                         -1.0 if self.tip_stiffness is None else self.tip_stiffness])
+
+    @staticmethod
+    def build_step(n: int, iterations: int) -> ca.Function:
+        """``(x, u, c[4], p, g, dt) -> (x_next, [F, jaw travel, current])`` of one jaw (both alike)."""
+        from .device import step_function_of, strip_symbols
+        from .strip import _dynamic_step
+
+        strip_step = _dynamic_step(n, iterations)
+        x = ca.SX.sym("x", strip_step.size1_in(0))
+        u, c, p, g, dt = strip_symbols(1, 4)
+        x_next, y_free, _, current = strip_step(x, u, p, g, dt)
+        k_b = eq.unpack(p, g, n).stiffness_force
+        F, d = _jaw_force(y_free, k_b, c[0], c[1], c[2], c[3])
+        # The jaw moves freely until contact, then the strip is held back by F / k_b.
+        return step_function_of("gripper_step", x, u, c, p, g, dt, x_next,
+                                ca.vertcat(F, y_free - F / k_b, 2 * current))
 
 
 def design_for_band(strip: StripActuator, force_band: tuple[float, float], voltage_range: tuple[float, float],
@@ -300,6 +337,16 @@ def _grip_function(n: int) -> ca.Function:
 _GRIP_CACHE: dict[int, ca.Function] = {}
 
 
+def _jaw_force(y_free, k_b, g0, s, k_o, k_t):
+    """Grip force of one jaw and its travel to contact (d = (g_0 - s)/2), CasADi expressions."""
+    d = (g0 - s) / 2
+    excess = ca.fmax(y_free - d, 0)
+    # k <= 0 encodes rigid; compliances in series add, then the model's contact law.
+    compliance = ca.if_else(k_o > 0, 1 / (2 * ca.fmax(k_o, 1e-300)), 0) + ca.if_else(k_t > 0, 1 / ca.fmax(k_t, 1e-300), 0)
+    _, F_soft = eq.contact_force(excess, k_b, 1 / ca.fmax(compliance, 1e-300))
+    return ca.if_else(compliance > 0, F_soft, k_b * excess), d
+
+
 def _build_grip(n: int) -> ca.Function:
     from .strip import static_function
 
@@ -307,11 +354,6 @@ def _build_grip(n: int) -> ca.Function:
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     out = static_function(n).call({"V": V, "p": p, "g": g})
-    d = (g0 - s) / 2
-    excess = ca.fmax(out["y_free"] - d, 0)
-    # k <= 0 encodes rigid; compliances in series add, then the model's contact law.
-    compliance = ca.if_else(k_o > 0, 1 / (2 * ca.fmax(k_o, 1e-300)), 0) + ca.if_else(k_t > 0, 1 / ca.fmax(k_t, 1e-300), 0)
-    _, F_soft = eq.contact_force(excess, out["k_b"], 1 / ca.fmax(compliance, 1e-300))
-    F = ca.if_else(compliance > 0, F_soft, out["k_b"] * excess)
+    F, d = _jaw_force(out["y_free"], out["k_b"], g0, s, k_o, k_t)
     return ca.Function("gripper", [V, s, g0, k_o, k_t, p, g], [F, d], ["V", "s", "g_0", "k_o", "k_t", "p", "g"],
                        ["F", "d"])

@@ -49,8 +49,9 @@ from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import IPMCModel, as_parameter_vector
 from ipmc_opt.parameters import PARAM_NAMES, Parameters
 
+from .device import SampledDevice
 from .specs import Spec, load_spec
-from .strip import static_function
+from .strip import StripActuator, static_function
 
 #: Design variables, in the order of the design vector.
 VARIABLES = ("strip_length", "strip_width", "lever_arm", "tool_length")
@@ -269,7 +270,7 @@ class Micromanipulator:
     Parameters
     ----------
     spec : Spec, optional
-        Specification (default: ``design/specs/manipulator.toml``).
+        Specification (default: ``design/spec_files/manipulator.toml``).
     params : Parameters or mapping, optional
         Strip material (default: the reference strip).
     n_segments : int, optional
@@ -511,3 +512,173 @@ def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray
 
         save_figure_atomic(fig, path)
     return fig
+
+
+# ---------------------------------------------------------------------------------
+# The designed manipulator as a sampled device (design -> tune)
+# ---------------------------------------------------------------------------------
+class ManipulatorAxes(SampledDevice):
+    """The gimbal's axes as a sampled plant: one push-pull strip pair per axis on its lever.
+
+    Each axis is the lever of arm r on a flexure hinge k_j, pushed at both
+    ends by two strips driven with +V and -V. The strip model is odd in the
+    voltage (the +V and -V strips' states are exact negatives of each other,
+    checked in the tests), so one strip state per axis carries the pair, and
+    the lever angle solves ``2 r cos(b) k_b (y_0 - r sin(b)) = k_j b``
+    (`lever_angle`) with ``y_0`` the strip's first-mode tip deflection at the
+    sample instant (the lever's own mode is far above the loop bandwidth:
+    quasi-static).
+
+    Axis coupling: none in the actuation. Each axis has its own strips,
+    lever and hinge, and in this lumped model the inner axis's drive only
+    adds inertia to the outer axis (which the quasi-static lever does not
+    see), so beta_1 depends on V_1 only and beta_2 on V_2 only. The axes
+    couple only in the tool-tip kinematics ``x = l sin b1, y = l sin b2 cos b1``
+    (`tip_position`), which a 2-D reference path inverts exactly
+    (`path_angles`).
+
+    Parameters
+    ----------
+    strip : StripActuator
+        One drive strip (all four are alike).
+    lever_arm : float
+        r [m].
+    hinge_stiffness : float
+        k_j [N m/rad].
+    tool_length : float
+        l [m].
+    axes : {1, 2}
+        2: both axes (inputs V_1, V_2); 1: a single axis (the tuning plant of either).
+    """
+
+    def __init__(self, strip: StripActuator, lever_arm: float, hinge_stiffness: float, tool_length: float,
+                 axes: int = 2) -> None:
+        from ipmc_opt.errors import check_positive
+
+        if not isinstance(strip, StripActuator):
+            raise InputError(f"strip must be a design.StripActuator, got {type(strip).__name__}")
+        if axes not in (1, 2):
+            raise InputError(f"axes = {axes!r}; choose 1 or 2")
+        self.strip = strip
+        self.lever_arm = check_positive("lever_arm", lever_arm, "m")
+        self.hinge_stiffness = check_positive("hinge_stiffness", hinge_stiffness, "N m/rad")
+        self.tool_length = check_positive("tool_length", tool_length, "m")
+        self.axes = int(axes)
+
+    def __repr__(self) -> str:
+        return (f"ManipulatorAxes(lever_arm={self.lever_arm!r}, tool_length={self.tool_length!r}, axes={self.axes}, "
+                f"strip={self.strip!r})")
+
+    @classmethod
+    def from_design(cls, design: ManipulatorDesign, spec: Spec | None = None, thickness: float | None = None,
+                    params=None, n_segments: int | None = None, axes: int = 2) -> "ManipulatorAxes":
+        """The device of a manipulator design (strip, lever and tool from ``design``, hinge from ``spec``).
+
+        Parameters
+        ----------
+        design : ManipulatorDesign
+        spec : Spec, optional
+            Manipulator specification (default: the shipped one).
+        thickness : float, optional
+            Strip thickness [m] (default: the spec's first sheet).
+        params : Parameters or mapping, optional
+        n_segments : int, optional
+        axes : {1, 2}
+
+        Returns
+        -------
+        ManipulatorAxes
+        """
+        spec = load_spec("manipulator") if spec is None else spec
+        th = spec["strip"]["thickness"]
+        H = float(thickness if thickness is not None else (th[0] if isinstance(th, list) else th))
+        n = int(n_segments if n_segments is not None else spec["strip"]["segments"])
+        geo = Geometry(length=design.strip_length, width=design.strip_width, thickness=H)
+        from .strip import StripActuator
+
+        return cls(StripActuator(geo, params, n), design.lever_arm, spec["mechanism"]["hinge_stiffness"],
+                   design.tool_length, axes=axes)
+
+    def axis(self) -> "ManipulatorAxes":
+        """One axis of this manipulator (the single-input tuning plant; both axes are alike)."""
+        return ManipulatorAxes(self.strip, self.lever_arm, self.hinge_stiffness, self.tool_length, axes=1)
+
+    def structure(self) -> tuple:
+        """Segments and Newton iterations of the strip, number of axes."""
+        return (self.strip.n_segments, self.strip.model.newton_iterations, self.axes)
+
+    @classmethod
+    def output_names(cls, n: int, iterations: int, axes: int) -> tuple[str, ...]:
+        """Axis angles, tool-tip position (both axes) and the current of the +V strip of each pair."""
+        if axes == 1:
+            return ("beta", "current")
+        return ("beta_1", "beta_2", "tip_x", "tip_y", "current_1", "current_2")
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """Output names of this device."""
+        return self.output_names(*self.structure())
+
+    @property
+    def output_units(self) -> tuple[str, ...]:
+        """SI units of `outputs`."""
+        return ("rad", "A") if self.axes == 1 else ("rad", "rad", "m", "m", "A", "A")
+
+    @property
+    def n_inputs(self) -> int:
+        """One drive voltage per axis (the pair gets +V and -V)."""
+        return self.axes
+
+    def constants(self) -> np.ndarray:
+        """``[r, k_j, l]`` (SI)."""
+        return np.array([self.lever_arm, self.hinge_stiffness, self.tool_length])
+
+    @staticmethod
+    def build_step(n: int, iterations: int, axes: int) -> ca.Function:
+        """``(x, u[axes], c[3], p, g, dt) -> (x_next, y)``: strip steps and the quasi-static levers."""
+        from ipmc_opt import equations as eq
+
+        from .device import step_function_of, strip_symbols
+        from .strip import _dynamic_step
+
+        strip_step = _dynamic_step(n, iterations)
+        ns = strip_step.size1_in(0)
+        x = ca.SX.sym("x", axes * ns)
+        u, c, p, g, dt = strip_symbols(axes, 3)
+        r, kj, l = c[0], c[1], c[2]
+        k_b = eq.unpack(p, g, n).stiffness_force
+        x_next, beta, current = [], [], []
+        for i in range(axes):
+            xn, _, tip_y, cur = strip_step(x[i * ns:(i + 1) * ns], u[i], p, g, dt)
+            b, _ = lever_angle(tip_y, k_b, r, kj)
+            x_next.append(xn)
+            beta.append(b)
+            current.append(cur)
+        if axes == 1:
+            y = ca.vertcat(beta[0], current[0])
+        else:
+            tx, ty = tip_position(beta[0], beta[1], l)
+            y = ca.vertcat(beta[0], beta[1], tx, ty, current[0], current[1])
+        return step_function_of("manipulator_step", x, u, c, p, g, dt, ca.vertcat(*x_next), y)
+
+    def path_angles(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Axis angles [rad] that put the tool tip at ``(x, y)`` [m] (inverse of `tip_position`).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Tool-tip positions [m], within the tool length.
+
+        Returns
+        -------
+        beta_1, beta_2 : ndarray
+        """
+        l = self.tool_length
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if np.any(np.abs(x) >= l):
+            raise InputError(f"|x| reaches {np.max(np.abs(x)):.3g} m, beyond the tool length {l:.3g} m")
+        b1 = np.arcsin(x / l)
+        s2 = y / (l * np.cos(b1))
+        if np.any(np.abs(s2) >= 1):
+            raise InputError("the path leaves the tool's reach (|y| >= l cos(beta_1)); shrink it")
+        return b1, np.arcsin(s2)

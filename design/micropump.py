@@ -55,8 +55,9 @@ from ipmc_opt.linear import linear_system_function
 from ipmc_opt.model import IPMCModel, as_parameter_vector
 from ipmc_opt.parameters import PARAM_NAMES, Parameters
 
+from .device import SampledDevice
 from .specs import Spec, load_spec
-from .strip import static_function
+from .strip import StripActuator, static_function
 
 #: Design variables, in the order of the design vector.
 VARIABLES = ("membrane_radius", "membrane_thickness", "strip_length", "strip_width", "frequency", "amplitude")
@@ -303,7 +304,7 @@ class Micropump:
     Parameters
     ----------
     spec : Spec, optional
-        Specification (default: ``design/specs/pump.toml``).
+        Specification (default: ``design/spec_files/pump.toml``).
     params : Parameters or mapping, optional
         Strip material (default: the reference strip).
     n_segments : int, optional
@@ -606,3 +607,105 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
 
         save_figure_atomic(fig, path)
     return fig
+
+
+# ---------------------------------------------------------------------------------
+# The designed pump as a sampled device (design -> tune)
+# ---------------------------------------------------------------------------------
+class PumpDevice(SampledDevice):
+    """A pump of given geometry as a sampled plant: the strip pushing the membrane centre.
+
+    The membrane is quasi-static (its loaded mode is far above any drive or
+    loop frequency: `Micropump.design_problem` bounds the drive to a fraction
+    ``bandwidth_ratio`` of it), so the centre deflection is read from the
+    strip state through the contact law ``w = y_free k_b / (k_b + k_m)``
+    (`ipmc_opt.equations.contact_force`, open chamber, no back pressure: the
+    book's test condition). ``y_free = F_b / k_b`` is the model's blocked
+    force at the membrane contact.
+
+    Parameters
+    ----------
+    strip : StripActuator
+        The driving strip (contact at its force position).
+    membrane_radius, membrane_thickness : float
+        Membrane radius a and thickness t_m [m].
+    modulus : float
+        Membrane modulus E_m [Pa].
+    poisson : float
+        Membrane Poisson ratio [-].
+    """
+
+    outputs = ("deflection", "force", "current")
+    output_units = ("m", "N", "A")
+
+    def __init__(self, strip: StripActuator, membrane_radius: float, membrane_thickness: float, modulus: float,
+                 poisson: float) -> None:
+        from ipmc_opt.errors import check_positive, check_range
+
+        if not isinstance(strip, StripActuator):
+            raise InputError(f"strip must be a design.StripActuator, got {type(strip).__name__}")
+        self.strip = strip
+        self.membrane_radius = check_positive("membrane_radius", membrane_radius, "m")
+        self.membrane_thickness = check_positive("membrane_thickness", membrane_thickness, "m")
+        self.modulus = check_positive("modulus", modulus, "Pa")
+        self.poisson = check_range("poisson", poisson, 0.0, 0.5, high_open=True)
+
+    def __repr__(self) -> str:
+        return (f"PumpDevice(membrane_radius={self.membrane_radius!r}, membrane_thickness={self.membrane_thickness!r}, "
+                f"strip={self.strip!r})")
+
+    @classmethod
+    def from_design(cls, design: "PumpDesign", spec: Spec | None = None, params=None,
+                    n_segments: int | None = None) -> "PumpDevice":
+        """The device of a pump design (membrane and strip from ``design``, material from ``spec``).
+
+        Parameters
+        ----------
+        design : PumpDesign
+        spec : Spec, optional
+            Pump specification (default: the shipped one).
+        params : Parameters or mapping, optional
+        n_segments : int, optional
+            Strip segments (default: the spec's).
+
+        Returns
+        -------
+        PumpDevice
+        """
+        spec = load_spec("pump") if spec is None else spec
+        n = int(n_segments if n_segments is not None else spec["strip"]["segments"])
+        geo = Geometry(length=design.strip_length, width=design.strip_width, thickness=spec["strip"]["thickness"])
+        return cls(StripActuator(geo, params, n), design.membrane_radius, design.membrane_thickness,
+                   spec["membrane"]["modulus"], spec["membrane"]["poisson"])
+
+    @property
+    def membrane_stiffness(self) -> float:
+        """Centre-load stiffness k_m of the membrane [N/m]."""
+        return float(membrane_stiffness(self.modulus, self.membrane_thickness, self.membrane_radius, self.poisson))
+
+    def constants(self) -> np.ndarray:
+        """``[a, t_m, E_m, nu]`` (SI)."""
+        return np.array([self.membrane_radius, self.membrane_thickness, self.modulus, self.poisson])
+
+    @property
+    def natural_frequency(self) -> float:
+        """Loaded first mode of strip and membrane, sqrt((k_b + k_m) / m_e) [rad/s]."""
+        m_e = TIP_MASS_FRACTION * self.strip.params["rho_m"] * self.strip.geometry.width \
+            * self.strip.geometry.thickness * self.strip.geometry.length
+        return float(np.sqrt((self.strip.k_b + self.membrane_stiffness) / m_e))
+
+    @staticmethod
+    def build_step(n: int, iterations: int) -> ca.Function:
+        """``(x, u, c[4], p, g, dt) -> (x_next, [w, F, current])``: the strip step and the membrane contact."""
+        from ipmc_opt import equations as eq
+
+        from .device import step_function_of, strip_symbols
+        from .strip import _dynamic_step
+
+        strip_step = _dynamic_step(n, iterations)
+        x = ca.SX.sym("x", strip_step.size1_in(0))
+        u, c, p, g, dt = strip_symbols(1, 4)
+        x_next, y_free, _, current = strip_step(x, u, p, g, dt)
+        k_b = eq.unpack(p, g, n).stiffness_force
+        w, F = eq.contact_force(y_free, k_b, membrane_stiffness(c[2], c[1], c[0], c[3]))
+        return step_function_of("pump_step", x, u, c, p, g, dt, x_next, ca.vertcat(w, F, current))

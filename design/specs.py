@@ -4,7 +4,7 @@ A specification is a TOML file with sections (``[variables]``,
 ``[requirements]``, ``[mechanism]``, ...). Every value carries its unit as a
 string, ``"7 deg"`` or ``"0.2 mm"``; a bare number is taken in SI. Design
 variables are tables ``{min = ..., max = ..., start = ...}``. The packaged
-defaults (``design/specs/<kind>.toml``) are read first and a user file
+defaults (``design/spec_files/<kind>.toml``) are read first and a user file
 overrides any subset of their keys; a key or unit the schema does not know
 raises `ipmc_opt.InputError` naming the file, the key and what is allowed.
 """
@@ -33,6 +33,11 @@ UNITS: dict[str, dict[str, float]] = {
     "line_density": {"kg/m": 1.0, "g/m": 1e-3, "mg/mm": 1e-3},
     "density": {"kg/m^3": 1.0, "g/cm^3": 1e3},
     "rotational_stiffness": {"N*m/rad": 1.0, "mN*m/rad": 1e-3, "uN*m/rad": 1e-6},
+    "stiffness": {"N/m": 1.0, "mN/m": 1e-3, "N/mm": 1e3},
+    "stiffening": {"N/m^2": 1.0, "N/mm^2": 1e6},
+    "torque": {"N*m": 1.0, "mN*m": 1e-3, "uN*m": 1e-6},
+    "inertia": {"kg*m^2": 1.0, "g*mm^2": 1e-9, "g*cm^2": 1e-7},
+    "rotational_damping": {"N*m*s/rad": 1.0, "mN*m*s/rad": 1e-3, "uN*m*s/rad": 1e-6},
     "compliance": {"m^3/Pa": 1.0, "uL/kPa": 1e-12, "nL/Pa": 1e-12},
     "flow_resistance": {"Pa*s/m^3": 1.0, "kPa*s/uL": 1e12, "Pa*s/uL": 1e9},
     "flow": {"m^3/s": 1.0, "uL/s": 1e-9, "uL/min": 1e-9 / 60.0, "mL/min": 1e-6 / 60.0},
@@ -52,6 +57,35 @@ SCHEMAS: dict[str, dict[str, dict[str, str]]] = {
         "requirements": {"range": "angle", "tip_force": "force", "natural_frequency": "frequency",
                          "resolution": "length", "reach": "length", "envelope_length": "length",
                          "envelope_width": "length"},
+    },
+    "stepper": {
+        "drive": {"voltage": "voltage", "retract_voltage": "voltage"},
+        "strip": {"length": "length", "width": "length", "thickness": "length", "segments": "dimensionless"},
+        "mechanism": {"n_strips": "dimensionless", "n_teeth": "dimensionless", "wheel_radius": "length",
+                      "inertia": "inertia", "damping": "rotational_damping", "load_torque": "torque",
+                      "pawl_stiffness": "stiffness", "overtravel": "dimensionless"},
+        "requirements": {"step_angle": "angle", "running_torque": "torque", "step_rate": "frequency"},
+    },
+    "finger": {
+        "drive": {"voltage_max": "voltage"},
+        "strip": {"length": "length", "width": "length", "thickness": "length", "segments": "dimensionless"},
+        "mechanism": {"lever_arm": "length", "joint_stiffness": "rotational_stiffness",
+                      "joint_damping": "rotational_damping", "inertia": "inertia", "finger_length": "length",
+                      "tip_force": "force"},
+        "requirements": {"range": "angle", "grip_force": "force"},
+    },
+    "gripper": {
+        "drive": {"voltage_min": "voltage", "voltage_max": "voltage"},
+        "strip": {"length": "length", "thickness": "length", "segments": "dimensionless"},
+        "variables": {"strip_width": "length"},
+        "requirements": {"force_min": "force", "force_max": "force", "size_min": "length", "size_max": "length",
+                         "margin": "dimensionless"},
+    },
+    "surgical": {
+        "strip": {"length": "length", "width": "length", "thickness": "length", "segments": "dimensionless"},
+        "tissue": {"k_0": "stiffness", "k_2": "stiffening", "cut_force": "force", "cut_force_per_depth": "stiffness"},
+        "tool": {"gap": "length", "blade_mass": "mass"},
+        "requirements": {"force_max": "force", "depth": "length"},
     },
     "pump": {
         "drive": {"voltage_max": "voltage"},
@@ -96,7 +130,7 @@ class Spec:
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.values[section]
 
-    def unit(self, section: str, key: str) -> str:
+    def unit(self, section: str, key: str) -> str:  # noqa: D401
         """SI unit of ``section.key`` (for reports)."""
         dim = SCHEMAS[self.kind][section][key]
         return next(iter(UNITS[dim]))
@@ -124,7 +158,7 @@ class Spec:
 def default_path(kind: str) -> Path:
     """Path of the packaged default specification of ``kind``."""
     _check_kind(kind)
-    return Path(__file__).with_name("specs") / f"{'manipulator' if kind == 'manipulator' else 'pump'}.toml"
+    return Path(__file__).with_name("spec_files") / f"{kind}.toml"
 
 
 def load_spec(kind: str, path: str | Path | None = None) -> Spec:

@@ -45,10 +45,10 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt.errors import InputError, check_positive, check_range
-from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, accumulated, _dynamic_step, _voltage_array, check_state, smooth_positive, static_function
+from .device import SampledDevice
+from .strip import StripActuator, _dynamic_step, smooth_positive, static_function
 
 #: Order of the mechanism vector ``m`` of the stepper's CasADi functions.
 STEPPER_FIELDS = ("wheel_radius", "n_teeth", "inertia", "damping", "load_torque", "pawl_stiffness",
@@ -72,9 +72,12 @@ class SteppingResponse:
     pawl_force : ndarray
         Pawl force on the teeth, shape (N, n_a) [N].
     current : ndarray
-        Total drawn current [A].
+        Signed sum of the strip currents [A] (antiphase drives cancel in it:
+        use `peak_supply_current` for what the supply must deliver).
     step_angle : float
         Nominal step angle 2 pi / (n_a N_t) [rad].
+    strip_current : ndarray
+        Current of each strip, shape (N, n_a) [A].
     """
 
     t: np.ndarray
@@ -84,6 +87,22 @@ class SteppingResponse:
     pawl_force: np.ndarray
     current: np.ndarray
     step_angle: float
+    strip_current: np.ndarray | None = None
+
+    @property
+    def peak_strip_current(self) -> np.ndarray:
+        """Peak current magnitude of each strip, max_t |I_i(t)| [A], shape (n_a,)."""
+        return np.max(np.abs(self.strip_current), axis=0)
+
+    @property
+    def peak_supply_current(self) -> float:
+        """Peak total current drawn from the supply, max_t sum_i |I_i(t)| [A].
+
+        Each strip's driver channel draws the magnitude of its current from
+        the supply whatever its sign, so the supply sees the sum of the
+        magnitudes (the signed sum `current` of antiphase strips is near 0).
+        """
+        return float(np.max(np.sum(np.abs(self.strip_current), axis=1)))
 
     @property
     def steps(self) -> np.ndarray:
@@ -165,7 +184,7 @@ class StepperFigures:
         ])
 
 
-class StepperMotor:
+class StepperMotor(SampledDevice):
     """Ratchet-wheel stepper driven by ``n_strips`` IPMC strips.
 
     Parameters
@@ -193,7 +212,14 @@ class StepperMotor:
     retract_voltage : float
         Voltage magnitude applied (negative) to strips that are not firing, to
         pull their pawls back faster (default 0: short-circuit).
+
+    Notes
+    -----
+    A `design.device.SampledDevice` with ``n_strips`` drive inputs;
+    `simulate` takes voltages of shape (N, n_strips) (e.g. `voltage_sequence`).
     """
+
+    substeps = SUBSTEPS
 
     def __init__(self, strip: StripActuator, n_strips: int = 2, n_teeth: int = 30, wheel_radius: float = 10e-3,
                  inertia: float = 1.5e-9, damping: float = 1e-7, load_torque: float = 0.0,
@@ -318,34 +344,57 @@ class StepperMotor:
         """`figures` for each number of strips in ``n_values`` (resolution and torque against n_a)."""
         return [self.figures(voltage, int(n)) for n in n_values]
 
-    # ---- dynamics ------------------------------------------------------------------
-    @property
-    def n_states(self) -> int:
-        """State length: n_a strip states, n_a pawl-tip positions, then theta and theta'."""
-        return self.n_strips * (self.strip.n_step_states + 1) + 2
+    # ---- dynamics (the `SampledDevice` protocol) ---------------------------------------
+    def structure(self) -> tuple:
+        """Segments and Newton iterations of the strip, and the number of strips."""
+        return (self.strip.n_segments, self.strip.model.newton_iterations, self.n_strips)
 
-    def initial_state(self) -> np.ndarray:
-        """Rest state, wheel at angle 0."""
-        return np.zeros(self.n_states)
-
-    def step_function(self) -> ca.Function:
+    @staticmethod
+    def build_step(n: int, iterations: int, n_a: int) -> ca.Function:
         """One sample of the motor ``(x, u[n_a], m[8], p, g, dt) -> (x_next, y)``.
 
-        ``y = [theta, theta', current, F_1..F_na]`` at the start of the
-        interval. Pure SX, for ``mapaccum``.
+        State: n_a strip states, n_a pawl-tip positions, then theta and
+        theta'. ``y = [theta, theta', current, F_1..F_na, I_1..I_na]`` at the
+        start of the interval (``current`` the signed sum of the strip
+        currents ``I_i``). Pure SX.
         """
-        return _stepper_step(self.strip.n_segments, self.strip.model.newton_iterations, self.n_strips)
+        return _stepper_step(n, iterations, n_a)
+
+    @classmethod
+    def output_names(cls, n: int, iterations: int, n_a: int) -> tuple[str, ...]:
+        """Output names: wheel angle and rate, total current, pawl forces, strip currents."""
+        return stepper_outputs(n_a)
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """Output names of this motor (`output_names` of its structure)."""
+        return stepper_outputs(self.n_strips)
+
+    @property
+    def output_units(self) -> tuple[str, ...]:
+        """SI units of `outputs`."""
+        return ("rad", "rad/s", "A") + ("N",) * self.n_strips + ("A",) * self.n_strips
+
+    @property
+    def n_inputs(self) -> int:
+        """One drive voltage per strip."""
+        return self.n_strips
+
+    def constants(self) -> np.ndarray:
+        """Mechanism vector in `STEPPER_FIELDS` order."""
+        return self.m_vector
 
     @property
     def natural_frequency(self) -> float:
         """Wheel on an engaged pawl, sqrt(k_eff R_w^2 / J) [rad/s]."""
         return math.sqrt(self.k_eff * self.wheel_radius**2 / self.inertia)
 
-    def check_step(self, dt: float) -> None:
-        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the wheel's sub-steps."""
-        if self.natural_frequency * dt / SUBSTEPS > 1.0:
-            raise InputError(f"dt = {dt:g} s is too long for the wheel dynamics (natural frequency "
-                             f"{self.natural_frequency:.3g} rad/s); use dt <= {SUBSTEPS / self.natural_frequency:.3g} s")
+    def _response(self, t, u, Y, x_final, **options) -> SteppingResponse:
+        super()._response(t, u, Y, x_final, **options)  # rejects unknown options
+        n_a = self.n_strips
+        return SteppingResponse(t=t, voltage=u.reshape(t.size, n_a), angle=Y[0], angular_velocity=Y[1], current=Y[2],
+                                pawl_force=Y[3:3 + n_a].T.copy(), strip_current=Y[3 + n_a:].T.copy(),
+                                step_angle=self.step_angle)
 
     def voltage_sequence(self, t, step_rate: float, amplitude: float = 1.5, duty: float | None = None) -> np.ndarray:
         """Firing sequence: strip ``j mod n_a`` is driven during step j.
@@ -378,33 +427,6 @@ class StepperMotor:
         u[np.arange(t.size), j % self.n_strips] = np.where(on, amp, -self.retract_voltage)
         return u
 
-    def simulate(self, t, voltage, x0: np.ndarray | None = None) -> SteppingResponse:
-        """Time response of the wheel to strip voltages (zero-order hold).
-
-        Parameters
-        ----------
-        t : array_like
-            Uniform sample times [s].
-        voltage : array_like
-            Shape (N, n_a) voltages [V], e.g. from `voltage_sequence`.
-        x0 : ndarray, optional
-            Initial state (default rest).
-        """
-        u = np.asarray(voltage, dtype=float)
-        if u.ndim == 1 and self.n_strips == 1:
-            u = u[:, None]
-        if u.ndim != 2 or u.shape[1] != self.n_strips:
-            raise InputError(f"voltage must have shape (N, n_strips={self.n_strips}); got {u.shape}")
-        t, _, dt = check_time_and_input(t, u[:, 0])
-        self.check_step(dt)
-        _voltage_array(u, "voltage")
-        x0 = check_state(x0, self.n_states)
-        acc = accumulated(self.step_function(), t.size)
-        _, Y = acc(x0, u.T, self.m_vector, self.strip.p_vector, self.strip.g_vector, dt)
-        Y = np.asarray(Y)
-        return SteppingResponse(t=t, voltage=u, angle=Y[0], angular_velocity=Y[1], current=Y[2],
-                                pawl_force=Y[3:].T.copy(), step_angle=self.step_angle)
-
     def step_rate_sweep(self, rates, amplitude: float = 1.5, n_steps: int = 8, dt: float = 2e-3) -> np.ndarray:
         """Steps achieved per commanded step, for each commanded rate [1/s].
 
@@ -435,6 +457,12 @@ def _first_crossing(t: np.ndarray, y: np.ndarray, level: float, rising: bool) ->
     if k == 0:
         return float(t[0])
     return float(t[k - 1] + (level - y[k - 1]) / (y[k] - y[k - 1]) * (t[k] - t[k - 1]))
+
+
+def stepper_outputs(n_a: int) -> tuple[str, ...]:
+    """Output names of a stepper with ``n_a`` strips (rows of its step's ``y``)."""
+    return (("angle", "angular_velocity", "current") + tuple(f"pawl_force_{i + 1}" for i in range(n_a))
+            + tuple(f"strip_current_{i + 1}" for i in range(n_a)))
 
 
 def _k_eff(k_b, k_p):
@@ -479,12 +507,13 @@ def _stepper_step(n: int, iterations: int, n_a: int) -> ca.Function:
     s_stop = (1 + over) * stroke
     guard = 1e-3 * stroke  # faces this far behind a tip still count as touching it (round-off)
 
-    x_next, y_free, current = [], [], 0
+    x_next, y_free, currents = [], [], []
     for i in range(n_a):
         xn, yf, _, cur = strip_step(x[i * ns:(i + 1) * ns], u[i], p, g, dt)
         x_next.append(xn)
         y_free.append(yf)
-        current = current + cur
+        currents.append(cur)
+    current = sum(currents)
     tips = [x[nw + i] for i in range(n_a)]
     theta, w = x[nw + n_a], x[nw + n_a + 1]
 
@@ -509,6 +538,6 @@ def _stepper_step(n: int, iterations: int, n_a: int) -> ca.Function:
         w = (w + h * torque / J) / (1 + h * b / J)
         w = ca.fmax(w, 0)   # passive holding pawl (backstop): the wheel turns forward only
         theta = theta + h * w
-    y = ca.vertcat(x[nw + n_a], x[nw + n_a + 1], current, *F0)
+    y = ca.vertcat(x[nw + n_a], x[nw + n_a + 1], current, *F0, *currents)
     return ca.Function("stepper_step", [x, u, m, p, g, dt], [ca.vertcat(*x_next, *tips, theta, w), y],
                        ["x", "u", "m", "p", "g", "dt"], ["x_next", "y"])

@@ -45,7 +45,8 @@ from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.model import check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES
 
-from .strip import StripActuator, accumulated, _dynamic_step, check_state
+from .device import SampledDevice
+from .strip import StripActuator, _dynamic_step, check_state
 
 #: Order of the tissue vector of the CasADi functions.
 TISSUE_FIELDS = ("k_0", "k_2", "cut_force", "cut_force_per_depth")
@@ -59,6 +60,10 @@ SUBSTEPS = 10
 class Tissue:
     """Force-depth cutting law of the tissue (SI).
 
+    The default values (`Tissue.default`) are illustrative, not
+    measurements: they live with their units and provenance in the tool's
+    specification ``design/spec_files/surgical.toml`` (section ``[tissue]``).
+
     Parameters
     ----------
     k_0 : float
@@ -71,10 +76,28 @@ class Tissue:
         Extra cutting force per metre of cut depth f_d [N/m] (> 0).
     """
 
-    k_0: float = 0.02
-    k_2: float = 1000.0
-    cut_force: float = 0.2e-3
-    cut_force_per_depth: float = 0.1
+    k_0: float
+    k_2: float
+    cut_force: float
+    cut_force_per_depth: float
+
+    @classmethod
+    def default(cls, spec=None) -> "Tissue":
+        """The tissue of a surgical-tool specification (default: the shipped, illustrative one).
+
+        Parameters
+        ----------
+        spec : design.specs.Spec, optional
+            A ``surgical`` specification.
+
+        Returns
+        -------
+        Tissue
+        """
+        from .specs import load_spec
+
+        spec = load_spec("surgical") if spec is None else spec
+        return cls(**{f: float(spec["tissue"][f]) for f in TISSUE_FIELDS})
 
     def __post_init__(self) -> None:
         check_range("k_0", self.k_0, 0.0, math.inf, unit="N/m")
@@ -185,7 +208,7 @@ class CuttingResponse:
         return {k: (None if v is None else np.asarray(v).tolist()) for k, v in asdict(self).items()}
 
 
-class SurgicalTool:
+class SurgicalTool(SampledDevice):
     """IPMC strip with a blade cutting tissue, with strain-gauge force sensing.
 
     Parameters
@@ -193,27 +216,41 @@ class SurgicalTool:
     strip : StripActuator
         Driving strip (blade at its force position).
     tissue : Tissue, optional
-        Cutting law (default `Tissue()`).
+        Cutting law (default `Tissue.default()`, the illustrative tissue of the shipped spec).
     gauge : StrainGauge, optional
         Force sensor (default `StrainGauge()`).
     gap : float
         Blade-to-tissue distance at rest [m] (>= 0).
     blade_mass : float
         Mass of blade and flexure [kg].
+
+    Notes
+    -----
+    A `design.device.SampledDevice`: constants = tissue then tool vector;
+    the cut depth (state ``n_states - 2``) is a pure memory (`memory_states`).
     """
+
+    outputs = ("measured_force", "force", "depth", "cut_depth", "current")
+    output_units = ("N", "N", "m", "m", "A")
+    substeps = SUBSTEPS
 
     def __init__(self, strip: StripActuator, tissue: Tissue | None = None, gauge: StrainGauge | None = None,
                  gap: float = 0.0, blade_mass: float = 20e-6) -> None:
         if not isinstance(strip, StripActuator):
             raise InputError(f"strip must be a design.StripActuator, got {type(strip).__name__}")
         self.strip = strip
-        self.tissue = tissue or Tissue()
+        self.tissue = tissue or Tissue.default()
         self.gauge = gauge or StrainGauge()
         self.gap = check_range("gap", gap, 0.0, math.inf, unit="m")
         self.blade_mass = check_range("blade_mass", blade_mass, 0.0, math.inf, unit="kg")
 
     def __repr__(self) -> str:
         return f"SurgicalTool({self.tissue!r}, gap={self.gap!r})"
+
+    @property
+    def memory_states(self) -> tuple[int, ...]:
+        """The cut depth z_c: irreversible, so its linearised pole is z = 1 whatever the loop."""
+        return (self.n_states - 2,)
 
     @property
     def tool_vector(self) -> np.ndarray:
@@ -262,25 +299,22 @@ class SurgicalTool:
         k_b = self.strip.k_b
         return dy_dV * k_b * k_t / (k_b + k_t)
 
-    # ---- dynamics ------------------------------------------------------------------
-    @property
-    def n_states(self) -> int:
-        """State: strip step state, then blade y, y', cut depth z_c, gauge filter state."""
-        return self.strip.n_step_states + 4
+    # ---- dynamics (the `SampledDevice` protocol) ---------------------------------------
+    @staticmethod
+    def build_step(n: int, iterations: int) -> ca.Function:
+        """Plant step ``(x, u, c[7], p, g, dt) -> (x_next, y)``, ``c`` = tissue (`TISSUE_FIELDS`) then tool (`TOOL_FIELDS`).
 
-    def initial_state(self) -> np.ndarray:
-        """Rest state (blade at rest, uncut tissue)."""
-        return np.zeros(self.n_states)
-
-    def step_function(self) -> ca.Function:
-        """Plant step ``(x, u, tissue[4], tool[3], p, g, dt) -> (x_next, y)``.
-
-        ``y = [measured force, true force, depth, cut depth, current]`` at the
-        start of the interval (the measured force is a filter state, so a
-        controller reads it before choosing u). Noise-free; `simulate` adds
-        gauge noise. Pure SX.
+        State: strip step state, then blade y, y', cut depth z_c, gauge
+        filter state. ``y = [measured force, true force, depth, cut depth,
+        current]`` at the start of the interval (the measured force is a
+        filter state, so a controller reads it before choosing u).
+        Noise-free; `simulate` adds gauge noise. Pure SX.
         """
-        return _tool_step(self.strip.n_segments, self.strip.model.newton_iterations)
+        return _tool_step(n, iterations)
+
+    def constants(self) -> np.ndarray:
+        """Tissue vector then tool vector (`TISSUE_FIELDS` + `TOOL_FIELDS`), SI."""
+        return np.concatenate([self.tissue.vector(), self.tool_vector])
 
     @property
     def natural_frequency(self) -> float:
@@ -292,22 +326,15 @@ class SurgicalTool:
         k_t = self.tissue.k_0 + 2 * self.tissue.k_2 * float(self.tissue.indentation(F_max))
         return math.sqrt((k_b + k_t) / mass)
 
-    def check_step(self, dt: float) -> None:
-        """Raise `InputError` if the sampling step ``dt`` [s] is too long for the blade's sub-steps."""
-        w = self.natural_frequency
-        if w * dt / SUBSTEPS > 1.0:
-            raise InputError(f"dt = {dt:g} s is too long for the blade dynamics (natural frequency {w:.3g} rad/s "
-                             f"on the stiffest tissue); use dt <= {SUBSTEPS / w:.3g} s")
-
-    def output_function(self) -> ca.Function:
-        """Measured output of the plant state, ``(x, tissue, tool, p, g) -> [F_meas, F, depth, cut depth]`` (no step)."""
-        return _tool_output(self.strip.n_segments, self.strip.model.newton_iterations)
+    def _response(self, t, u, Y, x_final, rng: np.random.Generator | None = None) -> CuttingResponse:
+        meas = Y[0] + self._noise(t.size, rng)
+        return CuttingResponse(t=t, voltage=u, measured_force=meas, force=Y[1], depth=Y[2], cut_depth=Y[3])
 
     def closed_loop_function(self, n_samples: int) -> ca.Function:
         """Force-controlled cutting over ``n_samples`` samples, as one CasADi Function.
 
-        ``(x0, r[1xN], kp[1xN], ki[1xN], noise[1xN], tissue, tool, p, g, dt, v_max) ->
-        (y[6xN], x_final)``. A discrete PI ``u = kp e + I`` on the measured
+        ``(x0, r[1xN], kp[1xN], ki[1xN], noise[1xN], c, p, g, dt, v_max) ->
+        (y[6xN], x_final)`` with ``c`` = `constants`. A discrete PI ``u = kp e + I`` on the measured
         force (``e = r - F_meas``, ``I`` the sum of ``ki e dt``, so scheduled
         gain changes are bumpless) with the
         output clamped to +-v_max and a conditional-integration anti-windup.
@@ -317,29 +344,6 @@ class SurgicalTool:
         algorithmic gradients).
         """
         return _closed_loop(self.strip.n_segments, self.strip.model.newton_iterations, int(n_samples))
-
-    def simulate(self, t, voltage, x0: np.ndarray | None = None, rng: np.random.Generator | None = None) -> CuttingResponse:
-        """Open-loop response to a sampled voltage (zero-order hold).
-
-        Parameters
-        ----------
-        t : array_like
-            Uniform sample times [s].
-        voltage : array_like
-            Voltage at each sample [V].
-        x0 : ndarray, optional
-            Initial state.
-        rng : numpy Generator, optional
-            Source of gauge noise (if the gauge has ``noise_std`` > 0).
-        """
-        t, u, dt = check_time_and_input(t, voltage)
-        self.check_step(dt)
-        x0 = check_state(x0, self.n_states)
-        acc = accumulated(self.step_function(), t.size)
-        _, Y = acc(x0, u[None, :], self.tissue.vector(), self.tool_vector, self.strip.p_vector, self.strip.g_vector, dt)
-        Y = np.asarray(Y)
-        meas = Y[0] + self._noise(t.size, rng)
-        return CuttingResponse(t=t, voltage=u, measured_force=meas, force=Y[1], depth=Y[2], cut_depth=Y[3])
 
     def scheduled_gains(self, reference, bandwidth: float = 0.5, ki_ratio: float | None = None):
         """PI gains scheduled on the commanded force.
@@ -399,8 +403,8 @@ class SurgicalTool:
         kp = np.broadcast_to(np.asarray(kp, float), r.shape)
         ki = np.broadcast_to(np.asarray(ki, float), r.shape)
         noise = self._noise(t.size, rng)
-        Y, _ = self.closed_loop_function(t.size)(check_state(x0, self.n_states), r[None, :], kp[None, :], ki[None, :], noise[None, :],
-                                                 self.tissue.vector(), self.tool_vector, self.strip.p_vector,
+        Y, _ = self.closed_loop_function(t.size)(check_state(x0, self.n_states), r[None, :], kp[None, :], ki[None, :],
+                                                 noise[None, :], self.constants(), self.strip.p_vector,
                                                  self.strip.g_vector, dt, vmax)
         Y = np.asarray(Y)
         return CuttingResponse(t=t, voltage=Y[5], measured_force=Y[0] + noise, force=Y[1], depth=Y[2],
@@ -434,8 +438,8 @@ def _tool_step(n: int, iterations: int) -> ca.Function:
     ns = strip_step.size1_in(0)
     x = ca.SX.sym("x", ns + 4)
     u = ca.SX.sym("u")
-    tis = ca.SX.sym("tissue", len(TISSUE_FIELDS))
-    tool = ca.SX.sym("tool", len(TOOL_FIELDS))
+    c_all = ca.SX.sym("c", len(TISSUE_FIELDS) + len(TOOL_FIELDS))
+    tis, tool = c_all[:len(TISSUE_FIELDS)], c_all[len(TISSUE_FIELDS):]
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     dt = ca.SX.sym("dt")
@@ -459,8 +463,8 @@ def _tool_step(n: int, iterations: int) -> ca.Function:
     a = 1 - ca.exp(-2 * ca.pi * f_s * dt)
     meas_next = meas + a * (F_avg - meas)
     y_out = ca.vertcat(x[ns + 3], F0, x[ns] - gap, x[ns + 2], current)
-    return ca.Function("tool_step", [x, u, tis, tool, p, g, dt], [ca.vertcat(xs_next, y, w, z_c, meas_next), y_out],
-                       ["x", "u", "tissue", "tool", "p", "g", "dt"], ["x_next", "y"])
+    return ca.Function("tool_step", [x, u, c_all, p, g, dt], [ca.vertcat(xs_next, y, w, z_c, meas_next), y_out],
+                       ["x", "u", "c", "p", "g", "dt"], ["x_next", "y"])
 
 
 @lru_cache(maxsize=None)
@@ -469,8 +473,7 @@ def _closed_loop(n: int, iterations: int, N: int) -> ca.Function:
     nx = step.size1_in(0)
     x = ca.SX.sym("x", nx + 1)   # plant state + integral term of the PI [V]
     r, kp, ki, noise = (ca.SX.sym(s) for s in ("r", "kp", "ki", "noise"))
-    tis = ca.SX.sym("tissue", len(TISSUE_FIELDS))
-    tool = ca.SX.sym("tool", len(TOOL_FIELDS))
+    c = ca.SX.sym("c", step.size1_in(2))
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     dt, vmax = ca.SX.sym("dt"), ca.SX.sym("v_max")
@@ -483,29 +486,15 @@ def _closed_loop(n: int, iterations: int, N: int) -> ca.Function:
     # Integrate only while the drive is not saturated in the error's direction.
     saturated = ca.logic_or(ca.logic_and(u_raw > vmax, e > 0), ca.logic_and(u_raw < -vmax, e < 0))
     integ_next = ca.if_else(saturated, integ, integ + ki * e * dt)
-    x_next, y = step(x[:nx], u, tis, tool, p, g, dt)
-    body = ca.Function("cut_loop_step", [x, r, kp, ki, noise, tis, tool, p, g, dt, vmax],
+    x_next, y = step(x[:nx], u, c, p, g, dt)
+    body = ca.Function("cut_loop_step", [x, r, kp, ki, noise, c, p, g, dt, vmax],
                        [ca.vertcat(x_next, integ_next), ca.vertcat(y[:5], u)])
     acc = body.mapaccum("cut_loop", N)
     X0 = ca.MX.sym("x0", nx)
     R, KP, KI, NZ = (ca.MX.sym(s, 1, N) for s in ("r", "kp", "ki", "noise"))
-    TIS = ca.MX.sym("tissue", len(TISSUE_FIELDS))
-    TOOL = ca.MX.sym("tool", len(TOOL_FIELDS))
+    C = ca.MX.sym("c", step.size1_in(2))
     P, G = ca.MX.sym("p", len(PARAM_NAMES)), ca.MX.sym("g", 5)
     DT, VM = ca.MX.sym("dt"), ca.MX.sym("v_max")
-    Xs, Y = acc(ca.vertcat(X0, 0), R, KP, KI, NZ, TIS, TOOL, P, G, DT, VM)
-    return ca.Function("cut_closed_loop", [X0, R, KP, KI, NZ, TIS, TOOL, P, G, DT, VM], [Y, Xs[:nx, -1]],
-                       ["x0", "r", "kp", "ki", "noise", "tissue", "tool", "p", "g", "dt", "v_max"], ["y", "x_final"])
-
-
-@lru_cache(maxsize=None)
-def _tool_output(n: int, iterations: int) -> ca.Function:
-    step = _tool_step(n, iterations)
-    x = ca.SX.sym("x", step.size1_in(0))
-    tis = ca.SX.sym("tissue", len(TISSUE_FIELDS))
-    tool = ca.SX.sym("tool", len(TOOL_FIELDS))
-    p = ca.SX.sym("p", len(PARAM_NAMES))
-    g = ca.SX.sym("g", 5)
-    # State-only outputs: the SX graph keeps just their dependencies.
-    _, y = step(x, 0, tis, tool, p, g, 1.0)
-    return ca.Function("tool_output", [x, tis, tool, p, g], [y[:4]], ["x", "tissue", "tool", "p", "g"], ["y"])
+    Xs, Y = acc(ca.vertcat(X0, 0), R, KP, KI, NZ, C, P, G, DT, VM)
+    return ca.Function("cut_closed_loop", [X0, R, KP, KI, NZ, C, P, G, DT, VM], [Y, Xs[:nx, -1]],
+                       ["x0", "r", "kp", "ki", "noise", "c", "p", "g", "dt", "v_max"], ["y", "x_final"])

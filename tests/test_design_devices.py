@@ -448,8 +448,8 @@ def test_tool_closed_loop_gradient_vs_finite_differences(strip):
     cl = tool.closed_loop_function(N)
     z = ca.MX.sym("z", 2)  # kp, ki scale
     one = ca.DM.ones(1, N)
-    Y, _ = cl(tool.initial_state(), 0.15e-3 * one, z[0] * one, z[1] * one, 0 * one, tool.tissue.vector(),
-              tool.tool_vector, strip.p_vector, strip.g_vector, dt, 3.0)
+    Y, _ = cl(tool.initial_state(), 0.15e-3 * one, z[0] * one, z[1] * one, 0 * one, tool.constants(),
+              strip.p_vector, strip.g_vector, dt, 3.0)
     J = ca.sumsqr(Y[0, :] - 0.15e-3) * 1e6
     f = ca.Function("f", [z], [J, ca.gradient(J, z)])
     x0 = np.array([1000.0, 15000.0])
@@ -467,7 +467,7 @@ def test_tool_open_loop_and_noise(strip):
         pytest.approx(tool.gauge.force_noise, rel=0.3)
     assert a.force[-1] > 0 and a.depth[-1] > 0
     with pytest.raises(ipmc_opt.InputError, match="cut_force"):
-        Tissue(cut_force=0.0)
+        Tissue(**{**vars(Tissue.default()), "cut_force": 0.0})
     with pytest.raises(ipmc_opt.InputError, match="voltage_limit"):
         tool.force_control(t, np.full(t.size, 1e-4), voltage_limit=4.0)
 
@@ -482,8 +482,8 @@ def test_output_functions_match_step_outputs(strip):
     np.testing.assert_allclose(np.asarray(y_out).ravel(), np.asarray(y).ravel()[:3], rtol=1e-12, atol=1e-20)
     tool = SurgicalTool(strip)
     xs = np.abs(np.random.default_rng(2).normal(0, 1e-4, tool.n_states))
-    _, y = tool.step_function()(xs, 0.7, tool.tissue.vector(), tool.tool_vector, strip.p_vector, strip.g_vector, 0.005)
-    y_out = tool.output_function()(xs, tool.tissue.vector(), tool.tool_vector, strip.p_vector, strip.g_vector)
+    _, y = tool.step_function()(xs, 0.7, tool.constants(), strip.p_vector, strip.g_vector, 0.005)
+    y_out = tool.output_function()(xs, tool.constants(), strip.p_vector, strip.g_vector)
     np.testing.assert_allclose(np.asarray(y_out).ravel(), np.asarray(y).ravel()[:4], rtol=1e-12, atol=1e-20)
 
 

@@ -2,7 +2,7 @@
 
 Mechanics (from `design.micropump`): the strip's tip pushes the centre of a
 clamped circular PDMS membrane (modulus and Poisson ratio from the pump
-specification ``design/specs/pump.toml``; radius 5 mm, thickness 40 um), of
+specification ``design/spec_files/pump.toml``; radius 5 mm, thickness 40 um), of
 centre-load stiffness ``k_m = 16 pi D / a^2`` (`design.micropump.membrane_stiffness`).
 Through the strip's force-displacement law the centre deflection is
 ``w = y_free k_b / (k_b + k_m)`` (`ipmc_opt.equations.contact_force`; open
