@@ -9,3 +9,6 @@ from .microgripper import GripperDesign, Microgripper, design_for_band
 from .finger_joint import FingerEquilibrium, FingerJoint, FingerResponse
 from .stepper_motor import StepperFigures, StepperMotor, SteppingResponse
 from .surgical_tool import CuttingResponse, StrainGauge, SurgicalTool, Tissue
+from .device import DeviceResponse, SampledDevice, StripDevice
+from .micromanipulator import ManipulatorAxes
+from .micropump import PumpDevice

@@ -37,7 +37,8 @@ from ipmc_opt.parameters import PARAM_NAMES
 
 from .strip import StripActuator, _voltage_array, check_state
 
-__all__ = ["SampledDevice", "DeviceResponse", "device_step", "device_output", "device_record"]
+__all__ = ["SampledDevice", "StripDevice", "DeviceResponse", "device_step", "device_output", "device_record",
+           "strip_symbols", "step_function_of"]
 
 
 @dataclass
@@ -326,3 +327,70 @@ def step_function_of(name: str, x, u, c, p, g, dt, x_next, y) -> ca.Function:
     casadi.Function
     """
     return ca.Function(name, [x, u, c, p, g, dt], [x_next, y], ["x", "u", "c", "p", "g", "dt"], ["x_next", "y"])
+
+
+class StripDevice(SampledDevice):
+    """The free strip as a device: the model's own step, outputs `ipmc_opt.OUTPUTS`, no constants.
+
+    Parameters
+    ----------
+    model : ipmc_opt.IPMCModel
+        Strip model (its segments, Newton iterations and sub-steps fix the structure).
+    params : ipmc_opt.Parameters, optional
+        Material parameters (default: the reference strip).
+    geometry : ipmc_opt.Geometry, optional
+        Strip size (default: the model's).
+    """
+
+    def __init__(self, model, params=None, geometry=None) -> None:
+        import ipmc_opt
+
+        if not isinstance(model, ipmc_opt.IPMCModel):
+            raise InputError(f"model must be an ipmc_opt.IPMCModel, got {type(model).__name__}")
+        self.model = model
+        self.strip = StripActuator(geometry or model.geometry, params, model.n)
+
+    def __repr__(self) -> str:
+        return f"StripDevice({self.model!r})"
+
+    @classmethod
+    def output_names(cls, *structure) -> tuple[str, ...]:
+        """The model's `ipmc_opt.OUTPUTS`."""
+        from ipmc_opt import OUTPUTS
+
+        return tuple(OUTPUTS)
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The model's `ipmc_opt.OUTPUTS`."""
+        return self.output_names()
+
+    @property
+    def output_units(self) -> tuple[str, ...]:
+        """SI units of the model outputs."""
+        units = {"current": "A", "tip_angle": "rad", "blocked_force": "N"}
+        return tuple(units.get(k, "m") for k in self.outputs)
+
+    def structure(self) -> tuple:
+        """Segments, Newton iterations and sub-steps of the model."""
+        return (self.model.n, self.model.newton_iterations, self.model.substeps)
+
+    @staticmethod
+    def build_step(n: int, iterations: int, substeps: int) -> ca.Function:
+        """``(x, u, c[0], p, g, dt) -> (x_next, OUTPUTS)``: `ipmc_opt.IPMCModel.step_function`."""
+        import ipmc_opt
+
+        step = ipmc_opt.IPMCModel(n_segments=n, newton_iterations=iterations, substeps=substeps).step_function()
+        x = ca.SX.sym("x", step.size1_in(0))
+        u, c, p, g, dt = strip_symbols(1, 0)
+        x_next, y = step(x, u, p, g, dt)
+        return step_function_of("strip_step", x, u, c, p, g, dt, x_next, y[:len(ipmc_opt.OUTPUTS)])
+
+    def constants(self) -> np.ndarray:
+        """No constants (empty vector)."""
+        return np.zeros(0)
+
+    @property
+    def natural_frequency(self) -> float:
+        """First bending mode of the strip [rad/s] (the model's implicit scheme needs no limit on dt)."""
+        return self.model.first_mode_frequency(self.strip.params, self.strip.geometry)

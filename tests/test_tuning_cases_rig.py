@@ -66,10 +66,12 @@ def test_noise_is_seeded_and_has_its_std(model):
 
 
 def test_membrane_load_is_the_contact_force_law(model):
-    from tuning.cases.pump import membrane_load
+    from design.micropump import PumpDevice
+    from design.strip import StripActuator
 
-    k_m = 0.03
-    rig = VirtualRig(model, dt=DT, mechanism=membrane_load(k_m), perturbation=0.0, drift={})
+    pump = PumpDevice(StripActuator(n_segments=6), 5e-3, 40e-6, 1.5e6, 0.49)
+    k_m = pump.membrane_stiffness
+    rig = VirtualRig(model, dt=DT, device=pump, output="deflection", perturbation=0.0, drift={})
     e = rig.run(_ref(80, 50e-6), PI(300.0, 900.0, dt=DT))
     sim = model.simulate(np.arange(80) * DT, e.u_applied, rig.params)
     k_b = model.steady_state(0.0, rig.params).k_b
@@ -83,7 +85,7 @@ def test_finger_mechanism_matches_the_design_model(model):
 
     rig = make_rig(seed=0, segments=6)
     e = rig.run(np.r_[np.zeros(3), np.full(47, 0.1)], PI(1.0, 4.0, dt=rig.dt))
-    joint = rig.mechanism.device
+    joint = rig.device
     joint.strip.params = rig.params  # the rig's (perturbed) strip
     sim = joint.simulate(np.arange(50) * rig.dt, e.u_applied)
     np.testing.assert_allclose(e.y_true, sim.angle, rtol=1e-9, atol=1e-12)
@@ -114,12 +116,14 @@ def test_bad_rig_input(model, kw, match):
         VirtualRig(model, **args)
 
 
-def test_mechanism_segment_mismatch_is_an_error(model):
+def test_device_segment_mismatch_and_bad_outputs_are_errors(model):
     from tuning.cases import finger
 
     joint = finger.make_joint(segments=8)
-    from tuning.rig import DeviceMechanism
-
-    mech = DeviceMechanism(joint, joint.step_function(), [joint.m_vector], row=0, name="phi", unit="rad", segments=8)
     with pytest.raises(InputError, match="segments"):
-        VirtualRig(model, dt=DT, mechanism=mech)
+        VirtualRig(model, dt=DT, device=joint, output="angle")
+    joint6 = finger.make_joint(segments=6)
+    with pytest.raises(InputError, match="same instant"):
+        VirtualRig(model, dt=DT, device=joint6, output="current")
+    with pytest.raises(InputError, match="choose one of"):
+        VirtualRig(model, dt=DT, device=joint6, output="nope")

@@ -20,11 +20,61 @@ import numpy as np
 from ipmc_opt import InputError
 
 from .controllers import Controller
-from .plants import PlantModel, check_reference
 
-__all__ = ["ClosedLoop", "ClosedLoopResult", "closed_loop"]
+# PlantModel and check_reference live here (plants imports them), so the two modules form no import cycle.
+__all__ = ["ClosedLoop", "ClosedLoopResult", "PlantModel", "check_reference", "closed_loop"]
 
 _GRAPH_CACHE: dict = {}
+
+
+@dataclass
+class PlantModel:
+    """A plant as CasADi functions for the closed-loop graph.
+
+    Attributes
+    ----------
+    step : casadi.Function
+        ``(x, u, theta) -> x_next`` (SX).
+    output : casadi.Function
+        ``(x, theta) -> y`` (SX); must not depend on the same-instant input.
+    x0 : ndarray
+        Initial (rest) state.
+    theta : ndarray
+        Numeric plant data passed as an input (never baked into the graph).
+    input_limit : float or None
+        Actuator limit |u| <= input_limit.
+    key : tuple
+        Structural identity (for caching the closed-loop graph).
+    """
+
+    step: ca.Function
+    output: ca.Function
+    x0: np.ndarray
+    theta: np.ndarray
+    input_limit: float | None
+    key: tuple
+
+
+def check_reference(reference, name: str = "reference") -> np.ndarray:
+    """Return a reference as a finite 1-D float array of at least 2 samples.
+
+    Parameters
+    ----------
+    reference : array_like
+    name : str, optional
+        Argument name for the error message.
+
+    Returns
+    -------
+    ndarray
+    """
+    r = np.asarray(reference, dtype=float)
+    if r.ndim != 1 or r.size < 2:
+        raise InputError(f"{name} must be a 1-D array of at least 2 samples; got shape {r.shape}")
+    bad = np.flatnonzero(~np.isfinite(r))
+    if bad.size:
+        raise InputError(f"{name}[{bad[0]}] = {r[bad[0]]!r} is not finite")
+    return r
 
 
 @dataclass

@@ -20,6 +20,7 @@ unbiased).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Sequence
 
 import casadi as ca
@@ -29,10 +30,11 @@ from scipy import signal
 import ipmc_opt
 from ipmc_opt import InputError
 
+from .closed_loop import ClosedLoop, PlantModel, check_reference
 from .controllers import Controller, q_add, q_filter, q_from_z, q_mul, q_roots, z_from_q
 
 __all__ = ["ExperimentData", "DiscretePlant", "IPMCPlant", "PlantModel", "check_reference", "check_same_dt",
-           "as_rng"]
+           "as_rng", "device_plant", "plant_functions", "split_theta"]
 
 #: Relative tolerance on matching sampling periods.
 DT_RTOL = 1e-9
@@ -86,34 +88,6 @@ class ExperimentData:
                 "n_saturated": int(self.n_saturated), "experiment": self.experiment, "index": int(self.index)}
 
 
-@dataclass
-class PlantModel:
-    """A plant as CasADi functions for the closed-loop graph.
-
-    Attributes
-    ----------
-    step : casadi.Function
-        ``(x, u, theta) -> x_next`` (SX).
-    output : casadi.Function
-        ``(x, theta) -> y`` (SX); must not depend on the same-instant input.
-    x0 : ndarray
-        Initial (rest) state.
-    theta : ndarray
-        Numeric plant data passed as an input (never baked into the graph).
-    input_limit : float or None
-        Actuator limit |u| <= input_limit.
-    key : tuple
-        Structural identity (for caching the closed-loop graph).
-    """
-
-    step: ca.Function
-    output: ca.Function
-    x0: np.ndarray
-    theta: np.ndarray
-    input_limit: float | None
-    key: tuple
-
-
 def as_rng(rng) -> np.random.Generator:
     """A numpy Generator from None, a seed or a Generator.
 
@@ -128,28 +102,6 @@ def as_rng(rng) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
     return np.random.default_rng(rng)
-
-
-def check_reference(reference, name: str = "reference") -> np.ndarray:
-    """Return a reference as a finite 1-D float array of at least 2 samples.
-
-    Parameters
-    ----------
-    reference : array_like
-    name : str, optional
-        Argument name for the error message.
-
-    Returns
-    -------
-    ndarray
-    """
-    r = np.asarray(reference, dtype=float)
-    if r.ndim != 1 or r.size < 2:
-        raise InputError(f"{name} must be a 1-D array of at least 2 samples; got shape {r.shape}")
-    bad = np.flatnonzero(~np.isfinite(r))
-    if bad.size:
-        raise InputError(f"{name}[{bad[0]}] = {r[bad[0]]!r} is not finite")
-    return r
 
 
 def check_same_dt(plant, controller: Controller) -> None:
@@ -282,8 +234,6 @@ class _PlantBase:
         -------
         ClosedLoop
         """
-        from .closed_loop import ClosedLoop
-
         return ClosedLoop(self.closed_loop_model(), controller, n_samples)
 
     def _clip(self, u: float) -> float:
@@ -410,52 +360,53 @@ class DiscretePlant(_PlantBase):
                           input_limit=self.input_limit, key=key)
 
 
-_DISCRETE_CACHE: dict = {}
-
-
+@lru_cache(maxsize=None)
 def _discrete_plant_functions(nb: int, na: int):
-    if (nb, na) not in _DISCRETE_CACHE:
-        x = ca.SX.sym("x", nb + na)
-        u = ca.SX.sym("u")
-        th = ca.SX.sym("theta", nb + na)
-        b, a = th[:nb], th[nb:]
-        up, yp = x[:nb], x[nb:]
-        yt = ca.dot(b[1:], up[:-1]) - ca.dot(a[1:], yp[:-1])
-        xn = ca.vertcat(u, up[:-1], yt, yp[:-1])
-        step = ca.Function("plant_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"])
-        out = ca.Function("plant_output", [x, th], [yt], ["x", "theta"], ["y"])
-        _DISCRETE_CACHE[(nb, na)] = (step, out)
-    return _DISCRETE_CACHE[(nb, na)]
+    # One graph per (nb, na): the coefficients are theta.
+    x = ca.SX.sym("x", nb + na)
+    u = ca.SX.sym("u")
+    th = ca.SX.sym("theta", nb + na)
+    b, a = th[:nb], th[nb:]
+    up, yp = x[:nb], x[nb:]
+    yt = ca.dot(b[1:], up[:-1]) - ca.dot(a[1:], yp[:-1])
+    xn = ca.vertcat(u, up[:-1], yt, yp[:-1])
+    step = ca.Function("plant_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"])
+    out = ca.Function("plant_output", [x, th], [yt], ["x", "theta"], ["y"])
+    return step, out
 
 
 class IPMCPlant(_PlantBase):
-    """The IPMC strip model as a plant: drive voltage in, one measured output out.
+    """A strip-driven device as a plant: drive voltage in, one measured output out.
 
-    The loop is closed sample by sample through ``model.step_function()``: at
-    each sample the output is read (it is a state, independent of the voltage
-    applied at the same instant), the controller chooses the voltage, the
-    voltage is limited to +-``voltage_limit`` and held over the interval.
+    The loop is closed sample by sample through the device's step
+    (`design.device.SampledDevice`, ``(x, u, c, p, g, dt) -> (x_next, y)``):
+    at each sample the output is read (it is a state, independent of the
+    voltage applied at the same instant), the controller chooses the voltage,
+    the voltage is limited to +-``voltage_limit`` and held over the interval.
+    Without a ``device`` the device is the free strip of ``model``
+    (`design.device.StripDevice`, outputs `ipmc_opt.OUTPUTS`).
 
     Parameters
     ----------
-    model : ipmc_opt.IPMCModel
-        Strip model (small ``n_segments``, e.g. 6-10, keeps tuning fast).
+    model : ipmc_opt.IPMCModel, optional
+        Strip model (small ``n_segments``, e.g. 6-10, keeps tuning fast);
+        default the device's.
     params : ipmc_opt.Parameters, optional
-        Material parameters (default: the reference strip).
+        Material parameters (default: the device's strip, else the reference strip).
     dt : float
         Sampling period [s].
     output : str or callable, optional
-        Controlled output: one of ``displacement, tip_x, tip_y, tip_angle,
-        blocked_force`` (``current`` depends on the same-instant voltage and
+        Controlled output: the name of one of the device's state outputs
+        (for the free strip ``displacement, tip_x, tip_y, tip_angle,
+        blocked_force``; ``current`` depends on the same-instant voltage and
         cannot close a sampled loop), or ``f(y) -> scalar`` mapping the column
-        of the step function's outputs (`ipmc_opt.OUTPUTS` rows, CasADi SX) to
-        the measured quantity (e.g. a joint angle through a lever).
+        of the device's outputs (CasADi SX) to the measured quantity.
     noise_std : float, optional
         Standard deviation of white sensor noise [output unit].
     voltage_limit : float, optional
         Drive limit [V] (default 3 V).
     geometry : ipmc_opt.Geometry, optional
-        Strip size (default: the model's geometry).
+        Strip size (default: the device's, else the model's).
     disturbance, input_disturbance : array_like, optional
         Deterministic output [output unit] / input [V] disturbances in normal
         experiments.
@@ -466,6 +417,12 @@ class IPMCPlant(_PlantBase):
         closed loop (`tuning.closed_loop`, the same sample sequence) when the
         parameters are constant over the experiment; False (or any other
         controller object) steps the loop in Python.
+    device : design.device.SampledDevice, optional
+        The device the strip drives (finger joint, pump, manipulator axis,
+        surgical tool, ...): its step and constants define the plant.
+    operating_voltage : float, optional
+        Voltage of the operating point the stability checks linearise at
+        [V] (default 0: rest).
 
     Notes
     -----
@@ -475,33 +432,54 @@ class IPMCPlant(_PlantBase):
     (13, N) array of per-sample parameters.
     """
 
-    def __init__(self, model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters | None = None, dt: float = 0.01,
-                 output: str | Callable = "displacement", noise_std: float = 0.0, voltage_limit: float | None = 3.0,
-                 geometry: ipmc_opt.Geometry | None = None, disturbance=None, input_disturbance=None,
-                 seed=None, fast: bool = True) -> None:
+    def __init__(self, model: ipmc_opt.IPMCModel | None = None, params: ipmc_opt.Parameters | None = None,
+                 dt: float = 0.01, output: str | Callable = "displacement", noise_std: float = 0.0,
+                 voltage_limit: float | None = 3.0, geometry: ipmc_opt.Geometry | None = None, disturbance=None,
+                 input_disturbance=None, seed=None, fast: bool = True, device=None,
+                 operating_voltage: float = 0.0) -> None:
+        from design.device import SampledDevice, StripDevice
+
+        if device is None:
+            if not isinstance(model, ipmc_opt.IPMCModel):
+                raise InputError(f"model must be an ipmc_opt.IPMCModel, got {type(model).__name__}")
+            device = StripDevice(model, params, geometry)
+        elif not isinstance(device, SampledDevice):
+            raise InputError(f"device must be a design.device.SampledDevice, got {type(device).__name__}")
+        if model is None:
+            model = device.strip.model
         if not isinstance(model, ipmc_opt.IPMCModel):
             raise InputError(f"model must be an ipmc_opt.IPMCModel, got {type(model).__name__}")
+        if model.n != device.strip.n_segments:
+            raise InputError(f"the device's strip has {device.strip.n_segments} segments but the model has {model.n}; "
+                             "build both with the same n_segments")
+        if device.n_inputs != 1:
+            raise InputError(f"{type(device).__name__} has {device.n_inputs} drive inputs; a tuning plant has one "
+                             "(tune each axis on its own plant, e.g. ManipulatorAxes.axis())")
         super().__init__(dt, noise_std, voltage_limit, disturbance, input_disturbance, seed)
         self.model = model
-        self.params = ipmc_opt.Parameters.reference() if params is None else params
+        self.device = device
+        self.params = device.strip.params if params is None else params
         if not isinstance(self.params, ipmc_opt.Parameters):
             raise InputError(f"params must be an ipmc_opt.Parameters, got {type(self.params).__name__}")
-        self.geometry = model.geometry if geometry is None else geometry
+        self.geometry = device.strip.geometry if geometry is None else geometry
         if not isinstance(self.geometry, ipmc_opt.Geometry):
             raise InputError(f"geometry must be an ipmc_opt.Geometry, got {type(self.geometry).__name__}")
         self.output = output
         self.fast = bool(fast)
         self.voltage_limit = self.input_limit
+        self.operating_voltage = float(operating_voltage)
         self.clock = 0.0
-        self._step, self._out = _ipmc_functions(model, output)
+        self.constants = np.asarray(device.constants(), dtype=float).ravel()
+        self._key = (type(device).__name__, device.structure(), _output_key(output))
+        self._step, self._out, self._lin = plant_functions(type(device), device.structure(), _output_key(output))
 
     def __repr__(self) -> str:
-        return (f"IPMCPlant({self.model!r}, dt={self.dt:g}, output={self.output!r}, noise_std={self.noise_std:g}, "
+        return (f"IPMCPlant({self.device!r}, dt={self.dt:g}, output={self.output!r}, noise_std={self.noise_std:g}, "
                 f"voltage_limit={self.input_limit!r})")
 
     @property
     def n_state(self) -> int:
-        """Size of the step-function state (physical state + Newton warm start)."""
+        """Size of the step-function state (the device's `n_states`)."""
         return int(self._step.size1_in(0))
 
     def parameter_vector(self, experiment: int) -> np.ndarray:
@@ -520,9 +498,9 @@ class IPMCPlant(_PlantBase):
         return self.params.vector()
 
     def theta(self, params: np.ndarray | None = None) -> np.ndarray:
-        """Numeric plant data ``[p (13), g (5), dt]`` of the CasADi functions."""
+        """Numeric plant data ``[p (13), g (5), dt, c]`` of the CasADi functions (`split_theta`)."""
         p = self.params.vector() if params is None else np.asarray(params, float)
-        return np.concatenate([p, self.geometry.vector(), [self.dt]])
+        return np.concatenate([p, self.geometry.vector(), [self.dt], self.constants])
 
     def _simulate(self, r, v, du, controller, initial_state):
         n = r.size
@@ -530,7 +508,6 @@ class IPMCPlant(_PlantBase):
         npar = len(ipmc_opt.PARAM_NAMES)
         if pv.shape not in ((npar,), (npar, n)):
             raise InputError(f"parameter_vector returned shape {pv.shape}; expected (13,) or (13, {n})")
-        g = self.geometry.vector()
         x = np.zeros(self.n_state) if initial_state is None else np.asarray(initial_state, float).ravel().copy()
         if x.shape != (self.n_state,):
             raise InputError(f"initial_state has {x.size} values; this plant's state has {self.n_state}")
@@ -541,7 +518,7 @@ class IPMCPlant(_PlantBase):
         runner = controller.start()
         y, yt, u, ua = (np.empty(n) for _ in range(4))
         for k in range(n):
-            th = np.concatenate([pv[:, k], g, [self.dt]])
+            th = self.theta(pv[:, k])
             ytk = float(self._out(x, th))
             yk = ytk + v[k]
             uk = runner.step(r[k], yk)
@@ -559,8 +536,6 @@ class IPMCPlant(_PlantBase):
 
     def _simulate_graph(self, r, v, du, controller, x, pv):
         # Same loop as the sample-by-sample path, as one compiled CasADi call (tuning.closed_loop).
-        from .closed_loop import ClosedLoop
-
         loop = ClosedLoop(self.closed_loop_model(), controller, r.size)
         res = loop.simulate(controller.parameters, r, v=v, d=du, theta=self.theta(pv), x0=x)
         ua = self._clip_array(res.u) + du
@@ -571,43 +546,44 @@ class IPMCPlant(_PlantBase):
         return u if lim is None else np.clip(u, -lim, lim)
 
     def closed_loop_model(self) -> PlantModel:
-        """The strip as CasADi step/output functions, ``theta = [p, g, dt]``."""
-        # The graph identity is that of the step/output functions (a mechanism may replace them); the
-        # closed-loop cache keeps them alive, so their ids cannot be reused by other functions.
-        key = ("IPMCPlant", self.model.n, self.model.newton_iterations, id(self._step), id(self._out))
+        """The device as CasADi step/output functions, ``theta = [p, g, dt, c]``."""
+        # Structural key: the device class and structure and the measured output; the numbers are theta.
         return PlantModel(step=self._step, output=self._out, x0=np.zeros(self.n_state), theta=self.theta(),
-                          input_limit=self.input_limit, key=key)
+                          input_limit=self.input_limit, key=("IPMCPlant",) + self._key)
 
-    def linearization(self, voltage: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Exact discrete-time linearisation (A, B, C) of the sampled strip at rest.
+    def linearization(self, voltage: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact discrete-time linearisation (A, B, C) of the sampled device.
 
-        Derived by AD of the model's own step function (the same scheme that
-        is simulated), about the steady state at ``voltage`` [V] (0: rest).
+        Derived by AD of the device's own step function (the same scheme that
+        is simulated), about the steady state at ``voltage`` [V]. The
+        device's `memory_states` (e.g. a cut depth, whose pole is z = 1
+        whatever the loop) are dropped.
 
         Parameters
         ----------
         voltage : float, optional
-            Operating-point voltage [V].
+            Operating-point voltage [V] (default: ``operating_voltage``).
 
         Returns
         -------
         A, B, C : ndarray
             ``x+ = A x + B u``, ``y = C x`` for the output of this plant.
         """
+        voltage = self.operating_voltage if voltage is None else float(voltage)
         th = self.theta()
-        key = (th.tobytes(), float(voltage))
+        key = (th.tobytes(), voltage)
         cache = self.__dict__.setdefault("_lin_cache", {})
         if key in cache:
             return cache[key]
-        f = _linearization_function(self._step, self._out)
         x0 = np.zeros(self.n_state)
         if voltage != 0.0:
             # March to the steady state of the discrete scheme (slow relaxation: many steps).
             for _ in range(20000):
                 x0 = np.asarray(self._step(x0, voltage, th)).ravel()
-        A, B, C = (np.asarray(m) for m in f(x0, voltage, th))
-        cache[key] = (A, B, C)
-        return A, B, C
+        A, B, C = (np.asarray(m) for m in self._lin(x0, voltage, th))
+        keep = [i for i in range(A.shape[0]) if i not in set(self.device.memory_states)]
+        cache[key] = (A[np.ix_(keep, keep)], B[keep], C[:, keep])
+        return cache[key]
 
     def closed_loop_poles(self, controller: Controller) -> np.ndarray:
         """Poles of the linearised sampled loop with the feedback part C_y.
@@ -629,61 +605,107 @@ class IPMCPlant(_PlantBase):
         return np.linalg.eigvals(np.vstack([top, bot]))
 
 
-_LIN_CACHE: dict = {}
+def device_plant(device, dt: float, output: str | Callable, *, rig: bool = False, **options) -> "IPMCPlant":
+    """The tuning plant of any `design.device.SampledDevice`.
+
+    ``rig=False`` gives the noise-free model plant (`IPMCPlant`, its
+    ``closed_loop_model()`` is the CasADi closed loop of the algorithmic and
+    hybrid IFT); ``rig=True`` the virtual test rig (`tuning.rig.VirtualRig`:
+    perturbed, drying, noisy strip) on which classical IFT experiments run.
+
+    Parameters
+    ----------
+    device : design.device.SampledDevice
+        A single-input device (for the manipulator: ``ManipulatorAxes.axis()``).
+    dt : float
+        Sampling period [s].
+    output : str or callable
+        Measured output (a state output of the device).
+    rig : bool, optional
+        Build the virtual rig instead of the model plant.
+    **options
+        Passed to `IPMCPlant` or `VirtualRig` (noise_std, seed, drift, ...).
+
+    Returns
+    -------
+    IPMCPlant or VirtualRig
+    """
+    if rig:
+        from .rig import VirtualRig
+
+        return VirtualRig(device.strip.model, device.strip.params, dt, device=device, output=output, **options)
+    return IPMCPlant(device.strip.model, device.strip.params, dt=dt, output=output, device=device, **options)
 
 
-def _linearization_function(step: ca.Function, out: ca.Function) -> ca.Function:
-    key = (id(step), id(out))
-    if key not in _LIN_CACHE:
-        x = ca.SX.sym("x", step.size1_in(0))
-        u = ca.SX.sym("u")
-        th = ca.SX.sym("theta", step.size1_in(2))
-        xn = step(x, u, th)
-        y = out(x, th)
-        _LIN_CACHE[key] = ca.Function("ipmc_linearization", [x, u, th],
-                                      [ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(y, x)])
-    return _LIN_CACHE[key]
+def split_theta(th):
+    """The parts ``(p[13], g[5], dt, c)`` of the plant data ``theta`` of `IPMCPlant` (numbers or SX).
+
+    Parameters
+    ----------
+    th : array_like or casadi.SX
+
+    Returns
+    -------
+    tuple
+    """
+    n_p = len(ipmc_opt.PARAM_NAMES)
+    return th[:n_p], th[n_p:n_p + 5], th[n_p + 5], th[n_p + 6:]
 
 
 def _output_key(output):
     # Callables are keyed by themselves (the cache holds a reference, so no id reuse).
-    return output if isinstance(output, str) else ("callable", output)
+    if isinstance(output, str):
+        return output
+    if callable(output):
+        return ("callable", output)
+    raise InputError(f"output = {output!r} must be an output name or a callable")
 
 
-_IPMC_CACHE: dict = {}
+@lru_cache(maxsize=None)
+def plant_functions(device_class: type, structure: tuple, output) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """Step, output and linearisation Functions of a device plant (built once per structure and output).
 
+    ``step(x, u, theta) -> x_next``, ``output(x, theta) -> y`` and
+    ``lin(x, u, theta) -> (dx_next/dx, dx_next/du, dy/dx)`` with ``theta =
+    [p, g, dt, c]`` (`split_theta`).
 
-def _ipmc_functions(model: ipmc_opt.IPMCModel, output):
-    n = model.n
-    key = (n, model.newton_iterations, _output_key(output))
-    if key in _IPMC_CACHE:
-        return _IPMC_CACHE[key]
-    step = model.step_function()
-    # Size from the function itself: the warm-start part of the state is the model's business.
-    nx = step.size1_in(0)
+    Parameters
+    ----------
+    device_class : type
+        A `design.device.SampledDevice` subclass.
+    structure : tuple
+        Its structure (`SampledDevice.structure`).
+    output : str or ("callable", f)
+        Measured output.
+
+    Returns
+    -------
+    tuple of casadi.Function
+    """
+    from design.device import device_step
+
+    step = device_step(device_class, structure)
+    names = device_class.output_names(*structure)
+    nx, nc = step.size1_in(0), step.size1_in(2)
     x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u")
-    th = ca.SX.sym("theta", len(ipmc_opt.PARAM_NAMES) + 6)
-    p, g, dt = th[:13], th[13:18], th[18]
-    xn, _ = step(x, u, p, g, dt)
-    _, y0 = step(x, 0.0, p, g, dt)
+    th = ca.SX.sym("theta", len(ipmc_opt.PARAM_NAMES) + 6 + nc)
+    p, g, dt, c = split_theta(th)
+    xn, yu = step(x, u, c, p, g, dt)
+    _, y0 = step(x, 0.0, c, p, g, dt)
     if isinstance(output, str):
-        names = ipmc_opt.OUTPUTS
         if output not in names:
-            raise InputError(f"output = {output!r}; choose one of {', '.join(n_ for n_ in names if n_ != 'current')} "
-                             "or a callable")
-        yo = y0[names.index(output)]
-    elif callable(output):
-        yo = output(y0)
+            raise InputError(f"output = {output!r}; choose one of {', '.join(names)}")
+        pick = lambda y: y[names.index(output)]  # noqa: E731
     else:
-        raise InputError(f"output = {output!r} must be an output name or a callable")
+        pick = lambda y: output[1](y)  # noqa: E731
     # The output must be a function of the state alone (read before u_k is chosen).
-    _, yu = step(x, u, p, g, dt)
-    yu_o = yu[ipmc_opt.OUTPUTS.index(output)] if isinstance(output, str) else output(yu)
-    if ca.depends_on(yu_o, u):
+    if ca.depends_on(pick(yu), u):
         raise InputError(f"output {output!r} depends on the voltage at the same instant (like the current); "
                          "a sampled feedback loop needs an output that is a state")
-    f_step = ca.Function("ipmc_plant_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"])
-    f_out = ca.Function("ipmc_plant_output", [x, th], [yo], ["x", "theta"], ["y"])
-    _IPMC_CACHE[key] = (f_step, f_out)
-    return f_step, f_out
+    yo = pick(y0)
+    f_step = ca.Function("plant_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"])
+    f_out = ca.Function("plant_output", [x, th], [yo], ["x", "theta"], ["y"])
+    f_lin = ca.Function("plant_linearization", [x, u, th],
+                        [ca.jacobian(xn, x), ca.jacobian(xn, u), ca.jacobian(yo, x)])
+    return f_step, f_out, f_lin

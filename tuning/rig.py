@@ -23,9 +23,8 @@ algorithmic gradient, never the rig's hidden truth.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Protocol, Sequence
+from typing import Callable, Mapping, Sequence
 
-import casadi as ca
 import numpy as np
 
 import ipmc_opt
@@ -34,187 +33,12 @@ from ipmc_opt.errors import check_positive, check_range
 
 from .plants import IPMCPlant
 
-__all__ = ["VirtualRig", "Mechanism", "StaticLoad", "DeviceMechanism", "attach_mechanism", "PERTURBED", "DRYING"]
+__all__ = ["VirtualRig", "PERTURBED", "DRYING"]
 
 #: Parameters perturbed from strip to strip by default (they vary most between samples).
 PERTURBED = ("rho_s", "c_A", "r_c", "r_p", "alpha_0", "E")
 #: Default drying drift: relative change per `drift_time` (c_A and alpha_0 decay).
 DRYING = {"c_A": -0.05, "alpha_0": -0.05}
-
-
-class Mechanism(Protocol):
-    """A device the strip drives, as plant functions for `IPMCPlant` loops.
-
-    ``plant_functions(model)`` returns CasADi Functions ``step(x, u, theta) ->
-    x_next`` and ``output(x, theta) -> y`` with ``theta = [p (13), g (5), dt]``
-    (the `IPMCPlant` convention), the output a function of the state only.
-    ``name`` and ``unit`` describe the measured output.
-    """
-
-    name: str
-    unit: str
-
-    def plant_functions(self, model: ipmc_opt.IPMCModel) -> tuple[ca.Function, ca.Function]:
-        """Step and output functions of the strip + mechanism."""
-
-
-class StaticLoad:
-    """A massless mechanism read from the strip outputs: ``y = measure(outputs, p, g)``.
-
-    For loads whose own dynamics are far faster than the sampling (a membrane,
-    soft tissue under a blade): the strip model's step is reused unchanged and
-    the device output is a CasADi expression of the strip outputs at the
-    sample instant (`ipmc_opt.OUTPUTS` rows, state-determined ones only), the
-    parameters ``p`` and the geometry ``g``.
-
-    Parameters
-    ----------
-    name, unit : str
-        Measured quantity and its unit.
-    measure : callable
-        ``measure(y, p, g) -> SX`` with ``y`` the strip output column.
-    key : tuple
-        Structural identity of the mechanism (graphs are cached per key and
-        model size; numeric mechanism constants belong in the key).
-    """
-
-    def __init__(self, name: str, unit: str, measure: Callable, key: tuple) -> None:
-        self.name, self.unit, self.measure, self.key = name, unit, measure, tuple(key)
-
-    def __repr__(self) -> str:
-        return f"StaticLoad({self.name!r}, key={self.key!r})"
-
-    def plant_functions(self, model: ipmc_opt.IPMCModel) -> tuple[ca.Function, ca.Function]:
-        """Strip step unchanged; output ``measure`` of the strip outputs (cached).
-
-        Parameters
-        ----------
-        model : ipmc_opt.IPMCModel
-
-        Returns
-        -------
-        step, output : casadi.Function
-        """
-        return _static_load_functions(self, model.n, model.newton_iterations)
-
-
-_LOAD_CACHE: dict = {}
-
-
-def _static_load_functions(load: StaticLoad, n: int, iterations: int):
-    key = (load.key, n, iterations)
-    if key not in _LOAD_CACHE:
-        step = ipmc_opt.IPMCModel(n_segments=n, newton_iterations=iterations).step_function()
-        x = ca.SX.sym("x", step.size1_in(0))
-        u = ca.SX.sym("u")
-        th = ca.SX.sym("theta", len(PARAM_NAMES) + 6)
-        p, g, dt = th[:13], th[13:18], th[18]
-        xn, _ = step(x, u, p, g, dt)
-        _, y0 = step(x, 0.0, p, g, dt)  # state-determined rows do not depend on the voltage
-        out = load.measure(y0, p, g)
-        _, yu = step(x, u, p, g, dt)
-        if ca.depends_on(load.measure(yu, p, g), u):
-            raise InputError(f"mechanism {load.name!r} reads an output that depends on the same-instant voltage")
-        _LOAD_CACHE[key] = (ca.Function("load_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"]),
-                            ca.Function("load_output", [x, th], [out], ["x", "theta"], ["y"]))
-    return _LOAD_CACHE[key]
-
-
-class DeviceMechanism:
-    """A device model with its own states (from `design`) as a rig mechanism.
-
-    Wraps a device step function ``step(x, u, c_1, ..., c_k, p, g, dt) -> (x_next, y)``
-    (the form of `design.finger_joint.FingerJoint.step_function` and
-    `design.surgical_tool.SurgicalTool.step_function`: strip state plus the
-    mechanism's states, ``y`` at the start of the interval) into the
-    `IPMCPlant` form ``(x, u, theta)``, ``theta = [p, g, dt]``, measuring row
-    ``row`` of ``y`` (which must be a state, independent of u).
-
-    Parameters
-    ----------
-    device : object
-        The device (kept as ``.device``, e.g. for its documentation figures).
-    step : casadi.Function
-        The device step function.
-    constants : sequence of array_like
-        The device's constant vectors ``c_1, ..., c_k`` (mechanism, tissue, tool).
-        They are fixed for a device and enter the plant graph as constants; the
-        graphs are cached per device constants and model size, while the strip
-        parameters, geometry and dt stay inputs so drift and perturbation flow
-        through.
-    row : int
-        Row of ``y`` that is measured.
-    name, unit : str
-        Measured quantity and unit.
-    segments : int
-        Strip segments of the device's strip model (checked against the rig model).
-    """
-
-    def __init__(self, device, step: ca.Function, constants: Sequence, row: int, name: str, unit: str,
-                 segments: int) -> None:
-        self.device, self.step, self.row, self.name, self.unit = device, step, int(row), name, unit
-        self.constants = [np.asarray(c, dtype=float).ravel() for c in constants]
-        self.segments = int(segments)
-        # The step's identity is part of the key (two device variants may share a function
-        # name); the cache keeps the step alive, so its id cannot be reused.
-        self.key = (step.name(), id(step), self.row, tuple(tuple(c.tolist()) for c in self.constants))
-
-    def __repr__(self) -> str:
-        return f"DeviceMechanism({self.device!r}, output={self.name!r})"
-
-    def plant_functions(self, model: ipmc_opt.IPMCModel) -> tuple[ca.Function, ca.Function]:
-        """Step ``(x, u, theta) -> x_next`` and output ``(x, theta) -> y[row]`` (cached).
-
-        Parameters
-        ----------
-        model : ipmc_opt.IPMCModel
-
-        Returns
-        -------
-        step, output : casadi.Function
-        """
-        if model.n != self.segments:
-            raise InputError(f"the device's strip has {self.segments} segments but the rig model has {model.n}; "
-                             "build both with the same n_segments")
-        key = self.key + (model.n, model.newton_iterations)
-        if key not in _LOAD_CACHE:
-            x = ca.SX.sym("x", self.step.size1_in(0))
-            u = ca.SX.sym("u")
-            th = ca.SX.sym("theta", len(PARAM_NAMES) + 6)
-            p, g, dt = th[:13], th[13:18], th[18]
-            consts = [ca.DM(c) for c in self.constants]
-            xn, _ = self.step(x, u, *consts, p, g, dt)
-            _, y0 = self.step(x, 0.0, *consts, p, g, dt)
-            _, yu = self.step(x, u, *consts, p, g, dt)
-            if ca.depends_on(yu[self.row], u):
-                raise InputError(f"device output row {self.row} depends on the same-instant voltage")
-            _LOAD_CACHE[key] = (ca.Function("device_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"]),
-                                ca.Function("device_output", [x, th], [y0[self.row]], ["x", "theta"], ["y"]),
-                                self.step)
-        return _LOAD_CACHE[key][:2]
-
-
-def attach_mechanism(plant: IPMCPlant, mechanism: Mechanism) -> IPMCPlant:
-    """Make ``plant`` measure through ``mechanism`` (its step and output functions).
-
-    Parameters
-    ----------
-    plant : IPMCPlant
-        Plant to modify in place (its closed loops, linearisation and CasADi
-        closed-loop model then all use the mechanism).
-    mechanism : Mechanism
-
-    Returns
-    -------
-    IPMCPlant
-        ``plant`` itself.
-    """
-    if not hasattr(mechanism, "plant_functions"):
-        raise InputError(f"mechanism must provide plant_functions(model); got {type(mechanism).__name__}")
-    plant._step, plant._out = mechanism.plant_functions(plant.model)
-    plant.output = mechanism
-    plant.mechanism = mechanism
-    return plant
 
 
 class VirtualRig(IPMCPlant):
@@ -230,11 +54,13 @@ class VirtualRig(IPMCPlant):
     dt : float
         Sampling period [s].
     output : str or callable, optional
-        Measured output, as for `IPMCPlant` (a channel name or a CasADi-compatible
-        map of the strip outputs).
-    mechanism : Mechanism, optional
-        Device the strip drives (finger lever, pump membrane, tissue under a
-        blade, see `tuning.cases`); overrides ``output``.
+        Measured output, as for `IPMCPlant` (the name of a state output of the
+        device, or a CasADi-compatible map of its outputs).
+    device : design.device.SampledDevice, optional
+        Device the strip drives (finger joint, pump membrane, manipulator
+        axis, surgical tool, see `tuning.cases`); default the free strip of
+        ``model``. Its strip's parameters are the nominal ones unless
+        ``params`` is given.
     noise_std : float, optional
         Standard deviation of white sensor noise [output unit] (>= 0).
     voltage_limit : float, optional
@@ -269,10 +95,13 @@ class VirtualRig(IPMCPlant):
     """
 
     def __init__(self, model: ipmc_opt.IPMCModel, params: Parameters | None = None, dt: float = 0.01, *,
-                 output: str | Callable = "displacement", mechanism: Mechanism | None = None, noise_std: float = 0.0, voltage_limit: float = 3.0,
+                 output: str | Callable = "displacement", device=None, noise_std: float = 0.0, voltage_limit: float = 3.0,
                  geometry: ipmc_opt.Geometry | None = None, perturbation: float = 0.1,
                  perturbed: Sequence[str] = PERTURBED, drift: Mapping[str, float] | None = None,
-                 drift_time: float = 600.0, seed: int = 0, disturbance=None, input_disturbance=None) -> None:
+                 drift_time: float = 600.0, seed: int = 0, disturbance=None, input_disturbance=None,
+                 operating_voltage: float = 0.0) -> None:
+        if params is None and device is not None:
+            params = device.strip.params
         nominal = Parameters.reference() if params is None else params
         if not isinstance(nominal, Parameters):
             raise InputError(f"params must be an ipmc_opt.Parameters, got {type(nominal).__name__}")
@@ -295,10 +124,8 @@ class VirtualRig(IPMCPlant):
         self.nominal_params = nominal
         super().__init__(model, nominal.with_vector(p0), dt=dt, output=output, noise_std=noise_std,
                          voltage_limit=voltage_limit, geometry=geometry, disturbance=disturbance,
-                         input_disturbance=input_disturbance, seed=self.seed + 1)
-        self.mechanism = None
-        if mechanism is not None:
-            attach_mechanism(self, mechanism)
+                         input_disturbance=input_disturbance, seed=self.seed + 1, device=device,
+                         operating_voltage=operating_voltage)
         self._p0 = p0
         self._drift_index = np.array([PARAM_NAMES.index(k) for k in self.drift], dtype=int)
         self._drift_rate = np.log1p(np.array(list(self.drift.values()), dtype=float)) / self.drift_time
@@ -364,17 +191,20 @@ class VirtualRig(IPMCPlant):
         """
         self.clock += check_range("seconds", seconds, 0.0, np.inf)
 
-    def nominal_plant(self) -> IPMCPlant:
-        """Noise-free `IPMCPlant` with the nominal parameters and the rig's output map.
+    def nominal_plant(self, operating_voltage: float | None = None) -> IPMCPlant:
+        """Noise-free `IPMCPlant` of the rig's device with the nominal parameters.
+
+        Parameters
+        ----------
+        operating_voltage : float, optional
+            Operating point of its stability checks [V] (default: the rig's).
 
         Returns
         -------
         IPMCPlant
             For stability checks and the algorithmic route (the engineer's model).
         """
-        out = self.output if self.mechanism is None else "displacement"
-        plant = IPMCPlant(self.model, self.nominal_params, dt=self.dt, output=out, noise_std=0.0,
-                          voltage_limit=self.voltage_limit, geometry=self.geometry)
-        if self.mechanism is not None:
-            attach_mechanism(plant, self.mechanism)
-        return plant
+        v = self.operating_voltage if operating_voltage is None else float(operating_voltage)
+        return IPMCPlant(self.model, self.nominal_params, dt=self.dt, output=self.output, noise_std=0.0,
+                         voltage_limit=self.voltage_limit, geometry=self.geometry, device=self.device,
+                         operating_voltage=v)

@@ -3,7 +3,7 @@
 Mechanics: `design.finger_joint.FingerJoint` (the strip's large-deflection
 tip drives a lever of arm r_j = 4 mm about the joint; joint spring, damping,
 finger inertia; ``y = r_j sin(phi)``), closed through the strip's own
-time-stepping scheme by its ``step_function`` (a `tuning.rig.DeviceMechanism`). The joint angle phi is
+time-stepping scheme by its step (the `design.device.SampledDevice` protocol). The joint angle phi is
 measured (0.2 mrad encoder noise, 50 Hz). The voltage-to-angle gain falls
 from about 14.5 deg/V near rest to about 10 deg/V at 40 deg (the strip
 curls, the lever's sine flattens), so one linear PID cannot be best at every
@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import numpy as np
 
-import ipmc_opt
 
 from ..controllers import PID
-from ..rig import DeviceMechanism, VirtualRig
+from ..plants import device_plant
+from ..rig import VirtualRig
 from . import CaseResult
 from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
@@ -79,13 +79,10 @@ def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     VirtualRig
     """
     joint = make_joint(segments)
-    mech = DeviceMechanism(joint, joint.step_function(), [joint.m_vector], row=0, name="joint_angle", unit="rad",
-                           segments=segments)
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed,
-                      drift={} if drift is None else drift)
+    return device_plant(joint, DT, "angle", rig=True, noise_std=NOISE, seed=seed, drift={} if drift is None else drift)
 
 
 def step_reference(amplitude: float, seconds: float) -> np.ndarray:
@@ -120,7 +117,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     """
     cfg = SIZES[size]
     rig = make_rig(seed, cfg["segments"])
-    joint = rig.mechanism.device
+    joint = rig.device
     volts = np.array([0.5, 1.5, 3.0])
     details = {"dt_s": DT, "noise_std_rad": NOISE, "desired_time_constant_s": TAU_D,
                "joint": {"lever_arm_m": joint.lever_arm, "joint_stiffness_N_m_per_rad": joint.joint_stiffness,

@@ -25,8 +25,8 @@ import numpy as np
 import ipmc_opt
 
 from ..controllers import PI
-from ..plants import IPMCPlant
-from ..rig import DeviceMechanism, VirtualRig
+from ..plants import IPMCPlant, device_plant
+from ..rig import VirtualRig
 from ..schedule import GainSchedule
 from . import CaseResult
 from ._scheduling import schedule_case
@@ -77,51 +77,40 @@ def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     VirtualRig
     """
     tool = make_tool(segments)
-    mech = DeviceMechanism(tool, tool.step_function(), [tool.tissue.vector(), tool.tool_vector], row=0,
-                           name="measured_force", unit="N", segments=segments)
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=mech, noise_std=NOISE, seed=seed,
-                      drift={} if drift is None else drift)
+    return device_plant(tool, DT, "measured_force", rig=True, noise_std=NOISE, seed=seed,
+                        drift={} if drift is None else drift)
 
 
-class ToolModel:
+def contact_model(rig: VirtualRig, force: float) -> IPMCPlant:
     """The nominal tool linearised in contact, for the safeguards' stability checks.
 
     At rest the blade only touches the tissue, and the cut depth is a pure
     memory (a ratchet: its linearised pole sits exactly at z = 1 whatever the
-    controller), so the rest-point check of `IPMCPlant` would call every loop
-    unstable. This model linearises the nominal strip + tool at the steady
-    state holding ``force`` in the elastic regime (below the cutting
-    threshold, where the cut depth is decoupled) and drops the cut-depth
-    state; the closed-loop poles are then those of `IPMCPlant.closed_loop_poles`.
+    controller; the tool declares it in ``memory_states`` and the plant drops
+    it), so the operating point is the steady state holding ``force`` in the
+    elastic regime (below the cutting threshold, where the cut depth is
+    decoupled).
 
     Parameters
     ----------
-    plant : IPMCPlant
-        The nominal tool plant (`VirtualRig.nominal_plant`).
+    rig : VirtualRig
+        The tool rig (`make_rig`).
     force : float
         Contact force of the operating point [N] (below the cutting threshold).
+
+    Returns
+    -------
+    IPMCPlant
+        The nominal plant with ``operating_voltage`` holding ``force``.
     """
-
-    def __init__(self, plant, force: float) -> None:
-        tool = plant.mechanism.device
-        if not 0 < force < tool.tissue.cut_force:
-            raise ipmc_opt.InputError(f"force = {force!r} N: the operating point must lie in the elastic regime, "
-                                      f"0 < F < {tool.tissue.cut_force:g} N")
-        self.plant, self.dt, self.force = plant, plant.dt, float(force)
-        self.voltage = float(tool.voltage_for_force(force)[0])
-        A, B, C = plant.linearization(self.voltage)
-        keep = [i for i in range(A.shape[0]) if i != A.shape[0] - 2]  # state: ..., y, y', z_c, gauge
-        self._lin = (A[np.ix_(keep, keep)], B[keep], C[:, keep])
-
-    def linearization(self, voltage: float = 0.0):
-        """Reduced (A, B, C) at the contact operating point (``voltage`` is ignored)."""
-        return self._lin
-
-    closed_loop_poles = IPMCPlant.closed_loop_poles
-    is_closed_loop_stable = IPMCPlant.is_closed_loop_stable
+    tool = rig.device
+    if not 0 < force < tool.tissue.cut_force:
+        raise ipmc_opt.InputError(f"force = {force!r} N: the operating point must lie in the elastic regime, "
+                                  f"0 < F < {tool.tissue.cut_force:g} N")
+    return rig.nominal_plant(operating_voltage=float(tool.voltage_for_force(force)[0]))
 
 
 def force_reference(force: float, seconds: float) -> np.ndarray:
@@ -148,7 +137,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     """
     cfg = SIZES[size]
     rig = make_rig(seed, cfg["segments"])
-    tool = rig.mechanism.device
+    tool = rig.device
     forces = np.asarray(cfg["forces"])
     details = {"dt_s": DT, "noise_std_N": NOISE, "desired_time_constant_s": TAU_D,
                "tissue": dict(zip(("k_0_N_per_m", "k_2_N_per_m2", "cut_force_N", "cut_force_per_depth_N_per_m"),
@@ -162,7 +151,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                         bounds=BOUNDS, unit="N", display=lambda v: 1e3 * np.asarray(v), display_unit="mN",
                         output_label="blade force", details=details,
                         units={"output": "N", "criterion": "1 (J / force^2, summed over the commanded forces)"},
-                        model=ToolModel(rig.nominal_plant(), float(forces[0])), trust_region=1.0)
+                        model=contact_model(rig, float(forces[0])), trust_region=1.0)
     # Depth against commanded force: the design model's closed loop with the tuned schedule
     # (nominal strip), so the cut depth - a state the rig does not measure - is visible.
     gs = GainSchedule.from_dict(res.details["schedule"])
