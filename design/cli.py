@@ -1,14 +1,22 @@
-"""``ipmc design``: optimise the micromanipulator or the micropump from a specification.
+"""``ipmc design``: design one of the six devices from a specification.
 
-``ipmc design manipulator|pump [--spec FILE] --out RESULT.json [--plot FIG.png] [--no-derivative-free]``
+``ipmc design DEVICE [--spec FILE] --out DESIGN.json [--plot FIG.png] [--no-derivative-free] [--strips N]``
 
-The result JSON holds ``objective {name, value, unit, sense}``, ``variables``,
-``constraints`` (list of {name, value, bound, active, multiplier, ...}),
-``evaluations``, ``seconds``, ``derivative_free {objective, evaluations,
-seconds, ...}``, ``verified {max_violation, ...}`` and ``feasible``. Exit
-status 0 for an optimum, 1 for an infeasible specification (the conflicting
-constraints are named) or a solver that did not converge, 2 for bad input
-(unknown key or unit in the spec file).
+DEVICE is one of stepper, finger, pump, gripper, manipulator, surgical; each
+has a shipped default specification with units (design/spec_files/DEVICE.toml)
+that --spec overrides key by key. The manipulator and the pump are optimised
+with exact gradients (IPOPT), the gripper is sized to its force band, the
+stepper, finger and surgical tool are evaluated against their requirements
+(--strips N sets the stepper's number of strips).
+
+Every result JSON holds "device", "feasible", "variables" {name: {value,
+unit, lower, upper}}, "requirements", "performance" and "sampled_device"
+(what `ipmc tune CASE --design DESIGN.json` rebuilds the device from), all
+SI; the optimised devices add "objective", "constraints" (value, bound,
+active, multiplier), "evaluations", "seconds", "verified" and
+"derivative_free". Exit status 0 for a feasible design, 1 for an infeasible
+specification (the unmet or conflicting requirements are named) or a solver
+that did not converge, 2 for bad input (unknown key or unit in the spec file).
 """
 
 from __future__ import annotations
@@ -17,21 +25,24 @@ import argparse
 import sys
 from pathlib import Path
 
+from .pipeline import DEVICES, design_device, summary_lines
 from .specs import load_spec
 
 
 def register(subparsers) -> None:
     """Add the ``design`` subcommand to the ``ipmc`` parser."""
-    p = subparsers.add_parser("design", help="gradient-based design of the micromanipulator or the micropump",
+    p = subparsers.add_parser("design", help="design one of the six devices from a specification (TOML with units)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("device", choices=("manipulator", "pump"), help="device to design")
+    p.add_argument("device", choices=DEVICES, help="device to design")
     p.add_argument("--spec", metavar="FILE", help="TOML specification overriding the defaults "
-                   "(design/spec_files/manipulator.toml or pump.toml)")
+                   "(design/spec_files/DEVICE.toml)")
     p.add_argument("--out", metavar="RESULT.json", required=True, help="result file (JSON)")
     p.add_argument("--plot", metavar="FIG.png", help="figure of the optimum (range/workspace or flow curves)")
     p.add_argument("--no-derivative-free", action="store_true",
                    help="skip the differential-evolution comparison (it takes ~100x longer)")
     p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search (default 0)")
+    p.add_argument("--strips", type=int, default=None, metavar="N",
+                   help="stepper: number of strips n_a (default: the spec's mechanism.n_strips)")
     p.set_defaults(func=run)
 
 
@@ -40,53 +51,52 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise FileNotFoundError(f"--out {args.out}: folder {out.parent} does not exist")
+    if args.plot and args.device not in ("manipulator", "pump"):
+        raise ValueError(f"--plot is available for the manipulator and the pump, not the {args.device}")
     spec = load_spec(args.device, args.spec)
-    result, device = design(spec, derivative_free=not args.no_derivative_free, seed=args.seed)
-    data = result.to_dict()
-    data["device"] = args.device
-    data["spec"] = {"sources": spec.sources, "values": spec.to_dict()}
+    record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free, seed=args.seed,
+                                   strips=args.strips)
     import json
 
     from ipmc_opt.fileio import write_text_atomic
 
-    write_text_atomic(out, json.dumps(data, indent=2) + "\n")
-    print(result)
-    if not result.feasible:
-        binding = [c for c in result.conflicting if c not in result.violated]
-        print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
-              f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})", file=sys.stderr)
+    write_text_atomic(out, json.dumps(record, indent=2) + "\n")
+    if args.device in ("manipulator", "pump"):
+        result, device = native
+        print(result)
+        if not result.feasible:
+            binding = [c for c in result.conflicting if c not in result.violated]
+            print(f"ipmc design: infeasible specification; conflicting constraints: {', '.join(result.conflicting)} "
+                  f"(violated: {', '.join(result.violated) or '-'}; binding: {', '.join(binding) or '-'})",
+                  file=sys.stderr)
+            return 1
+        if not result.converged:
+            print(f"ipmc design: IPOPT did not converge ({result.status}); the result is a feasible point, not an "
+                  "optimum", file=sys.stderr)
+            return 1
+        if args.plot:
+            if args.device == "manipulator":
+                from .micromanipulator import plot_design
+            else:
+                from .micropump import plot_design
+            plot_design(device, result.x, args.plot)
+        return 0
+    print("\n".join(summary_lines(record)))
+    if not record["feasible"]:
+        unmet = [k for k, q in record["requirements"].items() if not q["met"]]
+        print(f"ipmc design: infeasible specification; requirements not met: {', '.join(unmet) or '-'}"
+              f"{'; ' + record['message'] if record.get('message') not in (None, 'ok') else ''}", file=sys.stderr)
         return 1
-    if not result.converged:
-        print(f"ipmc design: IPOPT did not converge ({result.status}); the result is a feasible point, not an optimum",
-              file=sys.stderr)
-        return 1
-    if args.plot:
-        if args.device == "manipulator":
-            from .micromanipulator import plot_design
-        else:
-            from .micropump import plot_design
-        plot_design(device, result.x, args.plot)
     return 0
 
 
 def design(spec, *, derivative_free: bool = True, seed: int = 0):
-    """Optimise the device of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
+    """Optimise the manipulator or pump of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the
     flow-maximising frequency of the optimum within its limits, and the
-    flow there.
+    flow there. (`design.pipeline.design_device` designs any of the six devices.)
     """
-    if spec.kind == "manipulator":
-        from .micromanipulator import Micromanipulator
+    from .pipeline import _optimised
 
-        device = Micromanipulator(spec)
-        return device.optimize(derivative_free=derivative_free, seed=seed), device
-    from .micropump import Micropump
-
-    device = Micropump(spec)
-    result = device.optimize(derivative_free=derivative_free, seed=seed)
-    if result.feasible:
-        f_best, q_best = device.best_frequency(result.x)
-        result.performance["best_frequency"] = f_best
-        result.performance["flow_at_best_frequency"] = q_best
-    return result, device
+    return _optimised(spec, derivative_free, seed)
