@@ -682,3 +682,16 @@ class ManipulatorAxes(SampledDevice):
         if np.any(np.abs(s2) >= 1):
             raise InputError("the path leaves the tool's reach (|y| >= l cos(beta_1)); shrink it")
         return b1, np.arcsin(s2)
+
+    def angle_gain(self) -> float:
+        """Small-signal axis-angle gain at rest, d beta / dV [rad/V] (exact derivative of the statics).
+
+        Returns
+        -------
+        float
+        """
+        st = static_function(self.strip.n_segments)
+        V = ca.SX.sym("V")
+        y = dict(zip(st.name_out(), st(V, self.p_vector, self.g_vector)))["y_tip"]
+        beta, _ = lever_angle(y, self.strip.k_b, self.lever_arm, self.hinge_stiffness)
+        return float(ca.Function("dbeta", [V], [ca.jacobian(beta, V)])(0.0))

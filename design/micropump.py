@@ -709,3 +709,21 @@ class PumpDevice(SampledDevice):
         k_b = eq.unpack(p, g, n).stiffness_force
         w, F = eq.contact_force(y_free, k_b, membrane_stiffness(c[2], c[1], c[0], c[3]))
         return step_function_of("pump_step", x, u, c, p, g, dt, x_next, ca.vertcat(w, F, current))
+
+    def deflection_gain(self, frequency: float) -> float:
+        """Centre-deflection amplitude per volt of a sinusoidal drive at ``frequency`` [m/V] (linearised strip).
+
+        Parameters
+        ----------
+        frequency : float
+            Drive frequency [Hz] (> 0).
+
+        Returns
+        -------
+        float
+        """
+        from ipmc_opt.errors import check_positive
+
+        w = 2 * np.pi * check_positive("frequency", frequency, "Hz")
+        gain, _, dc = (float(v) for v in relative_gain_function(self.strip.n_segments)(self.p_vector, self.g_vector, w))
+        return gain * abs(dc) / (self.strip.k_b + self.membrane_stiffness)

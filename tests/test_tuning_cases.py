@@ -45,9 +45,15 @@ def test_manipulator_case():
     assert d["controller"]["final"]["type"] == "PID2DOF"
     ev = d["details"]["evaluation_combined_record"]
     assert {"2-DOF start", "2-DOF tuned", "1-DOF tuned", "2-DOF set-point filter tuned"} == set(ev)
-    # DR first, then a free set-point part: better than the 1-DOF PID on the 1-DOF's own criterion.
-    assert ev["2-DOF set-point filter tuned"]["J"] < ev["1-DOF tuned"]["J"]
-    assert ev["2-DOF set-point filter tuned"]["J_disturbance"] < ev["1-DOF tuned"]["J_disturbance"]
+    # DR first, then a free set-point part: better than the weighted 2-DOF PID, and far better than the
+    # 1-DOF PID at rejecting the disturbance (on the designed manipulator the 1-DOF PID wins the set point).
+    assert ev["2-DOF set-point filter tuned"]["J"] < ev["2-DOF tuned"]["J"]
+    assert ev["2-DOF set-point filter tuned"]["J_disturbance"] < 0.1 * ev["1-DOF tuned"]["J_disturbance"]
+    # The case tunes the shipped default design (not the spec's start point).
+    from design.pipeline import default_design
+
+    lever = default_design("manipulator")["sampled_device"]["mechanism"]["lever_arm"]
+    assert d["details"]["mechanics"]["lever_arm_m"] == lever
     # 2-DOF IFT: 3 experiments per gradient iteration (1 for a backtracking one).
     dr = [h for h in d["history"] if h["stage"] == "DR"]
     steps = np.diff([0] + [h["experiments_total"] for h in dr])
@@ -83,8 +89,13 @@ def test_pump_case():
     res = run_case("pump", "ci", seed=0)
     d = _check(res, 5)
     refs = d["details"]["references"]
-    assert [(r["frequency_Hz"], r["amplitude_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4), (0.05, 1e-4),
-                                                                      (0.05, 3e-4)]
+    assert [(r["frequency_Hz"], r["amplitude_requested_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4),
+                                                                                (0.05, 1e-4), (0.05, 3e-4)]
+    # 300 um is beyond the designed membrane's plate-law limit: capped at 90 % of it.
+    from design.pipeline import default_design
+
+    t_m = default_design("pump")["sampled_device"]["mechanism"]["membrane_thickness"]
+    assert [r["amplitude_m"] for r in refs] == pytest.approx([1e-4, 0.9 * t_m, 1e-4, 0.9 * t_m])
     assert all(r["criterion_final"] < r["criterion_initial"] for r in refs)
     assert d["details"]["drift_tracking"]["ratio_frozen_over_online"] > 3
 

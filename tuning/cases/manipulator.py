@@ -1,14 +1,19 @@
-"""Case `manipulator`: one axis of the micromanipulator, 2-DOF PID against 1-DOF.
+"""Case `manipulator`: one axis of the designed micromanipulator, 2-DOF PID against 1-DOF.
 
-Mechanics (from `design.micromanipulator` and its specification): a push-pull
-strip pair (the spec's start design: 30 x 5 x 0.2 mm strips, lever arm
-r = 10 mm, flexure hinge k_j = 1 uN m/rad) turns the axis to the angle beta
-solving ``2 r cos(beta) k_b (y_0 - r sin(beta)) = k_j beta``
-(`design.micromanipulator.lever_angle`), with y_0 the strips' free
-large-deflection tip position from the strip model (the lever is
-quasi-static: its mode is far above the loop bandwidth). The encoder reads
-beta at 50 Hz with 0.1 mrad noise. The disturbance is an input disturbance:
-a -0.3 V step on the drive (an external torque on the tool).
+Mechanics: the manipulator of a design file of ``ipmc design manipulator``
+(default: the shipped design of the default specification,
+``design/spec_files/manipulator.design.json``: 10.2 x 8 x 0.2 mm strips, lever
+arm r = 7.0 mm, tool 16.4 mm, flexure hinge k_j = 1 uN m/rad), one axis of
+`design.micromanipulator.ManipulatorAxes`: a push-pull strip pair turns the
+axis to the angle beta solving ``2 r cos(beta) k_b (y_0 - r sin(beta)) = k_j beta``
+(`design.micromanipulator.lever_angle`), with y_0 the strips' first-mode tip
+deflection from the strip model (the lever is quasi-static: its mode is far
+above the loop bandwidth). The encoder reads beta at 50 Hz with 0.1 mrad
+noise. The disturbance is an input disturbance: a -0.3 V step on the drive
+(an external torque on the tool). Starting gains, bounds and the input
+weight are fixed loop quantities over the design's small-signal angle gain
+G = d beta / dV (`ManipulatorAxes.angle_gain`), so every design starts from
+the same loop gain.
 
 Procedure (tuning.md, micromanipulator):
 
@@ -32,21 +37,23 @@ stability margin (the safeguard rejects the steps beyond it) or, for most
 strips (seeds), at a very large integral gain; the set-point weights b, c of
 `PID2DOF` cannot undo the overshoot such an integral gives (it acts on
 r - y), so the weighted 2-DOF PID can lose to the 1-DOF PID on the
-combined criterion, while the free set-point numerator beats both.
+combined criterion. The free set-point numerator beats the weighted 2-DOF
+PID and rejects the disturbance far better than the 1-DOF PID; on the
+designed manipulator (its angle gain is 5.5 times lower than the 30 x 5 mm
+start design's, so the DR gains end much larger) its two free coefficients
+no longer match the 1-DOF PID's set-point tracking, and the 1-DOF PID wins
+the combined criterion (seeds 0-2, CI size).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-import ipmc_opt
-from ipmc_opt import OUTPUTS
-from ipmc_opt import equations as eq
-
 from ..controllers import PID, PID2DOF, q_filter, q_from_z
 from ..criterion import criterion
 from ..ift import IFTTuner
-from ..rig import StaticLoad, VirtualRig
+from ..plants import device_plant
+from ..rig import VirtualRig
 from . import CaseResult, tuner_summary
 from ._references import first_order_model, cosine_step
 
@@ -56,10 +63,13 @@ STEP = np.radians(5.0)      # set-point step [rad]
 RAMP = 0.3                  # the set point moves to STEP along a cosine ramp of this duration [s]
 DISTURBANCE = -0.3          # input disturbance step [V]
 TAU_D = 0.2                 # desired set-point response time constant [s]
-START = (0.5, 2.0, 0.02)    # starting PID: kp [V/rad], ki [V/(rad s)], kd [V s/rad]
-BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 500.0), "kd": (0.0, 2.0), "b": (0.0, 3.0), "c": (-2.0, 3.0)}
+# Loop quantities, divided by the angle gain G [rad/V] of the design: the original case's starting PID
+# (0.5 V/rad, 2 V/(rad s), 0.02 V s/rad), bounds (50, 500, 2) and input weight (3e-3 rad^2/V^2) on its
+# 30 x 5 mm start design (G = 0.2306 rad/V).
+START_LOOP = (0.1153, 0.4612, 0.004612)
+BOUNDS_LOOP = {"kp": (0.0, 11.53), "ki": (0.0, 115.3), "kd": (0.0, 0.4612)}
+WEIGHT_U_LOOP = 0.0564      # lambda / G^2 [1]
 TF = 0.1                    # derivative filter [s]
-WEIGHT_U = 3e-3             # weight lambda of the input-increment term [rad^2/V^2]
 L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1: penalise voltage increments, not the held voltage
 SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
          "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
@@ -117,35 +127,37 @@ class PIDSetPointFilter(PID):
         return super().transfer_function()
 
 
-def axis_load():
-    """The axis angle beta [rad] as the measured output of the strip (push-pull lever).
+def make_axis(segments: int = 6, design: dict | None = None):
+    """One axis of the designed manipulator (default: the shipped default design).
+
+    Parameters
+    ----------
+    segments : int, optional
+        Strip segments of the tuning model.
+    design : dict, optional
+        A design record of ``ipmc design manipulator``.
 
     Returns
     -------
-    StaticLoad
+    design.micromanipulator.ManipulatorAxes
+        Single-axis device (both axes are alike; `two_axis` tunes each on its own rig).
     """
-    from design.micromanipulator import ManipulatorDesign, lever_angle
-    from design.specs import load_spec
+    from design.pipeline import default_design, device_from_design
 
-    spec = load_spec("manipulator")
-    start = {k: v["start"] for k, v in spec["variables"].items()}
-    r = float(start["lever_arm"])
-    kj = float(spec["mechanism"]["hinge_stiffness"])
-
-    def measure(y, p, g):
-        k_b = eq.unpack(p, g, 1).stiffness_force
-        beta, _ = lever_angle(y[OUTPUTS.index("tip_y")], k_b, r, kj)
-        return beta
-
-    load = StaticLoad("axis_angle", "rad", measure, key=("manipulator_axis", r, kj))
-    load.lever_arm, load.hinge_stiffness = r, kj
-    load.design = ManipulatorDesign(**start) if set(start) >= {"strip_length", "strip_width", "lever_arm",
-                                                               "tool_length"} else None
-    return load
+    d = default_design("manipulator") if design is None else design
+    return device_from_design(d, "manipulator", n_segments=segments, axes=1)
 
 
-def make_rig(seed: int, segments: int = 6, input_disturbance=None) -> VirtualRig:
-    """The axis rig: the spec's start design, 50 Hz, 0.1 mrad encoder noise.
+def loop_constants(axis) -> tuple[tuple, dict, float]:
+    """Starting PID, bounds and input weight of ``axis`` (`START_LOOP`, `BOUNDS_LOOP`, `WEIGHT_U_LOOP` over G)."""
+    G = axis.angle_gain()
+    bounds = {k: (lo / G, hi / G) for k, (lo, hi) in BOUNDS_LOOP.items()}
+    bounds.update({"b": (0.0, 3.0), "c": (-2.0, 3.0)})
+    return tuple(v / G for v in START_LOOP), bounds, WEIGHT_U_LOOP * G**2
+
+
+def make_rig(seed: int, segments: int = 6, input_disturbance=None, design: dict | None = None) -> VirtualRig:
+    """The axis rig: one axis of the designed manipulator, 50 Hz, 0.1 mrad encoder noise.
 
     Parameters
     ----------
@@ -153,13 +165,15 @@ def make_rig(seed: int, segments: int = 6, input_disturbance=None) -> VirtualRig
     segments : int, optional
     input_disturbance : array_like, optional
         Input disturbance [V] in the normal experiments.
+    design : dict, optional
+        Manipulator design record (default: the shipped one).
 
     Returns
     -------
     VirtualRig
     """
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=axis_load(), noise_std=NOISE,
-                      seed=seed, input_disturbance=input_disturbance)
+    return device_plant(make_axis(segments, design), DT, "beta", rig=True, noise_std=NOISE, seed=seed,
+                        input_disturbance=input_disturbance)
 
 
 def _n(seconds):
@@ -189,13 +203,15 @@ def combined(seconds: float):
     return r, d
 
 
-def run(size: str = "ci", seed: int = 0) -> CaseResult:
+def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """DR then SP tuning of the 2-DOF PID, the 1-DOF PID on the same criterion, and the comparison.
 
     Parameters
     ----------
     size : {"ci", "full"}
     seed : int
+    design : dict, optional
+        Manipulator design record (`ipmc tune manipulator --design FILE`; default: the shipped design).
 
     Returns
     -------
@@ -206,9 +222,10 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     """
     cfg = SIZES[size]
     T = cfg["seconds"]
-    rig = make_rig(seed, cfg["segments"])
+    rig = make_rig(seed, cfg["segments"], design=design)
     nominal = rig.nominal_plant()
     it = cfg["iterations"]
+    START, BOUNDS, WEIGHT_U = loop_constants(rig.device)
     common = dict(step_size=1.0, trust_region=1.0, bounds=None, model=nominal, weight_u=WEIGHT_U, L_u=L_U)
 
     # 1. Disturbance rejection: r = 0, y_d = 0, input disturbance in normal experiments.
@@ -264,10 +281,13 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                                          "2-DOF set-point filter": evals["2-DOF set-point filter tuned"]["u"]}},
     }
     strip = lambda e: {k: v for k, v in e.items() if k not in ("y", "u")}  # noqa: E731
-    load = rig.mechanism
+    axis = rig.device
     details = {
-        "mechanics": {"lever_arm_m": load.lever_arm, "hinge_stiffness_N_m_per_rad": load.hinge_stiffness,
-                      "strip": rig.geometry.to_dict()},
+        "mechanics": {"lever_arm_m": axis.lever_arm, "hinge_stiffness_N_m_per_rad": axis.hinge_stiffness,
+                      "tool_length_m": axis.tool_length, "strip": rig.geometry.to_dict(),
+                      "angle_gain_rad_per_V": axis.angle_gain(),
+                      "design": "shipped default design" if design is None else "--design file"},
+        "start_gains": dict(zip(("kp", "ki", "kd"), START)), "bounds": BOUNDS, "weight_u": WEIGHT_U,
         "dt_s": DT, "noise_std_rad": NOISE, "set_point_step_rad": STEP, "input_disturbance_V": DISTURBANCE,
         "desired_time_constant_s": TAU_D,
         "stages": {

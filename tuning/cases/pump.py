@@ -1,16 +1,24 @@
-"""Case `pump`: online IFT of the micropump's membrane-deflection loop.
+"""Case `pump`: online IFT of the micropump's membrane-deflection loop, on the designed pump.
 
-Mechanics (from `design.micropump`): the strip's tip pushes the centre of a
-clamped circular PDMS membrane (modulus and Poisson ratio from the pump
-specification ``design/spec_files/pump.toml``; radius 5 mm, thickness 40 um), of
-centre-load stiffness ``k_m = 16 pi D / a^2`` (`design.micropump.membrane_stiffness`).
-Through the strip's force-displacement law the centre deflection is
-``w = y_free k_b / (k_b + k_m)`` (`ipmc_opt.equations.contact_force`; open
-chamber, no back pressure), with ``y_free = F_b / k_b`` from the model's
-blocked force: this is what the loop measures (2 um sensor noise, 20 Hz).
+Mechanics: the pump of a design file of ``ipmc design pump`` (default: the
+shipped design of the default specification, ``design/spec_files/pump.design.json``),
+rebuilt by `design.pipeline.device_from_design` as a `design.micropump.PumpDevice`:
+the designed strip's tip pushes the centre of the designed clamped membrane
+(radius, thickness; modulus and Poisson ratio of the specification), of
+centre-load stiffness ``k_m = 16 pi D / a^2``. Through the strip's
+force-displacement law the centre deflection is ``w = y_free k_b / (k_b + k_m)``
+(`ipmc_opt.equations.contact_force`; open chamber, no back pressure), with
+``y_free = F_b / k_b`` from the model's blocked force: this is what the loop
+measures (2 um sensor noise, 20 Hz).
 
 The book's test references are sinusoids of 0.1 Hz and 0.05 Hz with 100 um
-and 300 um amplitude. For each, a PI loop is tuned *online*
+and 300 um amplitude. An amplitude beyond the design's plate-law limit
+(``max_deflection_ratio`` times the membrane thickness, the bound the design
+optimised against; 163 um for the default design) is lowered to 90 % of that
+limit and the record says so (``amplitude_requested_m``). The starting gains
+and the bounds are fixed loop gains divided by the design's deflection gain
+at 0.1 Hz (`design.micropump.PumpDevice.deflection_gain`), so every design
+starts from the same loop gain. For each reference, a PI loop is tuned *online*
 (`tuning.online.OnlineIFT`): the pump keeps running, every three consecutive
 periods (normal, gradient, normal) give one gain update, on one virtual rig
 whose strip dries all the while (c_A and alpha_0 -5 % per 10 min, so the four
@@ -23,60 +31,76 @@ from __future__ import annotations
 import numpy as np
 
 import ipmc_opt
+from design.pipeline import default_design, device_from_design
 from ipmc_opt import InputError
-from ipmc_opt import equations as eq
 
 from ..controllers import PI
 from ..criterion import criterion
 from ..online import OnlineIFT, _Running
-from ..rig import StaticLoad, VirtualRig
+from ..plants import device_plant
+from ..rig import VirtualRig
 from . import CaseResult
 from ._references import first_order_model
 
 DT = 0.05                  # sampling period [s] (20 Hz)
 NOISE = 2e-6               # membrane deflection sensor noise [m]
-RADIUS = 5e-3              # membrane radius a [m]
-THICKNESS = 40e-6          # membrane thickness t_m [m]
-REFERENCES = ((0.1, 100e-6), (0.1, 300e-6), (0.05, 100e-6), (0.05, 300e-6))  # (Hz, m)
+REFERENCES = ((0.1, 100e-6), (0.1, 300e-6), (0.05, 100e-6), (0.05, 300e-6))  # the book's (Hz, m)
 TAU_D = 0.5                # desired loop time constant [s]
-START = (300.0, 600.0)     # starting PI: kp [V/m], ki [V/(m s)]
-BOUNDS = {"kp": (0.0, 2e4), "ki": (0.0, 1e5)}
+# Loop gains kp G [1] and ki G [1/s], G the deflection gain at 0.1 Hz [m/V]: the starting PI and the
+# bounds of the original case (300 V/m, 600 V/(m s); bounds 2e4, 1e5) on its 5 mm / 40 um membrane
+# (G = 2.355 mm/V), so a design starts from the same loop gain whatever its size.
+START_LOOP = (0.7064, 1.4128)
+BOUNDS_LOOP = {"kp": (0.0, 47.09), "ki": (0.0, 235.5)}
+GAIN_FREQUENCY = 0.1       # frequency of the deflection gain that scales the gains [Hz]
 SIZES = {"ci": {"updates": 4, "segments": 6}, "full": {"updates": 10, "segments": 8}}
 
 
-def membrane_stiffness() -> float:
-    """Centre-load stiffness k_m of the pump membrane [N/m] (from design.micropump and its spec)."""
-    from design.micropump import membrane_stiffness as k_plate
-    from design.specs import load_spec
-
-    m = load_spec("pump")["membrane"]
-    return float(k_plate(m["modulus"], THICKNESS, RADIUS, m["poisson"]))
-
-
-def membrane_load(k_m: float) -> StaticLoad:
-    """Membrane centre deflection w [m] as the measured output of the strip.
+def make_pump(segments: int = 6, design: dict | None = None):
+    """The designed pump as a sampled device (default: the shipped default design).
 
     Parameters
     ----------
-    k_m : float
-        Membrane centre-load stiffness [N/m] (> 0).
+    segments : int, optional
+        Strip segments of the tuning model.
+    design : dict, optional
+        A design record of ``ipmc design pump`` (`design.pipeline.read_design`).
 
     Returns
     -------
-    StaticLoad
+    design.micropump.PumpDevice
     """
-    k_m = ipmc_opt.errors.check_positive("k_m", k_m, "N/m")
-
-    def measure(y, p, g):
-        k_b = eq.unpack(p, g, 1).stiffness_force  # 3 E I / s_f^3, from the model's own equations
-        w, _ = eq.contact_force(y[ipmc_opt.OUTPUTS.index("blocked_force")] / k_b, k_b, k_m)
-        return w
-
-    return StaticLoad("membrane_deflection", "m", measure, key=("membrane", k_m))
+    return device_from_design(default_design("pump") if design is None else design, "pump", n_segments=segments)
 
 
-def make_rig(seed: int, segments: int = 6, drift=None, drift_time: float = 600.0) -> VirtualRig:
-    """The pump rig: reference strip on the membrane, 20 Hz, 2 um noise.
+def gains(pump) -> tuple[tuple[float, float], dict]:
+    """Starting PI (kp [V/m], ki [V/(m s)]) and bounds for ``pump``: `START_LOOP`, `BOUNDS_LOOP` over its gain."""
+    G = pump.deflection_gain(GAIN_FREQUENCY)
+    return (START_LOOP[0] / G, START_LOOP[1] / G), {k: (lo / G, hi / G) for k, (lo, hi) in BOUNDS_LOOP.items()}
+
+
+def references(design: dict | None = None) -> list[dict]:
+    """The book's references, amplitudes capped at 90 % of the design's plate-law deflection limit.
+
+    Parameters
+    ----------
+    design : dict, optional
+        Pump design record (default: the shipped one).
+
+    Returns
+    -------
+    list of dict
+        ``frequency_Hz``, ``amplitude_m``, ``amplitude_requested_m``.
+    """
+    d = default_design("pump") if design is None else design
+    limit = d["spec"]["values"]["requirements"]["max_deflection_ratio"] * \
+        d["sampled_device"]["mechanism"]["membrane_thickness"]
+    return [{"frequency_Hz": f, "amplitude_m": min(A, 0.9 * limit), "amplitude_requested_m": A}
+            for f, A in REFERENCES]
+
+
+def make_rig(seed: int, segments: int = 6, drift=None, drift_time: float = 600.0,
+             design: dict | None = None) -> VirtualRig:
+    """The pump rig: the designed strip on the designed membrane, 20 Hz, 2 um noise.
 
     Parameters
     ----------
@@ -88,13 +112,15 @@ def make_rig(seed: int, segments: int = 6, drift=None, drift_time: float = 600.0
         Drift per ``drift_time`` (default: drying, c_A and alpha_0 -5 %).
     drift_time : float, optional
         Drift time scale [s].
+    design : dict, optional
+        Pump design record (default: the shipped one).
 
     Returns
     -------
     VirtualRig
     """
-    return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, mechanism=membrane_load(membrane_stiffness()),
-                      noise_std=NOISE, seed=seed, drift=drift, drift_time=drift_time)
+    return device_plant(make_pump(segments, design), DT, "deflection", rig=True, noise_std=NOISE, seed=seed,
+                        drift=drift, drift_time=drift_time)
 
 
 def period_reference(frequency: float, amplitude: float, dt: float = DT) -> np.ndarray:
@@ -125,18 +151,21 @@ def reference_model(dt: float = DT, tau: float = TAU_D):
     return first_order_model(dt, tau)
 
 
-def _online(rig, r, seed, updates, start=START) -> OnlineIFT:
-    return OnlineIFT(rig, PI(*start, dt=DT), r, reference_model=reference_model(), step_size=0.5,
-                     trust_region=0.5, bounds=BOUNDS, model=rig.nominal_plant(), seed=seed).fit(updates)
+def _online(rig, r, seed, updates, start=None) -> OnlineIFT:
+    start0, bounds = gains(rig.device)
+    return OnlineIFT(rig, PI(*(start0 if start is None else start), dt=DT), r, reference_model=reference_model(),
+                     step_size=0.5, trust_region=0.5, bounds=bounds, model=rig.nominal_plant(), seed=seed).fit(updates)
 
 
-def run(size: str = "ci", seed: int = 0) -> CaseResult:
-    """Online IFT at the four test references on one drying rig.
+def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
+    """Online IFT at the four test references on one drying rig of the designed pump.
 
     Parameters
     ----------
     size : {"ci", "full"}
     seed : int
+    design : dict, optional
+        Pump design record (`ipmc tune pump --design FILE`; default: the shipped design).
 
     Returns
     -------
@@ -146,7 +175,8 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
         ``details["references"]`` has the per-reference numbers.
     """
     cfg = SIZES[size]
-    rig = make_rig(seed, cfg["segments"])
+    rig = make_rig(seed, cfg["segments"], design=design)
+    pump = rig.device
     nominal = rig.nominal_plant()
     per_ref, history, traces = [], [], {}
     J0 = J1 = 0.0
@@ -155,7 +185,9 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
     rejected = unstable = 0
     sat_iters = []
     last = None
-    for i, (f, A) in enumerate(REFERENCES):
+    refs = references(design)
+    for i, ref in enumerate(refs):
+        f, A = ref["frequency_Hz"], ref["amplitude_m"]
         r = period_reference(f, A)
         tuner = _online(rig, r, seed + i, cfg["updates"])
         J0 += tuner.initial_criterion_
@@ -174,7 +206,8 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                             "experiments_total": periods - tuner.periods_ + h.periods_total, "flags": h.flags})
         yd = tuner.y_desired
         fin = tuner.final_period_
-        per_ref.append({"frequency_Hz": f, "amplitude_m": A, "criterion_initial": tuner.initial_criterion_,
+        per_ref.append({"frequency_Hz": f, "amplitude_m": A, "amplitude_requested_m": ref["amplitude_requested_m"],
+                        "criterion_initial": tuner.initial_criterion_,
                         "criterion_final": tuner.criterion_, "periods": tuner.periods_,
                         "rms_error_final_m": float(np.sqrt(np.mean((fin.y - yd) ** 2))),
                         "max_voltage_V": float(np.max(np.abs(fin.u))),
@@ -184,12 +217,19 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
         traces[f"membrane deflection, {f:g} Hz {A * 1e6:g} um, last period [um]"] = {
             "t": t, "ylabel": "w [um]", "series": {"reference": 1e6 * r, "desired": 1e6 * yd,
                                                    "measured (tuned online)": 1e6 * fin.y}}
-    drift = drift_tracking(seed=seed, updates=cfg["updates"] + 2, segments=cfg["segments"])
+    drift = drift_tracking(seed=seed, updates=cfg["updates"] + 2, segments=cfg["segments"], design=design)
     traces["drift tracking: J per normal period"] = {
         "t": np.arange(len(drift["online_trace"])), "xlabel": "normal period", "ylabel": "J [m^2]",
         "series": {"online IFT": drift["online_trace"], "frozen gains": drift["frozen_trace"]}}
-    details = {"membrane": {"radius_m": RADIUS, "thickness_m": THICKNESS, "k_m_N_per_m": membrane_stiffness(),
-                            "k_b_N_per_m": float(rig.model.steady_state(0.0, rig.nominal_params).k_b)},
+    start, bounds = gains(pump)
+    details = {"membrane": {"radius_m": pump.membrane_radius, "thickness_m": pump.membrane_thickness,
+                            "k_m_N_per_m": pump.membrane_stiffness,
+                            "k_b_N_per_m": float(rig.model.steady_state(0.0, rig.nominal_params, rig.geometry).k_b)},
+               "strip": rig.geometry.to_dict(),
+               "design": {"source": "shipped default design" if design is None else "--design file",
+                          "variables": (design or default_design("pump"))["variables"]},
+               "deflection_gain_m_per_V": pump.deflection_gain(GAIN_FREQUENCY),
+               "start_gains": {"kp": start[0], "ki": start[1]}, "bounds": bounds,
                "dt_s": DT, "noise_std_m": NOISE, "desired_time_constant_s": TAU_D,
                "periods_per_update": 3, "references": per_ref,
                "drift_tracking": {k: v for k, v in drift.items() if not k.endswith("_trace")},
@@ -203,8 +243,8 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
                       units={"output": "m", "criterion": "m^2 (sum over the four references)"})
 
 
-def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, amplitude: float = 300e-6,
-                   drop: float = -0.4, segments: int = 6) -> dict:
+def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, amplitude: float | None = None,
+                   drop: float = -0.4, segments: int = 6, design: dict | None = None) -> dict:
     """Online IFT against frozen gains on a fast-drying strip.
 
     Two identical rigs (same seed) whose ``alpha_0`` and ``c_A`` fall by
@@ -219,10 +259,14 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
     updates : int, optional
         Gain updates during the drying run (3 periods each).
     frequency, amplitude : float, optional
-        Reference [Hz], [m].
+        Reference [Hz], [m] (default amplitude: the book's 100 um reference, `references`; the strip
+        that loses 40 % of alpha_0 and c_A needs almost three times the voltage, which must stay
+        within +-3 V for either loop to track).
     drop : float, optional
         Relative change of alpha_0 and c_A over the drying run (default -40 %).
     segments : int, optional
+    design : dict, optional
+        Pump design record (default: the shipped one).
 
     Returns
     -------
@@ -231,12 +275,15 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
         ``ratio_frozen_over_online``, ``gains_start``, ``gains_end_online``,
         ``online_trace`` / ``frozen_trace`` (J of every normal period).
     """
+    if amplitude is None:
+        amplitude = references(design)[0]["amplitude_m"]
     r = period_reference(frequency, amplitude)
-    fresh = make_rig(seed, segments, drift={})
+    fresh = make_rig(seed, segments, drift={}, design=design)
     pre = _online(fresh, r, seed, 4)
     start = tuple(pre.controller_.parameters)
     run_time = (3 * updates + 2) * r.size * DT
-    rigs = [make_rig(seed, segments, drift={"alpha_0": drop, "c_A": drop}, drift_time=run_time) for _ in range(2)]
+    rigs = [make_rig(seed, segments, drift={"alpha_0": drop, "c_A": drop}, drift_time=run_time, design=design)
+            for _ in range(2)]
     online = _online(rigs[0], r, seed + 100, updates, start=start)
     # Frozen gains: the same number of periods on the twin rig, all at the reference, no updates.
     loop = _Running(PI(*start, dt=DT))
