@@ -299,4 +299,4 @@ def _finger_step(n: int, iterations: int, large: bool) -> ca.Function:
         phi = phi + h * w
     return ca.Function("finger_step", [x, u, m, p, g, dt],
                        [ca.vertcat(xs_next, phi, w), ca.vertcat(x[ns], x[ns + 1], F0, current)],
-                       ["x", "u", "m", "p", "g", "dt"], ["x_next", "y"])
+                       ["x", "u", "c", "p", "g", "dt"], ["x_next", "y"])

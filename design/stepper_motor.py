@@ -540,4 +540,4 @@ def _stepper_step(n: int, iterations: int, n_a: int) -> ca.Function:
         theta = theta + h * w
     y = ca.vertcat(x[nw + n_a], x[nw + n_a + 1], current, *F0, *currents)
     return ca.Function("stepper_step", [x, u, m, p, g, dt], [ca.vertcat(*x_next, *tips, theta, w), y],
-                       ["x", "u", "m", "p", "g", "dt"], ["x_next", "y"])
+                       ["x", "u", "c", "p", "g", "dt"], ["x_next", "y"])

@@ -2,12 +2,13 @@
 
 ::
 
-    ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N]
+    ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N] [--design DESIGN.json]
     ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical). Exit status 0 when the tuned controller improved the criterion and
+surgical). ``--design`` (pump, manipulator) tunes the device of a design file
+of ``ipmc design``; without it they tune the shipped default design. Exit status 0 when the tuned controller improved the criterion and
 the loop stayed stable (for ``stability``: no run destabilised), 1 otherwise,
 2 for bad input (the dispatcher prints the one-line message).
 """
@@ -45,6 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
+    p.add_argument("--design", metavar="DESIGN.json", help="pump, manipulator: tune the device of this design file "
+                   "of `ipmc design` (default: the shipped default design)")
     p.set_defaults(func=handler)
 
 
@@ -81,6 +84,8 @@ def handler(args: argparse.Namespace) -> int:
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise InputError(f"--out {args.out!r}: folder {out_dir!r} does not exist")
+    if getattr(args, "design", None) is not None and case in SPECIAL:
+        raise InputError(f"--design applies to the cases, not {case!r}")
     if args.plot is not None and case in SPECIAL:
         raise InputError(f"--plot is only available for the cases ({', '.join(CASES)}), not {case!r}")
     if args.plot is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.plot))):
@@ -105,7 +110,12 @@ def handler(args: argparse.Namespace) -> int:
               f"loop; wrote {args.out}")
         return 0 if data["destabilised_runs"] == 0 else 1
 
-    result = run_case(case, size=args.size, seed=seed)
+    design = None
+    if args.design is not None:
+        from design.pipeline import read_design
+
+        design = read_design(args.design)
+    result = run_case(case, size=args.size, seed=seed, design=design)
     write_json(result.to_dict(), args.out)
     if args.plot is not None:
         plot_case(result, args.plot)

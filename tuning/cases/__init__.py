@@ -37,7 +37,7 @@ import numpy as np
 from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
 
-__all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary"]
+__all__ = ["CASES", "DESIGNED", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary"]
 
 #: Case name -> (module, one-line description).
 CASES = {
@@ -230,7 +230,11 @@ def _module(name: str):
     return importlib.import_module(CASES[name][0])
 
 
-def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
+#: Cases that tune a designed device, and the device kind their design file must hold.
+DESIGNED = {"pump": "pump", "manipulator": "manipulator"}
+
+
+def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """Run one control case.
 
     Parameters
@@ -241,11 +245,21 @@ def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
         Problem size (default "ci": under a minute).
     seed : int, optional
         Seed of the rig's strip perturbation and noise (default 0).
+    design : dict, optional
+        Design record of the case's device (`design.pipeline.read_design`;
+        cases in `DESIGNED` only; default: the shipped default design).
 
     Returns
     -------
     CaseResult
     """
+    if design is not None:
+        if name not in DESIGNED:
+            raise InputError(f"case {name!r} does not tune a designed device; --design applies to "
+                             f"{', '.join(DESIGNED)}")
+        if design.get("device") != DESIGNED[name]:
+            raise InputError(f"case {name!r} tunes a {DESIGNED[name]} but the design file is for a "
+                             f"{design.get('device')!r}; design one with `ipmc design {DESIGNED[name]} --out FILE`")
     if size not in SIZES:
         raise InputError(f"size = {size!r}; choose one of {', '.join(SIZES)}")
     try:
@@ -256,7 +270,7 @@ def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
         raise InputError(f"seed = {seed} must be >= 0")
     mod = _module(name)
     t0 = time.perf_counter()
-    res = mod.run(size=size, seed=seed)
+    res = mod.run(size=size, seed=seed) if design is None else mod.run(size=size, seed=seed, design=design)
     res.seconds = time.perf_counter() - t0
     return res
 
