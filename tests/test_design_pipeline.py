@@ -222,3 +222,23 @@ def test_tuned_pump_is_the_designed_pump(tmp_path, capsys):
     # ... and it is not the shipped default pump (the 4 mm envelope binds).
     assert membrane["radius_m"] != default_design("pump")["variables"]["membrane_radius"]["value"]
     assert t["criterion"]["final"] < t["criterion"]["initial"]
+
+
+def test_two_axis_manipulator_tracks_the_square_and_circle(tmp_path):
+    from tuning.cases import plot_case, run_case
+
+    res = run_case("manipulator2d", "ci", seed=0)
+    d = res.to_dict()
+    path = d["details"]["path"]
+    assert d["stability"]["closed_loop_stable_on_model"] and d["stability"]["applied_controllers_stable_on_model"]
+    assert d["details"]["coupling"]["beta_1_change_from_V_2_rad"] == 0.0
+    # One 2-DOF controller per axis, tuned on its own (differently perturbed) rig.
+    assert {k.rsplit("_", 1)[1] for k in d["controller"]["final"]["parameters"]} == {"1", "2"}
+    assert d["details"]["axes"][0]["controller"] != d["details"]["axes"][1]["controller"]
+    assert path["tuned"]["path_error_rms_m"] < 0.5 * path["start"]["path_error_rms_m"]
+    assert path["tuned"]["path_error_rms_m"] < 0.3 * path["half_size_m"]
+    assert path["tuned"]["worst_axis"] in (1, 2)
+    assert path["tuned"]["worst_axis_error_rms_rad"] == max(path["tuned"]["axis_error_rms_rad"])
+    assert max(path["tuned"]["max_voltage_V"]) <= 3.0
+    plot_case(res, tmp_path / "xy.png")
+    assert (tmp_path / "xy.png").stat().st_size > 1000

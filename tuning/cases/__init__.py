@@ -18,6 +18,8 @@ pump           micropump membrane: online IFT over consecutive periods of the
                0.1 Hz / 0.05 Hz, 100 um / 300 um references on a drying strip
 manipulator    2-DOF PID tuned for disturbance rejection, then set point,
                against a 1-DOF PID tuned on the same criterion
+manipulator2d  both axes of the designed manipulator tracking a square and a
+               circle of the tool tip, one IFT-tuned 2-DOF PID per axis
 surgical       cutting-force PI with a gain schedule over the commanded force
 =============  ================================================================
 """
@@ -45,6 +47,8 @@ CASES = {
     "finger": ("tuning.cases.finger", "rotary finger joint: gain-scheduled PID (cvxpy) vs the best single PID"),
     "pump": ("tuning.cases.pump", "micropump membrane: online IFT on periodic references, drying strip"),
     "manipulator": ("tuning.cases.manipulator", "micromanipulator axis: 2-DOF PID (DR then SP) vs 1-DOF"),
+    "manipulator2d": ("tuning.cases.manipulator2d",
+                      "two-axis micromanipulator: square and circle tip path, one 2-DOF PID per axis by IFT"),
     "surgical": ("tuning.cases.surgical", "cutting tool: gain-scheduled PI force control against tissue"),
 }
 #: Problem sizes every case accepts.
@@ -231,7 +235,7 @@ def _module(name: str):
 
 
 #: Cases that tune a designed device, and the device kind their design file must hold.
-DESIGNED = {"pump": "pump", "manipulator": "manipulator"}
+DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "manipulator"}
 
 
 def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
@@ -301,6 +305,9 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
         for label, series in panel["series"].items():
             style = "--" if label.startswith(("reference", "desired")) else "-"
             ax.plot(x if x is not None else np.arange(len(series)), series, style, label=label, lw=1.2)
+        for label, (px, py) in panel.get("xy", {}).items():  # x-y panels (a path in a plane)
+            ax.plot(px, py, "-", label=label, lw=1.0)
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(title, fontsize=9)
         ax.set_xlabel(panel.get("xlabel", "time [s]"))
         ax.set_ylabel(panel.get("ylabel", ""))
