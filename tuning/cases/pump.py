@@ -200,7 +200,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
             unstable += "rejected_unstable" in h.flags
             if "saturated" in h.flags:
                 sat_iters.append(len(history))
-            history.append({"iteration": len(history), "reference": f"{f:g} Hz, {A * 1e6:g} um",
+            history.append({"iteration": len(history), "reference": f"{f:g} Hz, {A * 1e6:.0f} um",
                             "criterion": h.criterion, "time_s": h.time,
                             "parameters": dict(zip(tuner.controller.parameter_names, h.parameters.tolist())),
                             "experiments_total": periods - tuner.periods_ + h.periods_total, "flags": h.flags})
@@ -214,7 +214,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
                         "gains_final": dict(zip(tuner.controller.parameter_names, tuner.controller_.parameters.tolist())),
                         "rig_clock_end_s": rig.clock})
         t = np.arange(r.size) * DT
-        traces[f"membrane deflection, {f:g} Hz {A * 1e6:g} um, last period [um]"] = {
+        traces[f"membrane deflection, {f:g} Hz {A * 1e6:.0f} um, last period [um]"] = {
             "t": t, "ylabel": "w [um]", "series": {"reference": 1e6 * r, "desired": 1e6 * yd,
                                                    "measured (tuned online)": 1e6 * fin.y}}
     drift = drift_tracking(seed=seed, updates=cfg["updates"] + 2, segments=cfg["segments"], design=design)
