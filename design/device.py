@@ -394,3 +394,36 @@ class StripDevice(SampledDevice):
     def natural_frequency(self) -> float:
         """First bending mode of the strip [rad/s] (the model's implicit scheme needs no limit on dt)."""
         return self.model.first_mode_frequency(self.strip.params, self.strip.geometry)
+
+
+def quasi_static_step(name: str, n: int, iterations: int, n_constants: int, load) -> ca.Function:
+    """Step of a device whose mechanism is read from the strip state (no states of its own).
+
+    Parameters
+    ----------
+    name : str
+        Function name.
+    n, iterations : int
+        Strip segments and Newton iterations.
+    n_constants : int
+        Length of the device's constant vector ``c``.
+    load : callable
+        ``load(y_free, k_b, c, current) -> y`` (SX): the outputs from the
+        strip's free deflection at the contact, its tip stiffness
+        ``3 E I / s_f^3``, the constants and the strip current.
+
+    Returns
+    -------
+    casadi.Function
+        ``(x, u, c, p, g, dt) -> (x_next, y)``.
+    """
+    from ipmc_opt import equations as eq
+
+    from .strip import _dynamic_step
+
+    strip_step = _dynamic_step(n, iterations)
+    x = ca.SX.sym("x", strip_step.size1_in(0))
+    u, c, p, g, dt = strip_symbols(1, n_constants)
+    x_next, y_free, _, current = strip_step(x, u, p, g, dt)
+    y = load(y_free, eq.unpack(p, g, n).stiffness_force, c, current)
+    return step_function_of(name, x, u, c, p, g, dt, x_next, y)

@@ -197,18 +197,14 @@ class Microgripper(SampledDevice):
     @staticmethod
     def build_step(n: int, iterations: int) -> ca.Function:
         """``(x, u, c[4], p, g, dt) -> (x_next, [F, jaw travel, current])`` of one jaw (both alike)."""
-        from .device import step_function_of, strip_symbols
-        from .strip import _dynamic_step
+        from .device import quasi_static_step
 
-        strip_step = _dynamic_step(n, iterations)
-        x = ca.SX.sym("x", strip_step.size1_in(0))
-        u, c, p, g, dt = strip_symbols(1, 4)
-        x_next, y_free, _, current = strip_step(x, u, p, g, dt)
-        k_b = eq.unpack(p, g, n).stiffness_force
-        F, d = _jaw_force(y_free, k_b, c[0], c[1], c[2], c[3])
-        # The jaw moves freely until contact, then the strip is held back by F / k_b.
-        return step_function_of("gripper_step", x, u, c, p, g, dt, x_next,
-                                ca.vertcat(F, y_free - F / k_b, 2 * current))
+        def load(y_free, k_b, c, current):
+            F, _ = _jaw_force(y_free, k_b, c[0], c[1], c[2], c[3])
+            # The jaw moves freely until contact, then the strip is held back by F / k_b.
+            return ca.vertcat(F, y_free - F / k_b, 2 * current)
+
+        return quasi_static_step("gripper_step", n, iterations, 4, load)
 
 
 def design_for_band(strip: StripActuator, force_band: tuple[float, float], voltage_range: tuple[float, float],

@@ -699,16 +699,13 @@ class PumpDevice(SampledDevice):
         """``(x, u, c[4], p, g, dt) -> (x_next, [w, F, current])``: the strip step and the membrane contact."""
         from ipmc_opt import equations as eq
 
-        from .device import step_function_of, strip_symbols
-        from .strip import _dynamic_step
+        from .device import quasi_static_step
 
-        strip_step = _dynamic_step(n, iterations)
-        x = ca.SX.sym("x", strip_step.size1_in(0))
-        u, c, p, g, dt = strip_symbols(1, 4)
-        x_next, y_free, _, current = strip_step(x, u, p, g, dt)
-        k_b = eq.unpack(p, g, n).stiffness_force
-        w, F = eq.contact_force(y_free, k_b, membrane_stiffness(c[2], c[1], c[0], c[3]))
-        return step_function_of("pump_step", x, u, c, p, g, dt, x_next, ca.vertcat(w, F, current))
+        def load(y_free, k_b, c, current):
+            w, F = eq.contact_force(y_free, k_b, membrane_stiffness(c[2], c[1], c[0], c[3]))
+            return ca.vertcat(w, F, current)
+
+        return quasi_static_step("pump_step", n, iterations, 4, load)
 
     def deflection_gain(self, frequency: float) -> float:
         """Centre-deflection amplitude per volt of a sinusoidal drive at ``frequency`` [m/V] (linearised strip).
