@@ -185,7 +185,7 @@ def test_spec_file_errors(tmp_path):
     with pytest.raises(OSError):
         load_spec("manipulator", tmp_path / "missing.toml")
     with pytest.raises(InputError, match="kind"):
-        load_spec("gripper")
+        load_spec("hexapod")
     with pytest.raises(InputError, match="exceeds drive.voltage_max"):
         mp.Micropump(spec_from_mapping("pump", {"drive": {"voltage_max": "2 V"}}))
 

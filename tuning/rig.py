@@ -81,6 +81,8 @@ class VirtualRig(IPMCPlant):
         Seed of the strip perturbation; the noise generator uses ``seed + 1``.
     disturbance, input_disturbance : array_like, optional
         Deterministic output / input [V] disturbances in normal experiments.
+    operating_voltage : float, optional
+        Operating point [V] of the stability checks (`IPMCPlant.linearization`; default 0, rest).
 
     Attributes
     ----------
