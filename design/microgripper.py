@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -326,11 +327,10 @@ def design_for_band(strip: StripActuator, force_band: tuple[float, float], volta
 
 
 # ---------------------------------------------------------------------------------
+@lru_cache(maxsize=None)
 def _grip_function(n: int) -> ca.Function:
-    return _GRIP_CACHE.setdefault(n, _build_grip(n))
-
-
-_GRIP_CACHE: dict[int, ca.Function] = {}
+    # Built once per segment count (a dict.setdefault here used to rebuild the graph on every call).
+    return _build_grip(n)
 
 
 def _jaw_force(y_free, k_b, g0, s, k_o, k_t):

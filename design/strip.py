@@ -268,24 +268,6 @@ class StripActuator:
 # ---------------------------------------------------------------------------------
 # Graphs (cached per segment count; numbers are inputs)
 # ---------------------------------------------------------------------------------
-@lru_cache(maxsize=None)
-def accumulated(step: ca.Function, n_samples: int) -> ca.Function:
-    """``step`` repeated over ``n_samples`` samples with ``mapaccum``, built once per (step, N).
-
-    Parameters
-    ----------
-    step : casadi.Function
-        Plant step whose first input and output are the carried state.
-    n_samples : int
-        Record length.
-
-    Returns
-    -------
-    casadi.Function
-    """
-    return step.mapaccum(f"{step.name()}_acc", n_samples)
-
-
 def check_state(x0, n_states: int) -> np.ndarray:
     """``x0`` as a flat float array of ``n_states`` entries (None: rest, all zero).
 

@@ -152,7 +152,8 @@ class ClosedLoop:
         key = (plant_model.key, plant_model.input_limit, type(controller), controller._structure_key(),
                controller.state_size, self.n)
         if key not in _GRAPH_CACHE:
-            # plant_model is stored with the graph: it keeps the functions whose ids are in the key alive.
+            # The key is structural (plant structure and output, controller structure, length); the numbers
+            # (theta, rho) are inputs of the graph.
             _GRAPH_CACHE[key] = _build(plant_model, controller, self.n) + (plant_model,)
         self._sim, self._jac, self._nxc, _ = _GRAPH_CACHE[key]
 
