@@ -201,8 +201,10 @@ def test_tune_with_a_design_of_the_wrong_device_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "for a 'manipulator'" in err and "ipmc design pump" in err
     assert not out.exists()
-    rc = main(["tune", "finger", "--design", str(default_design_path("finger")), "--out", str(out)])
+    rc = main(["tune", "position", "--design", str(default_design_path("finger")), "--out", str(out)])
     assert rc == 2 and "--design applies to" in capsys.readouterr().err
+    rc = main(["tune", "surgical", "--design", str(default_design_path("finger")), "--out", str(out)])
+    assert rc == 2 and "for a 'finger'" in capsys.readouterr().err
 
 
 @pytest.mark.slow

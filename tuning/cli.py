@@ -7,7 +7,7 @@
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical). ``--design`` (pump, manipulator) tunes the device of a design file
+surgical). ``--design`` (pump, manipulator, manipulator2d, finger, surgical) tunes the device of a design file
 of ``ipmc design``; without it they tune the shipped default design. Exit status 0 when the tuned controller improved the criterion and
 the loop stayed stable (for ``stability``: no run destabilised), 1 otherwise,
 2 for bad input (the dispatcher prints the one-line message).
@@ -46,7 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
-    p.add_argument("--design", metavar="DESIGN.json", help="pump, manipulator: tune the device of this design file "
+    p.add_argument("--design", metavar="DESIGN.json", help="tune the device of this design file "
                    "of `ipmc design` (default: the shipped default design)")
     p.set_defaults(func=handler)
 

@@ -235,7 +235,8 @@ def _module(name: str):
 
 
 #: Cases that tune a designed device, and the device kind their design file must hold.
-DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "manipulator"}
+DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "manipulator", "finger": "finger",
+            "surgical": "surgical"}
 
 
 def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:

@@ -33,7 +33,6 @@ from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
 
 DT = 0.02                 # sampling period [s] (50 Hz)
-LEVER_ARM = 4e-3          # lever arm r_j [m]: short, so the lever's sine makes the gain fall with phi
 RAMP = 0.6                # duration of the smoothed reference step [s]
 TF = 0.1                  # derivative filter time constant [s] (limits the derivative kick on steps)
 NOISE = 2e-4              # encoder noise [rad]
@@ -46,25 +45,26 @@ SIZES = {"ci": {"amplitudes": (0.1, 0.35, 0.6), "evaluate": (0.225, 0.475), "sec
                   "seconds": 4.0, "iterations": 8, "segments": 8}}
 
 
-def make_joint(segments: int = 6):
-    """The finger joint of the case (design.finger_joint defaults, reference strip).
+def make_joint(segments: int = 6, design: dict | None = None):
+    """The finger joint of a design file (default: the shipped design, lever arm 4 mm).
 
     Parameters
     ----------
     segments : int, optional
         Strip segments.
+    design : dict, optional
+        A design record of ``ipmc design finger``.
 
     Returns
     -------
     design.finger_joint.FingerJoint
     """
-    from design.finger_joint import FingerJoint
-    from design.strip import StripActuator
+    from design.pipeline import default_design, device_from_design
 
-    return FingerJoint(StripActuator(n_segments=segments), lever_arm=LEVER_ARM)
+    return device_from_design(default_design("finger") if design is None else design, "finger", n_segments=segments)
 
 
-def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
+def make_rig(seed: int, segments: int = 6, drift=None, design: dict | None = None) -> VirtualRig:
     """The finger rig: strip + finger joint, joint angle measured at 50 Hz.
 
     Parameters
@@ -73,12 +73,14 @@ def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     segments : int, optional
     drift : mapping, optional
         Drift of the rig's strip (default none, see below).
+    design : dict, optional
+        Finger design record (default: the shipped one).
 
     Returns
     -------
     VirtualRig
     """
-    joint = make_joint(segments)
+    joint = make_joint(segments, design)
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
@@ -100,13 +102,15 @@ def reference_model(dt: float = DT, tau: float = TAU_D):
     return first_order_model(dt, tau)
 
 
-def run(size: str = "ci", seed: int = 0) -> CaseResult:
+def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """Tune at several amplitudes, fit the schedule, compare with the best single PID.
 
     Parameters
     ----------
     size : {"ci", "full"}
     seed : int
+    design : dict, optional
+        Finger design record (`ipmc tune finger --design FILE`; default: the shipped design).
 
     Returns
     -------
@@ -116,7 +120,7 @@ def run(size: str = "ci", seed: int = 0) -> CaseResult:
         scheduled-vs-single comparison.
     """
     cfg = SIZES[size]
-    rig = make_rig(seed, cfg["segments"])
+    rig = make_rig(seed, cfg["segments"], design=design)
     joint = rig.device
     volts = np.array([0.5, 1.5, 3.0])
     details = {"dt_s": DT, "noise_std_rad": NOISE, "desired_time_constant_s": TAU_D,

@@ -45,24 +45,26 @@ SIZES = {"ci": {"forces": (0.08e-3, 0.16e-3, 0.28e-3), "evaluate": (0.12e-3, 0.2
                   "iterations": 8, "segments": 8}}
 
 
-def make_tool(segments: int = 6):
-    """The cutting tool of `design.surgical_tool` (defaults: tissue, gauge, 20 mg blade) on the reference strip.
+def make_tool(segments: int = 6, design: dict | None = None):
+    """The cutting tool of a design file (default: the shipped design: spec tissue, 20 mg blade, reference strip).
 
     Parameters
     ----------
     segments : int, optional
+    design : dict, optional
+        A design record of ``ipmc design surgical``.
 
     Returns
     -------
     design.surgical_tool.SurgicalTool
     """
-    from design.strip import StripActuator
-    from design.surgical_tool import SurgicalTool
+    from design.pipeline import default_design, device_from_design
 
-    return SurgicalTool(StripActuator(n_segments=segments))
+    d = default_design("surgical") if design is None else design
+    return device_from_design(d, "surgical", n_segments=segments)
 
 
-def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
+def make_rig(seed: int, segments: int = 6, drift=None, design: dict | None = None) -> VirtualRig:
     """The tool rig: measured blade force at 100 Hz, 2 uN noise.
 
     Parameters
@@ -71,12 +73,14 @@ def make_rig(seed: int, segments: int = 6, drift=None) -> VirtualRig:
     segments : int, optional
     drift : mapping, optional
         Drift of the rig's strip (default none, see below).
+    design : dict, optional
+        Surgical-tool design record (default: the shipped one).
 
     Returns
     -------
     VirtualRig
     """
-    tool = make_tool(segments)
+    tool = make_tool(segments, design)
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
@@ -123,20 +127,22 @@ def reference_model(dt: float = DT, tau: float = TAU_D):
     return first_order_model(dt, tau)
 
 
-def run(size: str = "ci", seed: int = 0) -> CaseResult:
+def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """Gain-scheduled PI force control tuned by IFT, against the best single PI.
 
     Parameters
     ----------
     size : {"ci", "full"}
     seed : int
+    design : dict, optional
+        Surgical-tool design record (`ipmc tune surgical --design FILE`; default: the shipped design).
 
     Returns
     -------
     CaseResult
     """
     cfg = SIZES[size]
-    rig = make_rig(seed, cfg["segments"])
+    rig = make_rig(seed, cfg["segments"], design=design)
     tool = rig.device
     forces = np.asarray(cfg["forces"])
     details = {"dt_s": DT, "noise_std_N": NOISE, "desired_time_constant_s": TAU_D,
