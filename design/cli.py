@@ -11,7 +11,7 @@ stepper, finger and surgical tool are evaluated against their requirements
 
 Every result JSON holds "device", "feasible", "variables" {name: {value,
 unit, lower, upper}}, "requirements", "performance" and "sampled_device"
-(what `ipmc tune CASE --design DESIGN.json` rebuilds the device from), all
+(what ipmc tune CASE --design DESIGN.json rebuilds the device from), all
 SI; the optimised devices add "objective", "constraints" (value, bound,
 active, multiplier), "evaluations", "seconds", "verified" and
 "derivative_free". Exit status 0 for a feasible design, 1 for an infeasible

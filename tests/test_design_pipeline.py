@@ -244,3 +244,25 @@ def test_two_axis_manipulator_tracks_the_square_and_circle(tmp_path):
     assert max(path["tuned"]["max_voltage_V"]) <= 3.0
     plot_case(res, tmp_path / "xy.png")
     assert (tmp_path / "xy.png").stat().st_size > 1000
+
+
+def test_device_plant_closed_loop_sensitivities_match_finite_differences(strip):
+    # The algorithmic IFT route on a device plant: exact dy/drho of the CasADi closed loop.
+    from tuning import PI
+    from tuning.closed_loop import closed_loop
+
+    plant = device_plant(FingerJoint(strip, lever_arm=4e-3), 0.02, "angle")
+    c = PI(1.0, 4.0, dt=0.02)
+    r = np.r_[np.zeros(3), np.full(57, 0.2)]
+    loop = closed_loop(plant, c, r.size)
+    res = loop.simulate(c.parameters, r, sensitivities=True)
+    h = 1e-6
+    for i in range(2):
+        up, dn = c.parameters.copy(), c.parameters.copy()
+        up[i] += h
+        dn[i] -= h
+        fd = (loop.simulate(up, r).y - loop.simulate(dn, r).y) / (2 * h)
+        np.testing.assert_allclose(res.dy[:, i], fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)))
+    # ... and it is the same loop the plant runs sample by sample.
+    e = IPMCPlant(device=plant.device, dt=0.02, output="angle", fast=False).run(r, c)
+    np.testing.assert_allclose(res.y, e.y, rtol=1e-9, atol=1e-12)

@@ -47,7 +47,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
     p.add_argument("--design", metavar="DESIGN.json", help="tune the device of this design file "
-                   "of `ipmc design` (default: the shipped default design)")
+                   "of ipmc design (default: the shipped default design)")
     p.set_defaults(func=handler)
 
 
