@@ -118,7 +118,8 @@ class SampledDevice:
     @property
     def natural_frequency(self) -> float:
         """Highest natural frequency the mechanism's sub-steps must resolve [rad/s]."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} is quasi-static (its mechanism is read from the strip "
+                                  "state): it has no mechanism mode for check_step to resolve")
 
     # ---- derived once for every device ---------------------------------------------------
     def step_function(self) -> ca.Function:
