@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING, Callable
 
 import casadi as ca
 import numpy as np
@@ -36,6 +37,9 @@ from ipmc_opt.errors import InputError, check_positive
 from ipmc_opt.parameters import PARAM_NAMES
 
 from .strip import StripActuator, _voltage_array, check_state
+
+if TYPE_CHECKING:
+    import ipmc_opt
 
 __all__ = ["SampledDevice", "StripDevice", "DeviceResponse", "device_step", "device_output", "device_record",
            "strip_symbols", "step_function_of"]
@@ -343,7 +347,8 @@ class StripDevice(SampledDevice):
         Strip size (default: the model's).
     """
 
-    def __init__(self, model, params=None, geometry=None) -> None:
+    def __init__(self, model: "ipmc_opt.IPMCModel", params: "ipmc_opt.Parameters | None" = None,
+                 geometry: "ipmc_opt.Geometry | None" = None) -> None:
         import ipmc_opt
 
         if not isinstance(model, ipmc_opt.IPMCModel):
@@ -397,7 +402,7 @@ class StripDevice(SampledDevice):
         return self.model.first_mode_frequency(self.strip.params, self.strip.geometry)
 
 
-def quasi_static_step(name: str, n: int, iterations: int, n_constants: int, load) -> ca.Function:
+def quasi_static_step(name: str, n: int, iterations: int, n_constants: int, load: Callable) -> ca.Function:
     """Step of a device whose mechanism is read from the strip state (no states of its own).
 
     Parameters

@@ -406,7 +406,7 @@ _HUMAN = {"m": (1e3, "mm"), "N": (1e6, "uN"), "rad": (180 / math.pi, "deg"), "A"
           "N/m": (1.0, "N/m")}
 
 
-def human(value, unit: str) -> str:
+def human(value: float | None, unit: str) -> str:
     """``value`` [SI ``unit``] in the human unit of printed output (mm, uN, deg, mA, uL/min)."""
     if value is None:
         return "-"

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import casadi as ca
 import numpy as np
@@ -32,6 +32,9 @@ from ipmc_opt import InputError
 
 from .closed_loop import ClosedLoop, PlantModel, check_reference
 from .controllers import Controller, q_add, q_filter, q_from_z, q_mul, q_roots, z_from_q
+
+if TYPE_CHECKING:  # the device protocol lives in design (tuning may import design)
+    from design.device import SampledDevice
 
 __all__ = ["ExperimentData", "DiscretePlant", "IPMCPlant", "PlantModel", "check_reference", "check_same_dt",
            "as_rng", "device_plant", "plant_functions", "split_theta"]
@@ -605,7 +608,8 @@ class IPMCPlant(_PlantBase):
         return np.linalg.eigvals(np.vstack([top, bot]))
 
 
-def device_plant(device, dt: float, output: str | Callable, *, rig: bool = False, **options) -> "IPMCPlant":
+def device_plant(device: "SampledDevice", dt: float, output: str | Callable, *, rig: bool = False,
+                 **options) -> "IPMCPlant":
     """The tuning plant of any `design.device.SampledDevice`.
 
     ``rig=False`` gives the noise-free model plant (`IPMCPlant`, its
@@ -637,7 +641,7 @@ def device_plant(device, dt: float, output: str | Callable, *, rig: bool = False
     return IPMCPlant(device.strip.model, device.strip.params, dt=dt, output=output, device=device, **options)
 
 
-def split_theta(th):
+def split_theta(th: "np.ndarray | ca.SX") -> tuple:
     """The parts ``(p[13], g[5], dt, c)`` of the plant data ``theta`` of `IPMCPlant` (numbers or SX).
 
     Parameters
