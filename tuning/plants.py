@@ -4,8 +4,12 @@ A plant is anything with a sampling period ``dt``, an ``experiments`` counter
 and ``run(reference, controller, rng=None, experiment="normal")`` that closes the
 loop ``u = C_r r - C_y y`` sample by sample and returns what was measured.
 `DiscretePlant` is a linear discrete system (scipy.signal.dlti conventions);
-`IPMCPlant` the IPMC strip model of `ipmc_opt`, closed through its one-step
-function, with sensor noise and the drive limited to +-3 V.
+`IPMCPlant` any strip-driven device of `design` (a `design.device.SampledDevice`:
+the free strip, finger joint, pump, manipulator axis, surgical tool, ...),
+closed through its one-step function, with sensor noise and the drive
+limited to +-3 V. `device_plant` builds it (or the virtual rig) from a device;
+its CasADi functions are built once per device structure and measured output
+(`plant_functions`).
 
 Both also expose ``closed_loop_model()`` (the plant as CasADi step/output
 functions) for the algorithmic route in `tuning.closed_loop`, and
