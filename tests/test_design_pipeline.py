@@ -266,3 +266,17 @@ def test_device_plant_closed_loop_sensitivities_match_finite_differences(strip):
     # ... and it is the same loop the plant runs sample by sample.
     e = IPMCPlant(device=plant.device, dt=0.02, output="angle", fast=False).run(r, c)
     np.testing.assert_allclose(res.y, e.y, rtol=1e-9, atol=1e-12)
+
+
+def test_tune_manipulator_reads_lever_and_strip_from_the_design_file(tmp_path, capsys):
+    d = default_design("manipulator")
+    # Another feasible design: a longer lever arm and tool (as `ipmc design` would write them).
+    d["sampled_device"]["mechanism"].update(lever_arm=9e-3, tool_length=20e-3)
+    d["sampled_device"]["strip"].update(length=12e-3)
+    path, out = tmp_path / "design.json", tmp_path / "tune.json"
+    path.write_text(json.dumps(d))
+    assert main(["tune", "manipulator", "--design", str(path), "--out", str(out)]) in (0, 1)
+    capsys.readouterr()
+    mech = json.loads(out.read_text())["details"]["mechanics"]
+    assert mech["lever_arm_m"] == 9e-3 and mech["tool_length_m"] == 20e-3
+    assert mech["strip"]["length_m"] == 12e-3 and mech["design"] == "--design file"
