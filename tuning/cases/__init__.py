@@ -15,7 +15,8 @@ position       tip-position PID, step + sinusoid tracking, classical IFT
 finger         rotary finger joint: PID tuned at several amplitudes, cvxpy gain
                schedule K(amplitude) against the best single PID
 pump           micropump membrane: online IFT over consecutive periods of the
-               0.1 Hz / 0.05 Hz, 100 um / 300 um references on a drying strip
+               0.1 Hz / 0.05 Hz, 100 um / 300 um references (capped at the
+               designed membrane's plate-law limit) on a drying strip
 manipulator    2-DOF PID tuned for disturbance rejection, then set point,
                against a 1-DOF PID tuned on the same criterion
 manipulator2d  both axes of the designed manipulator tracking a square and a
