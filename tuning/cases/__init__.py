@@ -183,6 +183,12 @@ class CaseResult:
                  f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
                  "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items()),
                  f"  {self.seconds:.1f} s"]
+        path = self.details.get("path")
+        if path:  # a 2-D tip path (manipulator2d): the errors a user reads, in um and deg
+            a, b = path["start"], path["tuned"]
+            lines.insert(-1, f"  tip path error RMS {1e6 * a['path_error_rms_m']:.0f} -> "
+                             f"{1e6 * b['path_error_rms_m']:.0f} um (max {1e6 * b['path_error_max_m']:.0f} um); "
+                             f"worst axis {b['worst_axis']}: {math.degrees(b['worst_axis_error_rms_rad']):.3g} deg RMS")
         return "\n".join(lines)
 
 
