@@ -113,7 +113,7 @@ class Spec:
     Attributes
     ----------
     kind : str
-        ``"manipulator"`` or ``"pump"``.
+        one of `SCHEMAS` (``"stepper"``, ``"finger"``, ``"pump"``, ``"gripper"``, ``"manipulator"``, ``"surgical"``).
     values : dict
         section -> key -> float, except ``variables`` whose entries are
         dicts ``{"min", "max", "start"}`` of floats, and the keys of
@@ -167,7 +167,7 @@ def load_spec(kind: str, path: str | Path | None = None) -> Spec:
     Parameters
     ----------
     kind : str
-        ``"manipulator"`` or ``"pump"``.
+        one of `SCHEMAS` (``"stepper"``, ``"finger"``, ``"pump"``, ``"gripper"``, ``"manipulator"``, ``"surgical"``).
     path : str or Path, optional
         A TOML file overriding any subset of the defaults.
 
