@@ -280,3 +280,17 @@ def test_tune_manipulator_reads_lever_and_strip_from_the_design_file(tmp_path, c
     mech = json.loads(out.read_text())["details"]["mechanics"]
     assert mech["lever_arm_m"] == 9e-3 and mech["tool_length_m"] == 20e-3
     assert mech["strip"]["length_m"] == 12e-3 and mech["design"] == "--design file"
+
+
+def test_unmet_requirement_of_an_evaluated_device_exits_1(tmp_path, capsys):
+    spec = tmp_path / "stiff.toml"
+    spec.write_text('[requirements]\nrange = "80 deg"\n')
+    out = tmp_path / "d.json"
+    assert main(["design", "finger", "--spec", str(spec), "--out", str(out)]) == 1
+    stdout, err = capsys.readouterr()
+    assert "requirements not met: range" in err and "NOT MET" in stdout
+    assert json.loads(out.read_text())["feasible"] is False
+    with pytest.raises(ipmc_opt.InputError, match="not feasible"):
+        read_design(out)
+    assert main(["design", "finger", "--strips", "3", "--out", str(out)]) == 2
+    assert "stepper motor only" in capsys.readouterr().err
