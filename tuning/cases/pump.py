@@ -92,8 +92,12 @@ def references(design: dict | None = None) -> list[dict]:
         ``frequency_Hz``, ``amplitude_m``, ``amplitude_requested_m``.
     """
     d = default_design("pump") if design is None else design
-    limit = d["spec"]["values"]["requirements"]["max_deflection_ratio"] * \
-        d["sampled_device"]["mechanism"]["membrane_thickness"]
+    try:
+        limit = d["spec"]["values"]["requirements"]["max_deflection_ratio"] * \
+            d["sampled_device"]["mechanism"]["membrane_thickness"]
+    except (KeyError, TypeError):
+        raise InputError("the pump design file lacks spec.values.requirements.max_deflection_ratio or the "
+                         "membrane thickness; write it with `ipmc design pump --out FILE`") from None
     return [{"frequency_Hz": f, "amplitude_m": min(A, 0.9 * limit), "amplitude_requested_m": A}
             for f, A in REFERENCES]
 
