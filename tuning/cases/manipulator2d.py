@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ipmc_opt import InputError
+
 from ..controllers import PID2DOF, q_filter, q_from_z
 from ..criterion import criterion
 from ..ift import IFTTuner
@@ -112,8 +114,12 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
     cfg = SIZES[size]
     d = default_design("manipulator") if design is None else design
     both = device_from_design(d, "manipulator", n_segments=cfg["segments"], axes=2)
-    rng_deg = float(d["sampled_device"]["requirements"]["range"])
-    half = FRACTION * both.tool_length * np.sin(rng_deg)
+    try:
+        range_rad = float(d["sampled_device"]["requirements"]["range"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError("the manipulator design file lacks sampled_device.requirements.range; write it with "
+                         "`ipmc design manipulator --out FILE`") from None
+    half = FRACTION * both.tool_length * np.sin(range_rad)
     x_ref, y_ref = tip_path(half)
     betas = both.path_angles(x_ref, y_ref)
     rigs = [make_rig(seed + i, cfg["segments"], design=d) for i in range(2)]
