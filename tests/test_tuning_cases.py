@@ -57,6 +57,11 @@ def test_manipulator_case():
     assert max(cmp_["tuned"]["Ms"], cmp_["alternative"]["Ms"]) <= d["details"]["sensitivity_peak_limit"] + 1e-9
     b, c = d["controller"]["final"]["parameters"]["b"], d["controller"]["final"]["parameters"]["c"]
     assert 0.0 < b < 3.0 and -2.0 < c < 3.0
+    # The case tunes the shipped default design (not the spec's start point).
+    from design.pipeline import default_design
+
+    lever = default_design("manipulator")["sampled_device"]["mechanism"]["lever_arm"]
+    assert d["details"]["mechanics"]["lever_arm_m"] == lever
     # DR with r = 0 needs one injection experiment per iteration (2 with the normal one, 1 for a backtrack).
     dr = [h for h in d["history"] if h["stage"] == "DR"]
     steps = np.diff([0] + [h["experiments_total"] for h in dr])
@@ -109,8 +114,13 @@ def test_pump_case():
     res = run_case("pump", "ci", seed=0)
     d = _check(res, 5)
     refs = d["details"]["references"]
-    assert [(r["frequency_Hz"], r["amplitude_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4), (0.05, 1e-4),
-                                                                      (0.05, 3e-4)]
+    assert [(r["frequency_Hz"], r["amplitude_requested_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4),
+                                                                                (0.05, 1e-4), (0.05, 3e-4)]
+    # 300 um is beyond the designed membrane's plate-law limit: capped at 90 % of it.
+    from design.pipeline import default_design
+
+    t_m = default_design("pump")["sampled_device"]["mechanism"]["membrane_thickness"]
+    assert [r["amplitude_m"] for r in refs] == pytest.approx([1e-4, 0.9 * t_m, 1e-4, 0.9 * t_m])
     assert all(r["criterion_final"] < r["criterion_initial"] for r in refs)
     assert d["details"]["drift_tracking"]["ratio_frozen_over_online"] > 3
 
@@ -130,7 +140,7 @@ def test_unknown_case_and_bad_size():
         run_case("position", size="huge")
     with pytest.raises(InputError, match="seed"):
         run_case("position", seed=-1)
-    assert set(CASES) == {"position", "finger", "pump", "manipulator", "surgical"}
+    assert set(CASES) == {"position", "finger", "pump", "manipulator", "manipulator2d", "surgical"}
 
 
 def test_write_json_is_atomic_and_checks_the_folder(tmp_path):

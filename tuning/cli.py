@@ -2,16 +2,19 @@
 
 ::
 
-    ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N]
+    ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N] [--design DESIGN.json]
     ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical). Every case prints and writes (under ``comparison``) the tuned
+surgical, manipulator2d). Every case prints and writes (under ``comparison``) the tuned
 controller against the best simpler alternative and the start on the same
-noise-free evaluation experiments. Exit status 0 when the tuned controller
-improved the criterion and the loop stayed stable (for ``stability``: no run
-destabilised), 1 otherwise or when a tuner stalled (with a one-line message),
+noise-free evaluation experiments. ``--design`` (pump, manipulator,
+manipulator2d, finger, surgical) tunes the device of a design file of
+``ipmc design``; without it they tune the shipped default design. Exit status
+0 when the tuned controller improved the criterion and the loop stayed stable
+(for ``stability``: no run destabilised), 1 otherwise or when a tuner stalled
+(with a one-line message),
 2 for bad input (the dispatcher prints the one-line message).
 """
 
@@ -19,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 
 from ipmc_opt import InputError
@@ -51,6 +53,8 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
+    p.add_argument("--design", metavar="DESIGN.json", help="tune the device of this design file "
+                   "of ipmc design (default: the shipped default design)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.set_defaults(func=handler)
 
@@ -90,12 +94,14 @@ def handler(args: argparse.Namespace) -> int:
     if args.size not in SIZES:
         raise InputError(f"--size {args.size!r}; choose one of {', '.join(SIZES)}")
     seed = _int("--seed", args.seed, 0)
+    if getattr(args, "design", None) is not None and case in SPECIAL:
+        raise InputError(f"--design applies to the cases, not {case!r}")
     if args.plot is not None and case in SPECIAL:
         raise InputError(f"--plot is only available for the cases ({', '.join(CASES)}), not {case!r}")
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
-    plan.check()
+    plan.check(inputs=[getattr(args, "design", None)])
 
     if case == "crosscheck":
         from .crosscheck import run_crosscheck
@@ -118,7 +124,12 @@ def handler(args: argparse.Namespace) -> int:
               f"loop; wrote {args.out}")
         return 0 if data["destabilised_runs"] == 0 else 1
 
-    result = run_case(case, size=args.size, seed=seed)
+    design = None
+    if args.design is not None:
+        from design.pipeline import read_design
+
+        design = read_design(args.design)
+    result = run_case(case, size=args.size, seed=seed, design=design)
     # the result's converter writes a NaN as null: the criterion must be a number to be reported
     check_finite_result("tuning criterion", {"initial": result.criterion_initial, "final": result.criterion_final},
                         cause="the closed loop diverged on the virtual rig")

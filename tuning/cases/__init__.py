@@ -15,9 +15,12 @@ position       tip-position PID, step + sinusoid tracking, classical IFT
 finger         rotary finger joint: PID tuned at several amplitudes, cvxpy gain
                schedule K(amplitude) against the best single PID
 pump           micropump membrane: online IFT over consecutive periods of the
-               0.1 Hz / 0.05 Hz, 100 um / 300 um references on a drying strip
+               0.1 Hz / 0.05 Hz, 100 um / 300 um references (capped at the
+               designed membrane's plate-law limit) on a drying strip
 manipulator    2-DOF PID tuned for disturbance rejection, then set point,
                against a 1-DOF PID tuned on the same criterion
+manipulator2d  both axes of the designed manipulator tracking a square and a
+               circle of the tool tip, one IFT-tuned 2-DOF PID per axis
 surgical       cutting-force PI with a gain schedule over the commanded force
 =============  ================================================================
 """
@@ -37,7 +40,7 @@ import numpy as np
 from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
 
-__all__ = ["CASES", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary",
+__all__ = ["CASES", "DESIGNED", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary",
            "comparison_table", "worst_status", "noise_free"]
 
 #: Case name -> (module, one-line description).
@@ -46,6 +49,8 @@ CASES = {
     "finger": ("tuning.cases.finger", "rotary finger joint: gain-scheduled PID (cvxpy) vs the best single PID"),
     "pump": ("tuning.cases.pump", "micropump membrane: online IFT on periodic references, drying strip"),
     "manipulator": ("tuning.cases.manipulator", "micromanipulator axis: 2-DOF PID (DR then SP) vs 1-DOF"),
+    "manipulator2d": ("tuning.cases.manipulator2d",
+                      "two-axis micromanipulator: square and circle tip path, one 2-DOF PID per axis by IFT"),
     "surgical": ("tuning.cases.surgical", "cutting tool: gain-scheduled PI force control against tissue"),
 }
 #: Problem sizes every case accepts.
@@ -197,6 +202,12 @@ class CaseResult:
             lines += comparison_table(self.comparison)
         if self.status_message:
             lines.append(f"  {self.status_message}")
+        path = self.details.get("path")
+        if path:  # a 2-D tip path (manipulator2d): the errors a user reads, in um and deg
+            a, b = path["start"], path["tuned"]
+            lines.append(f"  tip path error RMS {1e6 * a['path_error_rms_m']:.0f} -> "
+                         f"{1e6 * b['path_error_rms_m']:.0f} um (max {1e6 * b['path_error_max_m']:.0f} um); "
+                         f"worst axis {b['worst_axis']}: {math.degrees(b['worst_axis_error_rms_rad']):.3g} deg RMS")
         lines.append(f"  {self.seconds:.1f} s")
         return "\n".join(lines)
 
@@ -319,7 +330,12 @@ def _module(name: str):
     return importlib.import_module(CASES[name][0])
 
 
-def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
+#: Cases that tune a designed device, and the device kind their design file must hold.
+DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "manipulator", "finger": "finger",
+            "surgical": "surgical"}
+
+
+def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """Run one control case.
 
     Parameters
@@ -330,11 +346,21 @@ def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
         Problem size (default "ci": under a minute).
     seed : int, optional
         Seed of the rig's strip perturbation and noise (default 0).
+    design : dict, optional
+        Design record of the case's device (`design.pipeline.read_design`;
+        cases in `DESIGNED` only; default: the shipped default design).
 
     Returns
     -------
     CaseResult
     """
+    if design is not None:
+        if name not in DESIGNED:
+            raise InputError(f"case {name!r} does not tune a designed device; --design applies to "
+                             f"{', '.join(DESIGNED)}")
+        if design.get("device") != DESIGNED[name]:
+            raise InputError(f"case {name!r} tunes a {DESIGNED[name]} but the design file is for a "
+                             f"{design.get('device')!r}; design one with `ipmc design {DESIGNED[name]} --out FILE`")
     if size not in SIZES:
         raise InputError(f"size = {size!r}; choose one of {', '.join(SIZES)}")
     try:
@@ -345,7 +371,7 @@ def run_case(name: str, size: str = "ci", seed: int = 0) -> CaseResult:
         raise InputError(f"seed = {seed} must be >= 0")
     mod = _module(name)
     t0 = time.perf_counter()
-    res = mod.run(size=size, seed=seed)
+    res = mod.run(size=size, seed=seed) if design is None else mod.run(size=size, seed=seed, design=design)
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -376,6 +402,9 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
         for label, series in panel["series"].items():
             style = "--" if label.startswith(("reference", "desired")) else "-"
             ax.plot(x if x is not None else np.arange(len(series)), series, style, label=label, lw=1.2)
+        for label, (px, py) in panel.get("xy", {}).items():  # x-y panels (a path in a plane)
+            ax.plot(px, py, "-", label=label, lw=1.0)
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(title, fontsize=9)
         ax.set_xlabel(panel.get("xlabel", "time [s]"))
         ax.set_ylabel(panel.get("ylabel", ""))
