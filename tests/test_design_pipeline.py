@@ -292,5 +292,5 @@ def test_unmet_requirement_of_an_evaluated_device_exits_1(tmp_path, capsys):
     assert json.loads(out.read_text())["feasible"] is False
     with pytest.raises(ipmc_opt.InputError, match="not feasible"):
         read_design(out)
-    assert main(["design", "finger", "--strips", "3", "--out", str(out)]) == 2
+    assert main(["design", "finger", "--strips", "3", "--out", str(tmp_path / "other.json")]) == 2
     assert "stepper motor only" in capsys.readouterr().err

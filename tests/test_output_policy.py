@@ -299,7 +299,8 @@ def test_design_with_a_nan_objective_exits_1_without_a_file(files, tmp_path, cap
         objective = {"name": "flow", "value": float("nan")}
         x = np.array([1.0, 2.0])
 
-    monkeypatch.setattr(design.cli, "design", lambda spec, **k: (Result(), None))
+    # the record is what design_device returns for the optimised devices: (JSON record, (result, device))
+    monkeypatch.setattr(design.cli, "design_device", lambda kind, spec, **k: ({"feasible": True}, (Result(), None)))
     out = tmp_path / "r.json"
     status, _, err = run(["design", "pump", "--out", out], capsys)
     assert status == 1 and "objective" in err, err
@@ -312,7 +313,7 @@ def test_tune_with_a_nan_criterion_exits_1_without_a_file(tmp_path, capsys, monk
     class Result:
         criterion_initial, criterion_final = 1.0, float("nan")
 
-    monkeypatch.setattr(tuning.cli, "run_case", lambda case, size, seed: Result())
+    monkeypatch.setattr(tuning.cli, "run_case", lambda case, size, seed, design=None: Result())
     out = tmp_path / "r.json"
     status, _, err = run(["tune", "position", "--out", out], capsys)
     assert status == 1 and "criterion" in err and "diverged" in err, err

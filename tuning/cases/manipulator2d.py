@@ -129,7 +129,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
         start, bounds, weight_u = loop_constants(rig.device)
         c0 = PID2DOF(*start, b=1.0, c=0.0, dt=DT, tf=TF)
         t = IFTTuner(rig, c0, beta, reference_model=reference_model(), step_size=1.0, trust_region=1.0,
-                     bounds=bounds, model=rig.nominal_plant(), weight_u=weight_u, seed=seed).fit(cfg["iterations"])
+                     bounds=bounds, model=rig.nominal_plant(), weight_u=weight_u, random_state=seed).fit(cfg["iterations"])
         tuners.append(t)
         starts.append(c0)
         finals.append(t.controller_)
