@@ -67,6 +67,8 @@ Z_OUTLIER = 3.5
 _MAD_TO_SD = 1.4826
 #: A sample's worst NRMSE must also exceed this multiple of the lot's median to be flagged.
 _NRMSE_RATIO = 2.0
+#: Smallest robust spread of the log NRMSE used for its z-score.
+_NRMSE_SPREAD_FLOOR = 0.1
 #: Version of the batch layout stored in the hash (a change invalidates old results).
 _LAYOUT = 1
 SUMMARY_JSON = "summary.json"
@@ -399,6 +401,9 @@ def population_summary(records: Sequence[dict[str, Any]], z_limit: float = Z_OUT
     if ok.sum() >= 3:
         lw = np.log(worst[ok])
         med, spread = _robust(lw)
+        # NRMSEs of equally good fits differ by some 10 % (noise); a tighter robust spread
+        # (a few nearly identical strips) must not turn a modestly worse fit into an outlier.
+        spread = max(spread, _NRMSE_SPREAD_FLOOR)
         for k, w in zip(np.flatnonzero(ok), worst[ok]):
             score = (math.log(w) - med) / spread if spread > 0 else 0.0
             if score > z_limit and w > _NRMSE_RATIO * math.exp(med):
@@ -426,7 +431,7 @@ def population_summary(records: Sequence[dict[str, Any]], z_limit: float = Z_OUT
         "method": (f"converged samples only; median and robust spread (1.4826 x MAD) in the fit's internal coordinate "
                    f"(log value for log-scaled parameters: spread is then relative); outlier when "
                    f"|x - median| / sqrt(spread^2 + stderr^2) > {z_limit:g} on any parameter, or when the worst NRMSE "
-                   f"has a robust z > {z_limit:g} on a log scale and exceeds {_NRMSE_RATIO:g} x the median; correlation "
+                   f"has a robust z > {z_limit:g} on a log scale (spread at least {_NRMSE_SPREAD_FLOOR:g}) and exceeds {_NRMSE_RATIO:g} x the median; correlation "
                    f"(Pearson, internal coordinates) over the samples that are not outliers; spread_intrinsic removes "
                    f"the median estimation variance"),
     }

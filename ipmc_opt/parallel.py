@@ -470,7 +470,8 @@ class Runner:
                 bar.update(1)
             return
         text = describe(out) if describe is not None else ("done" if out.ok else f"failed: {_one_line(out.error)}")
-        self._line(f"[{done}/{total}] {names[out.index]}: {text} ({out.seconds:.1f} s)")
+        when = f"{out.seconds:.1f} s" if self.serial else f"{out.seconds:.1f} s after submission"
+        self._line(f"[{done}/{total}] {names[out.index]}: {text} ({when})")
 
     def _line(self, text: str) -> None:
         if self.progress:
