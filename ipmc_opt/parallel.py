@@ -49,6 +49,7 @@ __all__ = [
     "resolve_scheduler",
     "default_workers",
     "worker_cache",
+    "dask_setup",
 ]
 
 #: Environment variable naming the default scheduler address (or ``none``).
@@ -186,6 +187,23 @@ def worker_cache(key: Hashable, build: Callable[[], Any]) -> Any:
     return value
 
 
+def dask_setup(worker: Any = None) -> None:
+    """Dask preload hook of the LocalCluster's worker processes: ignore Ctrl-C.
+
+    A terminal's Ctrl-C reaches every process of the foreground group; the
+    client shuts its local workers down itself (`Runner.close`), so a worker
+    must not die of the signal first with a traceback of its own. Dask calls
+    this in each worker process, also in one the nanny restarts.
+
+    Parameters
+    ----------
+    worker : distributed.Worker, optional
+        The worker (unused).
+    """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @dataclass
 class TaskOutcome:
     """What one task produced.
@@ -252,7 +270,7 @@ class Runner:
         self.client = None
         self.cluster = None
         self._futures: list = []
-        self._before: set[int] = set()
+        self._before: set[int] | None = None  # processes before our LocalCluster started (None: none started)
 
     # ---- life cycle ------------------------------------------------------------------
     @property
@@ -283,11 +301,32 @@ class Runner:
             n = self.workers or default_workers()
             # Processes that exist already are not ours to kill on close (e.g. a cluster a test started).
             self._before = {p.pid for p in _descendants()}
-            # One single-threaded worker process per core; no dashboard (no port to clash with
-            # other users on a shared machine); task errors are reported by `map`, not by the worker logs.
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                        silence_logs=logging.CRITICAL)
-            self.client = Client(self.cluster)
+            # One single-threaded worker process per core; the dashboard on a free port (8787 may be
+            # taken by another user's cluster on a shared machine); task errors are reported by `map`,
+            # not by the worker logs; workers ignore Ctrl-C (dask_setup) because close() ends them.
+            # A Ctrl-C while the cluster starts is held until it has started, then acted on, so
+            # that no half-started worker is left behind.
+            pressed: list[int] = []
+            previous = None
+            if threading.current_thread() is threading.main_thread():
+                previous = signal.signal(signal.SIGINT, lambda signum, frame: pressed.append(signum))
+            try:
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                            silence_logs=logging.CRITICAL, preload=["ipmc_opt.parallel"])
+            except BaseException:
+                self.close()
+                raise
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGINT, previous)
+            if pressed:
+                self.close(interrupted=True)
+                raise KeyboardInterrupt
+            try:
+                self.client = Client(self.cluster)
+            except BaseException:
+                self.close()
+                raise
         else:
             try:
                 self.client = Client(self.scheduler, timeout="20s")
@@ -305,14 +344,14 @@ class Runner:
         A second Ctrl-C during this bounded shutdown is ignored on purpose: an
         interrupted shutdown is what leaves orphaned worker processes.
         """
-        if self.client is None and self.cluster is None:
+        if self.client is None and self.cluster is None and self._before is None:
             return
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             # Only the local cluster's processes are ours to clean up; a remote scheduler's are not.
-            children = [p for p in _descendants() if p.pid not in self._before] if self.cluster is not None else []
+            children = [p for p in _descendants() if p.pid not in self._before] if self._before is not None else []
             if self.client is not None:
                 try:
                     pending = [f for f in self._futures if not f.done()]
@@ -333,6 +372,7 @@ class Runner:
         finally:
             self.client = None
             self.cluster = None
+            self._before = None
             self._futures = []
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
