@@ -44,12 +44,15 @@ def register(subparsers) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing result file")
     p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
     p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
-    p.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="worker processes for --multistart (default 1)")
+    p.add_argument("--jobs", type=_positive_int, default=None, metavar="N", help="deprecated: use --workers")
     p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
     p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
     p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
                    help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
     p.add_argument("--quiet", action="store_true", help="do not print the result table")
+    from ipmc_opt import parallel
+
+    parallel.add_arguments(p)  # where the --multistart starts run (a LocalCluster by default)
     p.set_defaults(func=identify_main)
 
     v = subparsers.add_parser(
@@ -172,10 +175,11 @@ def identify_main(args: argparse.Namespace) -> int:
             base.entries[name].check(value)
         except InputError as exc:
             raise InputError(f"--fix {name}={value:g}: {exc}") from None
+    runner = _multistart_runner(args)
     experiments = _read_all(args.data)
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
-                         n_jobs=args.jobs, max_iterations=args.max_iterations, n_segments=args.n_segments,
-                         progress=args.multistart > 1 and sys.stderr.isatty())
+                         max_iterations=args.max_iterations, n_segments=args.n_segments,
+                         progress=args.multistart > 1 and not args.quiet, scheduler=runner.scheduler, workers=runner.workers)
     est.fit(experiments)
     result = est.result_
     result.to_json(args.out)
@@ -189,6 +193,22 @@ def identify_main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     return 0
+
+
+def _multistart_runner(args: argparse.Namespace):
+    """The checked ``--scheduler`` / ``--workers`` of ``--multistart`` (``--jobs N`` = ``--workers N``, deprecated)."""
+    import warnings
+
+    from ipmc_opt import parallel
+
+    if args.jobs is not None:
+        warnings.warn("ipmc identify --jobs is deprecated; use --workers (and --scheduler)", DeprecationWarning, stacklevel=2)
+        print("ipmc identify: --jobs is deprecated; use --workers N (a LocalCluster) or --scheduler", file=sys.stderr)
+        if args.workers is None:
+            args.workers = args.jobs
+        if args.jobs == 1 and args.scheduler is None:
+            args.scheduler = "none"
+    return parallel.runner_from_args(args, "ipmc identify")
 
 
 def validate_main(args: argparse.Namespace) -> int:

@@ -34,11 +34,11 @@ from __future__ import annotations
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import contextlib
+import uuid
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-import multiprocessing
 import numpy as np
 from scipy import stats
 
@@ -63,16 +63,16 @@ SOLVERS = ("lm", "ipopt")
 
 
 @dataclass(frozen=True)
-class _Task:
-    """Everything a worker process needs for one start (picklable)."""
+class _StartSpec:
+    """What every start of one multi-start round shares (sent once to each worker)."""
 
+    token: str
     experiments: tuple
     params: Parameters
     free_names: tuple[str, ...]
     n_segments: int
     sigma: Any
     solver: str
-    z0: np.ndarray
     bounds: tuple[np.ndarray, np.ndarray]
     max_iterations: int
     tol: float
@@ -114,9 +114,13 @@ def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_ite
     raise InputError(f"solver = {solver!r}; choose one of {', '.join(SOLVERS)}")
 
 
-def _run_task(task: _Task) -> LeastSquaresResult:
-    problem = ResidualProblem(list(task.experiments), task.params, list(task.free_names), n_segments=task.n_segments, sigma=task.sigma)
-    return solve(problem, task.solver, task.z0, task.bounds, task.max_iterations, task.tol)
+def _run_start(z0: np.ndarray, spec: _StartSpec) -> LeastSquaresResult:
+    """One start on a worker; the residual problem (and its CasADi graphs) is built once per worker."""
+    from ipmc_opt.parallel import worker_cache
+
+    problem = worker_cache(("multistart", spec.token), lambda: ResidualProblem(
+        list(spec.experiments), spec.params, list(spec.free_names), n_segments=spec.n_segments, sigma=spec.sigma))
+    return solve(problem, spec.solver, z0, spec.bounds, spec.max_iterations, spec.tol)
 
 
 class IPMCIdentifier:
@@ -145,7 +149,15 @@ class IPMCIdentifier:
     multistart_spread : float, optional
         Factor of the random starts around the start (default 3).
     n_jobs : int, optional
-        Worker processes for multi-start (default 1: in this process).
+        Worker processes for multi-start when `scheduler` is None (default
+        1: in this process; more: a Dask LocalCluster of that many workers).
+    scheduler : str, optional
+        Where the starts run (`ipmc_opt.parallel.Runner`): ``"none"``
+        (serial), ``"local"`` (a LocalCluster) or a Dask scheduler address.
+        Default None: decided by `n_jobs`.
+    workers : int, optional
+        LocalCluster worker processes (default: `n_jobs` if > 1, else one
+        per core).
     max_iterations : int, optional
         Iteration limit of each solve.
     tol : float, optional
@@ -209,7 +221,8 @@ class IPMCIdentifier:
                  sigma: Mapping | Sequence | None = None, multistart: int = 1, multistart_spread: float = 3.0,
                  n_jobs: int = 1, max_iterations: int = 60, tol: float = 1e-8, n_segments: int = 10,
                  search_factor: float = 100.0, identifiability_rtol: float = 1e-5, max_internal_stderr: float = 0.5,
-                 refine_noise: bool = True, noise_ratio_limit: float = 1.25, misfit_warning: float = 3.0, random_state: int | None = 0, progress: bool = False) -> None:
+                 refine_noise: bool = True, noise_ratio_limit: float = 1.25, misfit_warning: float = 3.0, random_state: int | None = 0, progress: bool = False,
+                 scheduler: str | None = None, workers: int | None = None) -> None:
         self.free = free
         self.fixed = fixed
         self.start = start
@@ -229,6 +242,8 @@ class IPMCIdentifier:
         self.misfit_warning = misfit_warning
         self.random_state = random_state
         self.progress = progress
+        self.scheduler = scheduler
+        self.workers = workers
 
     # ---- configuration checks ------------------------------------------------------
     def _start_params(self) -> Parameters:
@@ -292,35 +307,50 @@ class IPMCIdentifier:
             starts.append(np.clip(z, lo, hi))
         return starts
 
+    def _runner(self):
+        """The `ipmc_opt.parallel.Runner` of the multi-start, or None to solve in this process."""
+        if self.multistart <= 1:
+            return None
+        scheduler = self.scheduler
+        if scheduler is None:
+            if self.n_jobs <= 1:
+                return None
+            scheduler = "local"
+        from ipmc_opt.parallel import Runner
+
+        runner = Runner(scheduler=scheduler, workers=self.workers or (self.n_jobs if self.n_jobs > 1 else None),
+                        label="ipmc identify", progress=self.progress)
+        return None if runner.serial else runner
+
     def _solve_starts(self, problem: ResidualProblem, experiments, params, free, start: Parameters) -> tuple[LeastSquaresResult, list[dict]]:
         # The search box stays the one around the user's start, also for refits from an optimum.
         bounds = problem.coordinates.bounds(start, self.search_factor)
         starts = self._starts(problem, bounds)
         results: list[LeastSquaresResult | None] = [None] * len(starts)
-        bar = None
-        if self.progress:
-            from tqdm.auto import tqdm
+        runner = getattr(self, "_active_runner", None)
+        if runner is not None and len(starts) > 1:
+            # The data and options go to each worker once; a task is one start vector.
+            spec = runner.share(_StartSpec(uuid.uuid4().hex, tuple(experiments), params, tuple(free), int(self.n_segments),
+                                           self.sigma_used_, self.solver, bounds, int(self.max_iterations), float(self.tol)))
+            names = [f"start {k + 1}" for k in range(len(starts))]
+            for out in runner.map(_run_start, starts, spec, names=names):
+                if not out.ok:
+                    raise out.error  # as the serial path would: a failing start is not silently dropped
+                results[out.index] = out.value
+        else:
+            bar = None
+            if self.progress:
+                from tqdm.auto import tqdm
 
-            bar = tqdm(total=len(starts), desc="ipmc identify", unit="start", leave=False)
-        try:
-            if self.n_jobs > 1 and len(starts) > 1:
-                tasks = [_Task(tuple(experiments), params, tuple(free), int(self.n_segments), self.sigma_used_, self.solver, z,
-                               bounds, int(self.max_iterations), float(self.tol)) for z in starts]
-                ctx = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(max_workers=min(self.n_jobs, len(tasks)), mp_context=ctx) as pool:
-                    futures = {pool.submit(_run_task, t): k for k, t in enumerate(tasks)}
-                    for fut in as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        if bar is not None:
-                            bar.update(1)
-            else:
+                bar = tqdm(total=len(starts), desc="ipmc identify", unit="start", leave=False)
+            try:
                 for k, z in enumerate(starts):
                     results[k] = solve(problem, self.solver, z, bounds, int(self.max_iterations), float(self.tol))
                     if bar is not None:
                         bar.update(1)
-        finally:
-            if bar is not None:
-                bar.close()
+            finally:
+                if bar is not None:
+                    bar.close()
         summary = [{"cost": float(r.cost), "status": r.status, "iterations": int(r.iterations), "seconds": float(r.seconds)}
                    for r in results]
         finite = [r for r in results if math.isfinite(r.cost)]
@@ -342,6 +372,17 @@ class IPMCIdentifier:
         IPMCIdentifier
             ``self``, with the learned attributes set.
         """
+        self._check_config()
+        runner = self._runner()
+        # One cluster for every round of this fit; closed (workers shut down) also on Ctrl-C.
+        with runner if runner is not None else contextlib.nullcontext():
+            self._active_runner = runner
+            try:
+                return self._fit(experiments)
+            finally:
+                self._active_runner = None
+
+    def _fit(self, experiments: Sequence) -> "IPMCIdentifier":
         t_start = time.perf_counter()
         self._check_config()
         experiments = list(experiments)

@@ -349,6 +349,14 @@ class Runner:
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if interrupted:
+            # Tearing down mid-operation makes the in-process scheduler's pending coroutines end in
+            # errors that asyncio and Dask would log as tracebacks; the user asked to stop and has
+            # the one-line "interrupted" message instead.
+            import logging
+
+            for name in ("asyncio", "distributed", "tornado"):
+                logging.getLogger(name).setLevel(logging.CRITICAL + 1)
         try:
             # Only the local cluster's processes are ours to clean up; a remote scheduler's are not.
             children = [p for p in _descendants() if p.pid not in self._before] if self._before is not None else []
