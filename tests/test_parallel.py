@@ -93,3 +93,15 @@ def test_multistart_ctrl_c_shuts_workers_down(tmp_path):
     time.sleep(1.0)
     assert _alive(children) == [], "processes left behind after Ctrl-C"
     assert not out.exists()  # nothing written
+
+
+@pytest.mark.slow
+def test_stability_study_on_a_local_cluster_equals_serial():
+    from tuning.cases.position import stability_study
+
+    kw = dict(n_runs=4, seconds=2.5, iterations=2, seed=3)
+    serial = stability_study(scheduler="none", **kw)
+    dask = stability_study(scheduler="local", workers=2, **kw)
+    serial.pop("seconds"), dask.pop("seconds")
+    assert dask == serial  # same seeds, same summary, wherever the runs ran
+    assert serial["runs"] == 4 and serial["destabilised_runs"] == 0

@@ -5,6 +5,7 @@
     ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N]
     ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
+                        [--scheduler ADDRESS|local|none] [--workers N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
 surgical). Exit status 0 when the tuned controller improved the criterion and
@@ -45,6 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
+    from ipmc_opt import parallel
+
+    parallel.add_arguments(p)  # where the stability study's runs go (a LocalCluster by default)
     p.set_defaults(func=handler)
 
 
@@ -96,9 +100,13 @@ def handler(args: argparse.Namespace) -> int:
     if case == "stability":
         from .cases.position import stability_study
 
+        from ipmc_opt import parallel
+
         runs = _int("--runs", args.runs, 1)
+        runner = parallel.runner_from_args(args, "ipmc tune stability")  # checks --scheduler / --workers
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
         extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
+        extra.update(scheduler=runner.scheduler, workers=runner.workers, progress=True)
         data = stability_study(n_runs=runs, seed=seed, **extra)
         write_json(data, args.out)
         print(f"ipmc tune stability: {data['destabilised_runs']} of {data['runs']} seeded runs destabilised the "

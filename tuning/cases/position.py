@@ -171,14 +171,17 @@ def _desired(r: np.ndarray) -> np.ndarray:
 
 
 def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6, seed: int = 0,
-                    segments: int = 8) -> dict:
+                    segments: int = 8, scheduler: str | None = "none", workers: int | None = None,
+                    progress: bool = False) -> dict:
     """Classical IFT on ``n_runs`` seeded noisy, drifting rigs: is the loop ever destabilised?
 
     Each run draws its own strip (perturbation) and noise from ``seed + run``
     and tunes the position PID. Every controller that IFT applied to the rig
     (each iteration's parameters and the final one) is checked on the loop
     linearised at the rig's true parameters, drifted to the end of the run,
-    and the measured records must stay bounded.
+    and the measured records must stay bounded. The runs are independent
+    tasks of `ipmc_opt.parallel.Runner` (serial by default; a LocalCluster or
+    a Dask scheduler on request); the result does not depend on where they ran.
 
     Parameters
     ----------
@@ -192,6 +195,13 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         First seed.
     segments : int, optional
         Strip segments.
+    scheduler : str, optional
+        ``"none"`` (default: in this process), ``"local"`` or a Dask
+        scheduler address.
+    workers : int, optional
+        LocalCluster worker processes (default: one per core).
+    progress : bool, optional
+        Progress bar on a terminal, a line per run otherwise.
 
     Returns
     -------
@@ -202,31 +212,41 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         (min / median / max of J_initial/J_final), ``experiments_per_run``,
         ``seconds``.
     """
+    from ipmc_opt.parallel import Runner
+
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise InputError(f"n_runs = {n_runs!r} must be an integer >= 1")
     t0 = time.perf_counter()
-    r = reference(seconds)
-    bad, ratios, rejected_runs, rejected_steps, experiments = [], [], 0, 0, []
-    for k in range(int(n_runs)):
-        s = seed + k
-        rig = make_rig(s, segments)
-        tuner = _tuner(rig, r, s).fit(iterations)
-        truth = IPMCPlant(rig.model, rig.drifted_params(), dt=DT, output="displacement")
-        applied = [h.parameters for h in tuner.history_] + [tuner.controller_.parameters]
-        unstable = any(not truth.is_closed_loop_stable(tuner.controller.with_parameters(p)) for p in applied)
-        final = rig.run(r, tuner.controller_)
-        bounded = bool(np.all(np.isfinite(final.y)) and np.max(np.abs(final.y)) < 10 * np.max(np.abs(r)))
-        if unstable or not bounded:
-            bad.append(s)
-        n_rej = sum("rejected_unstable" in h.flags for h in tuner.history_)
-        rejected_steps += n_rej
-        rejected_runs += n_rej > 0
-        ratios.append(tuner.initial_criterion_ / tuner.criterion_)
-        experiments.append(tuner.experiments_)
-    ratios = np.asarray(ratios)
+    runs: list[dict | None] = [None] * int(n_runs)
+    with Runner(scheduler=scheduler, workers=workers, label="ipmc tune stability", progress=progress) as run:
+        for out in run.map(_stability_run, [seed + k for k in range(int(n_runs))], float(seconds), int(iterations),
+                           int(segments), names=[f"seed {seed + k}" for k in range(int(n_runs))]):
+            if not out.ok:
+                raise out.error  # a run that fails is a failure of the study, as in a serial loop
+            runs[out.index] = out.value
+    bad = [r["seed"] for r in runs if r["destabilised"]]
+    rejected_steps = sum(r["rejected_steps"] for r in runs)
+    rejected_runs = sum(r["rejected_steps"] > 0 for r in runs)
+    ratios = np.asarray([r["ratio"] for r in runs])
+    experiments = [r["experiments"] for r in runs]
     return {"runs": int(n_runs), "seconds_per_record": seconds, "iterations": iterations,
             "destabilised_runs": len(bad), "destabilised_seeds": bad,
             "runs_with_rejected_steps": int(rejected_runs), "rejected_unstable_steps": int(rejected_steps),
             "improvement_ratio": {"min": float(ratios.min()), "median": float(np.median(ratios)),
                                   "max": float(ratios.max())},
             "experiments_per_run": int(max(experiments)), "seconds": time.perf_counter() - t0}
+
+
+def _stability_run(s: int, seconds: float, iterations: int, segments: int) -> dict:
+    """One seeded run of `stability_study` (a task: small arguments, the rig built where it runs)."""
+    r = reference(seconds)
+    rig = make_rig(s, segments)
+    tuner = _tuner(rig, r, s).fit(iterations)
+    truth = IPMCPlant(rig.model, rig.drifted_params(), dt=DT, output="displacement")
+    applied = [h.parameters for h in tuner.history_] + [tuner.controller_.parameters]
+    unstable = any(not truth.is_closed_loop_stable(tuner.controller.with_parameters(p)) for p in applied)
+    final = rig.run(r, tuner.controller_)
+    bounded = bool(np.all(np.isfinite(final.y)) and np.max(np.abs(final.y)) < 10 * np.max(np.abs(r)))
+    return {"seed": int(s), "destabilised": bool(unstable or not bounded),
+            "rejected_steps": int(sum("rejected_unstable" in h.flags for h in tuner.history_)),
+            "ratio": float(tuner.initial_criterion_ / tuner.criterion_), "experiments": int(tuner.experiments_)}
