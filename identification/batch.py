@@ -275,14 +275,15 @@ def fit_sample(task: SampleTask, options: BatchOptions) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``{"status", "message", "seconds", "result"}``; ``result`` is the
+        ``{"status", "message", "seconds", "cpu_seconds", "result"}``
+        (wall and CPU time of the task [s]); ``result`` is the
         result-file dict (None on error) with ``sample``, ``files`` and
         ``batch`` (hash, seed, options) added.
     """
     from .data import read_experiment
     from .fit import IPMCIdentifier
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         experiments = [read_experiment(f) for f in task.files]
         est = IPMCIdentifier(free=options.free, fixed=dict(options.fixed), start=dict(options.start),
@@ -293,13 +294,15 @@ def fit_sample(task: SampleTask, options: BatchOptions) -> dict[str, Any]:
         result = est.result_.to_dict()
     except (InputError, ValueError, OSError, ArithmeticError, RuntimeError, MemoryError) as exc:
         # A bad file or a solver failure ends this sample only; the others go on.
-        return {"status": "error", "message": _one_line(exc), "seconds": time.perf_counter() - t0, "result": None}
+        return {"status": "error", "message": _one_line(exc), "seconds": time.perf_counter() - t0,
+                "cpu_seconds": time.process_time() - c0, "result": None}
     status = "converged" if result["solver"]["status"] == "converged" else "not_converged"
     message = "" if status == "converged" else f"solver {result['solver']['status']}: {result['solver'].get('message', '')}"
     result["sample"] = task.sample
     result["files"] = list(task.files)
     result["batch"] = {"hash": task.hash, "seed": task.seed, "options": options.to_dict()}
-    return {"status": status, "message": message.strip(), "seconds": time.perf_counter() - t0, "result": result}
+    return {"status": status, "message": message.strip(), "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0, "result": result}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -690,6 +693,7 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
                     # Written as each sample finishes: an interrupted batch keeps it (resume).
                     write_output(out / t.result_name, json.dumps(value["result"], indent=2, allow_nan=False) + "\n")
                 records[t.sample] = _sample_record(t, value["status"], value["message"], value["result"], value["seconds"])
+                records[t.sample]["cpu_seconds"] = float(value.get("cpu_seconds", 0.0))
     samples = [records[t.sample] for t in tasks]
     flags = [{"status": s["status"], "result": s.pop("_result")} for s in samples]
     population = population_summary(flags)

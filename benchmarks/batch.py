@@ -1,0 +1,110 @@
+"""Batch identification of a lot: serial in-process vs a Dask LocalCluster on all cores, in one run.
+
+The lot is made by ``examples/make_example_lot.py``: ``--samples`` strips (16 by
+default, no outliers, no corrupt file), one 3 s record at 100 Hz each (current
+and displacement), three free parameters (c_A, r_c, alpha_0), simulated with
+the fit's discretisation. The same `identification.batch.run_batch` call runs
+
+1. serially (``scheduler="none"``), in this process: the CasADi graphs are
+   built once here, on the first sample, as a real serial run does;
+2. on a `distributed.LocalCluster` with one single-threaded worker process per
+   core (``--workers``, default all cores): each worker builds its graphs on
+   its first sample. The cluster's start-up is timed separately and the ratio
+   is given with and without it.
+
+The results must be identical (same per-sample seeds); the benchmark checks
+it. Per-task overhead: ``--tasks`` trivial tasks through `ipmc_opt.parallel.Runner`
+on the same cluster (time per task) and, for the batch, cluster wall time
+minus the fit time per worker.
+
+Run from the repository root: ``python benchmarks/batch.py [--samples 16] [--workers N]``.
+Wall times depend on the machine's load; quote them with the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from identification.batch import BatchOptions, run_batch
+from ipmc_opt.parallel import Runner, default_workers
+
+ROOT = Path(__file__).resolve().parents[1]
+FREE = ("c_A", "r_c", "alpha_0")
+
+
+def _lot(folder: Path, n: int) -> list[str]:
+    spec = importlib.util.spec_from_file_location("make_example_lot", ROOT / "examples" / "make_example_lot.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.write_lot(folder, n_samples=n, outliers={}, corrupt=False, n_segments=10, substeps=1)
+    return sorted(str(p) for p in folder.glob("*.csv"))
+
+
+def _values(batch) -> dict:
+    return {s["sample"]: {n: e["value"] for n, e in s["parameters"].items()} for s in batch.samples}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; return the exit status (1 when the results differ)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=16, help="strips in the lot (default 16)")
+    ap.add_argument("--workers", type=int, default=default_workers(), help="LocalCluster workers (default: all cores)")
+    ap.add_argument("--tasks", type=int, default=200, help="trivial tasks for the per-task overhead (default 200)")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        files = _lot(tmp / "lot", args.samples)
+        start = json.loads((tmp / "lot" / "start.json").read_text())
+        options = BatchOptions(free=FREE, start=start)
+        print(f"lot: {args.samples} strips, 1 record of 300 samples each, {len(FREE)} free parameters; "
+              f"{os.cpu_count()} cores, {args.workers} workers")
+
+        t0 = time.perf_counter()
+        serial = run_batch(files, tmp / "serial", options, scheduler="none")
+        t_serial = time.perf_counter() - t0
+        fit_seconds = sum(s["seconds"] for s in serial.samples)
+
+        t0 = time.perf_counter()
+        with Runner(scheduler="local", workers=args.workers, progress=False) as run:
+            t_start = time.perf_counter() - t0
+            address = run.cluster.scheduler_address
+            t1 = time.perf_counter()
+            dask = run_batch(files, tmp / "dask", options, scheduler=address)
+            t_dask = time.perf_counter() - t1
+            # Per-task overhead: trivial tasks, submit to result, on the same (warm) cluster.
+            t2 = time.perf_counter()
+            outs = list(run.map(abs, list(range(-args.tasks, 0))))
+            t_trivial = time.perf_counter() - t2
+            assert all(o.ok for o in outs)
+        t_total = time.perf_counter() - t0
+    t3 = time.perf_counter()
+    with Runner(scheduler="none", progress=False) as run:
+        list(run.map(abs, list(range(-args.tasks, 0))))
+    t_trivial_serial = time.perf_counter() - t3
+    same = _values(serial) == _values(dask)
+    print(f"serial (in-process)           : {t_serial:7.2f} s   ({fit_seconds:.2f} s in the fits)")
+    print(f"LocalCluster start-up         : {t_start:7.2f} s")
+    print(f"LocalCluster batch            : {t_dask:7.2f} s   ratio serial / cluster {t_serial / t_dask:5.2f}x")
+    print(f"LocalCluster incl. start/close: {t_total - t_trivial:7.2f} s   ratio {t_serial / (t_total - t_trivial):5.2f}x")
+    print(f"per-task overhead (trivial)   : {1e3 * t_trivial / args.tasks:7.2f} ms/task on the cluster, "
+          f"{1e3 * t_trivial_serial / args.tasks:.3f} ms/task serial")
+    dask_fit = sum(s["seconds"] for s in dask.samples)
+    cpu_serial = sum(s.get("cpu_seconds", 0.0) for s in serial.samples)
+    cpu_dask = sum(s.get("cpu_seconds", 0.0) for s in dask.samples)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"batch overhead                : {t_dask - dask_fit / args.workers:7.2f} s (cluster wall - fit time / workers; "
+          f"fits took {dask_fit:.2f} s on the workers vs {fit_seconds:.2f} s serially)")
+    print(f"CPU time in the fits          : {cpu_serial:7.2f} s serial, {cpu_dask:.2f} s on the workers "
+          f"(equal work: a wall-time ratio below the worker count is contention; load average {load:.1f})")
+    print(f"results identical to serial   : {same}")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
