@@ -714,8 +714,8 @@ def plot_population(batch: BatchResult):
     """Figure of each free parameter across the lot, outliers marked.
 
     One panel per parameter: every converged sample's estimate with its
-    standard error, the population median and robust spread band, outliers
-    in red. Drawn on a `matplotlib.figure.Figure` (no pyplot, no backend
+    standard error, the population median and robust spread band; outlier
+    samples in red (a filled diamond on the parameter that flags them). Drawn on a `matplotlib.figure.Figure` (no pyplot, no backend
     switch).
 
     Parameters
@@ -742,31 +742,32 @@ def plot_population(batch: BatchResult):
     for k, n in enumerate(names):
         ax = axes[k // ncol, k % ncol]
         pop = batch.population["parameters"][n]
-        xs, ys, es, cs = [], [], [], []
+        med = pop["median"]
+        if pop["scale"] == "log":
+            # a lot spans far less than a decade: a linear axis reads better; the band is the log spread
+            lo, hi = med * math.exp(-pop["spread"]), med * math.exp(pop["spread"])
+        else:
+            lo, hi = med - pop["spread"], med + pop["spread"]
+        ax.axhspan(lo, hi, color="0.88", label="median ± robust spread")
+        ax.axhline(med, color="0.3", lw=1)
         for i, s in enumerate(conv):
             e = s["parameters"].get(n)
             if e is None:
                 continue
-            xs.append(i)
-            ys.append(e["value"])
-            es.append(0.0 if e.get("stderr") is None else e["stderr"])
-            cs.append("C3" if s["outlier"] else "C0")
-        med = pop["median"]
-        if pop["scale"] == "log":
-            lo, hi = med * math.exp(-pop["spread"]), med * math.exp(pop["spread"])
-            ax.set_yscale("log")
-        else:
-            lo, hi = med - pop["spread"], med + pop["spread"]
-        ax.axhspan(lo, hi, color="0.85", label="median ± robust spread")
-        ax.axhline(med, color="0.3", lw=1)
-        for x, y, e, c in zip(xs, ys, es, cs):
-            ax.errorbar([x], [y], yerr=[e], fmt="o", ms=4, color=c, capsize=2)
+            err = [0.0 if e.get("stderr") is None else e["stderr"]]
+            if not s["outlier"]:
+                ax.errorbar([i], [e["value"]], yerr=err, fmt="o", ms=4, color="C0", capsize=2)
+            elif any(r.startswith(f"{n} ") for r in s["outlier_reasons"]):
+                # the parameter that makes the sample an outlier
+                ax.errorbar([i], [e["value"]], yerr=err, fmt="D", ms=6, color="C3", capsize=2)
+            else:
+                ax.errorbar([i], [e["value"]], yerr=err, fmt="o", ms=5, mfc="none", color="C3", capsize=2)
         ax.set_title(f"{n} [{pop['unit']}]", fontsize=9)
         ax.set_xticks(range(len(conv)))
         ax.set_xticklabels([s["sample"] for s in conv], rotation=90, fontsize=6)
     for k in range(len(names), nrow * ncol):
         axes[k // ncol, k % ncol].set_visible(False)
     n_out = batch.population["n_outliers"]
-    fig.suptitle(f"lot of {len(batch.samples)} samples: {len(conv)} converged, {n_out} outlier{'s' * (n_out != 1)} (red)",
-                 fontsize=10)
+    fig.suptitle(f"lot of {len(batch.samples)} samples: {len(conv)} converged, {n_out} outlier{'s' * (n_out != 1)} "
+                 f"(red; filled diamond: the parameter that flags it); band: median ± robust spread", fontsize=10)
     return fig
