@@ -1,0 +1,334 @@
+"""Design yield: the fraction of strips of a lot with which an optimised design meets every specification.
+
+``ipmc design DEVICE --yield LOT/summary.json --samples N`` draws ``N`` strip
+parameter sets from the lot's population (``ipmc identify-batch``: median,
+intrinsic robust spread and correlation of the free parameters, in the fit's
+internal coordinates, i.e. log values for log-scaled parameters), or from one
+``ipmc identify`` result (its standard errors, independent: the result file
+carries no covariance), evaluates the optimised design with each draw (the
+device's design-problem function, on Dask through `ipmc_opt.parallel.Runner`)
+and reports the fraction meeting every constraint with a 95 % Wilson
+interval, the constraints that fail most often with their margins, and a
+histogram figure.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ipmc_opt import PARAM_NAMES, InputError, Parameters
+
+__all__ = ["population_draws", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
+
+#: Relative constraint tolerance counted as met (the optimiser's own tolerance is ~1e-8).
+_TOL = 1e-6
+#: Draws per task (amortises the per-task overhead of the cluster).
+_CHUNK = 16
+
+
+def _is_log(name: str) -> bool:
+    return Parameters.reference().entries[name].transform == "log"
+
+
+def _load(source: Mapping[str, Any] | str | os.PathLike) -> Mapping[str, Any]:
+    if isinstance(source, Mapping):
+        return source
+    path = Path(source)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"--yield {path}: file does not exist") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--yield {path}: not a readable JSON file ({exc})") from None
+    if not isinstance(data, Mapping):
+        raise InputError(f"--yield {path}: the top level must be an object (summary.json or a result file)")
+    return data
+
+
+def nominal_parameters(source: Mapping[str, Any] | str | os.PathLike) -> dict[str, float]:
+    """The lot's median strip (or a result's estimates) as ``{name: value}`` [SI].
+
+    Parameters
+    ----------
+    source : mapping or path
+        As for `population_draws`.
+
+    Returns
+    -------
+    dict
+        Values of the parameters the draws vary.
+    """
+    data = _load(source)
+    if isinstance(data.get("population"), Mapping):
+        return {n: float(p["median"]) for n, p in (data["population"].get("parameters") or {}).items()
+                if n in PARAM_NAMES and p.get("median") is not None}
+    if isinstance(data.get("parameters"), Mapping):
+        return {n: float(e["value"]) for n, e in data["parameters"].items()
+                if n in PARAM_NAMES and isinstance(e, Mapping) and e.get("free")}
+    raise InputError("--yield: give the summary.json of ipmc identify-batch or a result file of ipmc identify")
+
+
+def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed: int = 0) -> list[dict[str, float]]:
+    """Strip parameter sets drawn from a lot's population or one result's uncertainty.
+
+    Parameters
+    ----------
+    source : mapping or path
+        ``summary.json`` of ``ipmc identify-batch`` (``population``) or a
+        result file of ``ipmc identify`` (``parameters`` with ``stderr``).
+    n : int
+        Number of draws.
+    seed : int, optional
+        Seed of the draws.
+
+    Returns
+    -------
+    list of dict
+        ``{name: value}`` [SI] of the drawn parameters (the others stay at the
+        design's values), each inside the admissible range.
+
+    Raises
+    ------
+    ipmc_opt.InputError
+        A file that is neither, or one without any free parameter.
+    """
+    source = _load(source)
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"--samples {n!r} must be an integer >= 1")
+    names: list[str] = []
+    mean, sd = [], []
+    corr = None
+    if isinstance(source.get("population"), Mapping):
+        pop = source["population"].get("parameters") or {}
+        for name, p in pop.items():
+            if name not in PARAM_NAMES:
+                continue
+            spread = p.get("spread_intrinsic", p.get("spread"))
+            if p.get("median") is None or spread is None or not math.isfinite(float(spread)):
+                continue
+            names.append(name)
+            mean.append(math.log(p["median"]) if _is_log(name) else float(p["median"]))
+            sd.append(float(spread))
+        c = source["population"].get("correlation")
+        if c and c.get("matrix") is not None:
+            corr = (list(c["names"]), np.array([[0.0 if v is None else v for v in row] for row in c["matrix"]], float))
+    elif isinstance(source.get("parameters"), Mapping):
+        for name, e in source["parameters"].items():
+            if name in PARAM_NAMES and isinstance(e, Mapping) and e.get("free") and e.get("stderr") is not None:
+                v, s = float(e["value"]), float(e["stderr"])
+                names.append(name)
+                mean.append(math.log(v) if _is_log(name) else v)
+                sd.append(s / v if _is_log(name) else s)
+    else:
+        raise InputError("--yield: give the summary.json of ipmc identify-batch or a result file of ipmc identify")
+    if not names:
+        raise InputError("--yield: the file has no free parameter with a spread or standard error to draw from")
+    k = len(names)
+    C = np.eye(k)
+    if corr is not None:
+        idx = {nm: i for i, nm in enumerate(corr[0])}
+        for i, a in enumerate(names):
+            for j, b in enumerate(names):
+                if i != j and a in idx and b in idx:
+                    C[i, j] = corr[1][idx[a], idx[b]]
+        # a sample correlation of few strips may be slightly indefinite: clip its eigenvalues
+        w, V = np.linalg.eigh((C + C.T) / 2)
+        C = (V * np.clip(w, 1e-9, None)) @ V.T
+        d = np.sqrt(np.diag(C))
+        C = C / np.outer(d, d)
+    cov = np.outer(sd, sd) * C
+    rng = np.random.default_rng(seed)
+    Z = rng.multivariate_normal(np.array(mean), cov, size=int(n), method="eigh")
+    ref = Parameters.reference()
+    draws = []
+    for z in Z:
+        d = {}
+        for name, v in zip(names, z):
+            x = math.exp(v) if _is_log(name) else float(v)
+            e = ref.entries[name]
+            lo = e.lower if not e.lower_open else e.lower + 1e-12 * max(1.0, abs(e.lower))
+            hi = e.upper if not e.upper_open else e.upper - 1e-12 * max(1.0, abs(e.upper))
+            d[name] = float(min(max(x, lo), hi))
+        draws.append(d)
+    return draws
+
+
+def _evaluate_chunk(draws: list[dict[str, float]], shared: tuple) -> list[tuple[float, list[float]]]:
+    """Objective and constraint values of the design for each draw (a task)."""
+    device, x = shared
+    out = []
+    for d in draws:
+        dev = copy.copy(device)
+        dev.params = device.params.replace(**d)
+        try:
+            obj, g = dev.design_problem().evaluate(np.asarray(x, dtype=float))
+        except (ArithmeticError, ValueError, RuntimeError):
+            obj, g = float("nan"), np.full(len(device.design_problem().constraints), np.nan)
+        out.append((float(obj), [float(v) for v in g]))
+    return out
+
+
+@dataclass
+class YieldResult:
+    """Outcome of `design_yield`.
+
+    Attributes
+    ----------
+    n : int
+        Draws evaluated.
+    n_ok : int
+        Draws meeting every constraint.
+    fraction : float
+        ``n_ok / n``.
+    ci95 : (float, float)
+        95 % Wilson interval of the fraction.
+    constraints : list of dict
+        Per constraint: ``name, unit, kind, bound, fail_fraction, margin_p05,
+        margin_median`` (margins relative to the bound, >= 0 met), worst first.
+    objective : dict
+        ``name, unit, median, p05, p95`` over the draws.
+    values : dict
+        Raw ``objective`` and per-constraint ``margins`` (lists, for the figure).
+    source : str
+        Where the draws came from.
+    """
+
+    n: int
+    n_ok: int
+    fraction: float
+    ci95: tuple[float, float]
+    constraints: list[dict[str, Any]]
+    objective: dict[str, Any]
+    values: dict[str, Any]
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able summary (without the raw values)."""
+        return {"samples": self.n, "meeting_all": self.n_ok, "fraction": self.fraction, "ci95": list(self.ci95),
+                "constraints": self.constraints, "objective": self.objective, "source": self.source,
+                "method": "draws in the fit's internal coordinates (log values for log-scaled parameters) from the "
+                          "population's median, intrinsic robust spread and correlation (or a result's standard "
+                          "errors); a draw meets a constraint when its margin relative to the bound is >= "
+                          f"-{_TOL:g}; 95 % Wilson interval"}
+
+    def __str__(self) -> str:
+        lines = [f"yield: {self.n_ok} of {self.n} drawn strips meet every specification: {100 * self.fraction:.1f} % "
+                 f"(95 % interval {100 * self.ci95[0]:.1f} - {100 * self.ci95[1]:.1f} %)"]
+        for c in self.constraints[:3]:
+            lines.append(f"  {c['name']:<18} fails in {100 * c['fail_fraction']:5.1f} %; margin 5th percentile "
+                         f"{100 * c['margin_p05']:+.2f} % of the bound")
+        return "\n".join(lines)
+
+
+def _wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def design_yield(device: Any, x: Sequence[float], draws: Sequence[Mapping[str, float]], *, scheduler: str | None = "none",
+                 workers: int | None = None, progress: bool = False, source: str = "") -> YieldResult:
+    """Evaluate the design ``x`` of ``device`` with every drawn strip.
+
+    Parameters
+    ----------
+    device : object
+        A designed device with ``params``, ``design_problem()`` (and the state
+        its optimisation left, e.g. the chosen thickness); sent once to each
+        worker.
+    x : sequence of float
+        The optimised design variables.
+    draws : sequence of mapping
+        Parameter sets from `population_draws`.
+    scheduler, workers, progress
+        See `ipmc_opt.parallel.Runner` (default: serial).
+    source : str, optional
+        Description of the draws for the report.
+
+    Returns
+    -------
+    YieldResult
+    """
+    from ipmc_opt.parallel import Runner
+
+    problem = device.design_problem()
+    specs = problem.constraints
+    chunks = [list(draws[i:i + _CHUNK]) for i in range(0, len(draws), _CHUNK)]
+    results: list[list | None] = [None] * len(chunks)
+    with Runner(scheduler=scheduler, workers=workers, label="ipmc design --yield", progress=progress) as run:
+        shared = run.share((device, [float(v) for v in x]))
+        for out in run.map(_evaluate_chunk, chunks, shared, names=[f"draws {i * _CHUNK + 1}-{i * _CHUNK + len(c)}"
+                                                                    for i, c in enumerate(chunks)]):
+            if not out.ok:
+                raise out.error
+            results[out.index] = out.value
+    flat = [r for chunk in results for r in chunk]
+    obj = np.array([r[0] for r in flat])
+    G = np.array([r[1] for r in flat])
+    sgn = np.array([1.0 if c.kind == "min" else -1.0 for c in specs])
+    bound = np.array([c.bound for c in specs])
+    scale = np.where(bound != 0, np.abs(bound), 1.0)
+    margins = sgn * (G - bound) / scale
+    margins = np.where(np.isfinite(margins), margins, -np.inf)  # a failed evaluation meets nothing
+    met = margins >= -_TOL
+    ok = met.all(axis=1)
+    n = len(flat)
+    rows = []
+    for j, c in enumerate(specs):
+        m = margins[:, j]
+        rows.append({"name": c.name, "unit": c.unit, "kind": c.kind, "bound": float(c.bound),
+                     "fail_fraction": float(np.mean(~met[:, j])),
+                     "margin_p05": float(np.percentile(m[np.isfinite(m)], 5)) if np.isfinite(m).any() else None,
+                     "margin_median": float(np.median(m[np.isfinite(m)])) if np.isfinite(m).any() else None})
+    rows.sort(key=lambda r: (-r["fail_fraction"], r["margin_p05"] if r["margin_p05"] is not None else -np.inf))
+    fin = obj[np.isfinite(obj)]
+    objective = {"name": problem.objective_name, "unit": problem.objective_unit,
+                 "median": float(np.median(fin)) if fin.size else None,
+                 "p05": float(np.percentile(fin, 5)) if fin.size else None,
+                 "p95": float(np.percentile(fin, 95)) if fin.size else None}
+    k = int(ok.sum())
+    return YieldResult(n, k, k / n, _wilson(k, n), rows, objective,
+                       {"objective": obj.tolist(), "margins": {c.name: margins[:, j].tolist() for j, c in enumerate(specs)}},
+                       source)
+
+
+def plot_yield(result: YieldResult):
+    """Histograms of the objective and of the margins of the three most critical constraints.
+
+    Parameters
+    ----------
+    result : YieldResult
+        A finished yield study.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.figure import Figure
+
+    crit = result.constraints[:3]
+    fig = Figure(figsize=(4.2 * (1 + len(crit)), 3.2), layout="constrained")
+    axes = fig.subplots(1, 1 + len(crit), squeeze=False)[0]
+    obj = np.array(result.values["objective"])
+    axes[0].hist(obj[np.isfinite(obj)], bins=30, color="C0")
+    axes[0].set_xlabel(f"{result.objective['name']} [{result.objective['unit']}]")
+    axes[0].set_ylabel("drawn strips")
+    for ax, c in zip(axes[1:], crit):
+        m = np.array(result.values["margins"][c["name"]])
+        ax.hist(100 * m[np.isfinite(m)], bins=30, color="C1")
+        ax.axvline(0.0, color="C3", lw=1.2)
+        ax.set_xlabel(f"{c['name']} margin [% of bound]")
+        ax.set_title(f"fails in {100 * c['fail_fraction']:.1f} %", fontsize=9)
+    fig.suptitle(f"yield {100 * result.fraction:.1f} % (95 % interval {100 * result.ci95[0]:.1f}-{100 * result.ci95[1]:.1f} %) "
+                 f"of {result.n} drawn strips", fontsize=10)
+    return fig

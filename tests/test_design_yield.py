@@ -1,0 +1,94 @@
+"""Design yield (design.yield_study, ``ipmc design DEVICE --yield LOT.json``)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import ipmc_cli
+from design.yield_study import design_yield, nominal_parameters, population_draws
+from ipmc_opt import InputError, Parameters
+
+REF = Parameters.reference()
+
+
+def _summary(c_a=30.0, alpha=0.11, spread=(0.06, 0.04), rho=0.5):
+    return {"population": {"parameters": {
+        "c_A": {"median": c_a, "spread": spread[0] * 1.1, "spread_intrinsic": spread[0], "scale": "log"},
+        "alpha_0": {"median": alpha, "spread": spread[1] * 1.1, "spread_intrinsic": spread[1], "scale": "log"}},
+        "correlation": {"names": ["c_A", "alpha_0"], "matrix": [[1.0, rho], [rho, 1.0]]}}}
+
+
+def test_draws_follow_the_population_median_spread_and_correlation():
+    draws = population_draws(_summary(), 4000, seed=1)
+    logs = np.log(np.array([[d["c_A"], d["alpha_0"]] for d in draws]))
+    assert np.exp(np.median(logs, axis=0)) == pytest.approx([30.0, 0.11], rel=0.01)
+    assert np.std(logs, axis=0) == pytest.approx([0.06, 0.04], rel=0.05)  # the intrinsic spread
+    assert np.corrcoef(logs.T)[0, 1] == pytest.approx(0.5, abs=0.05)
+    assert population_draws(_summary(), 5, seed=2) == population_draws(_summary(), 5, seed=2)
+    assert nominal_parameters(_summary()) == {"c_A": 30.0, "alpha_0": 0.11}
+
+
+def test_draws_from_one_result_use_its_standard_errors():
+    result = {"parameters": {"c_A": {"value": 30.0, "stderr": 0.3, "free": True},
+                             "r_c": {"value": 25.0, "stderr": None, "free": False}}}
+    draws = population_draws(result, 2000, seed=0)
+    assert set(draws[0]) == {"c_A"}
+    assert np.std(np.log([d["c_A"] for d in draws])) == pytest.approx(0.01, rel=0.08)
+
+
+@pytest.mark.parametrize("bad, message", [
+    ([1, 2], "top level"),
+    ({"something": 1}, "summary.json"),
+    ({"parameters": {"c_A": {"value": 30.0, "stderr": None, "free": False}}}, "no free parameter"),
+])
+def test_bad_yield_sources_are_refused(tmp_path, bad, message):
+    path = tmp_path / "lot.json"
+    path.write_text(json.dumps(bad))
+    with pytest.raises(InputError, match=message):
+        population_draws(path, 10)
+
+
+def test_yield_cli_refuses_a_missing_lot_before_any_work(tmp_path, capsys):
+    out = tmp_path / "d.json"
+    code = ipmc_cli.main(["design", "manipulator", "--out", str(out), "--no-derivative-free",
+                          "--yield", str(tmp_path / "missing.json"), "--scheduler", "none"])
+    assert code == 2 and "does not exist" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def manipulator():
+    from design.cli import design
+    from design.specs import load_spec
+
+    result, device = design(load_spec("manipulator", None), derivative_free=False)
+    assert result.feasible
+    return result, device
+
+
+def test_yield_of_the_nominal_strip_is_one_and_a_weaker_strip_fails_the_range(manipulator):
+    result, device = manipulator
+    nominal = [{"alpha_0": float(REF["alpha_0"])}] * 4
+    y = design_yield(device, result.x, nominal, scheduler="none")
+    assert y.n == 4 and y.fraction == 1.0 and y.ci95[1] == 1.0 and y.ci95[0] > 0.3
+    weak = [{"alpha_0": float(REF["alpha_0"]) * 0.8}] * 4
+    y = design_yield(device, result.x, weak, scheduler="none")
+    assert y.fraction == 0.0
+    assert y.constraints[0]["name"] in ("range", "reach") and y.constraints[0]["fail_fraction"] == 1.0
+    assert y.constraints[0]["margin_median"] == pytest.approx(-0.2, abs=0.05)  # range ~ alpha_0
+
+
+@pytest.mark.slow
+def test_yield_on_a_local_cluster_equals_serial(manipulator):
+    result, device = manipulator
+    draws = population_draws(_summary(c_a=36.0, alpha=0.13), 40, seed=3)
+    serial = design_yield(device, result.x, draws, scheduler="none")
+    dask = design_yield(device, result.x, draws, scheduler="local", workers=2)
+    assert dask.to_dict() == serial.to_dict()
+    assert 0.2 < serial.fraction < 0.9  # the optimum is on the range bound: about half the strips miss it
+    lo, hi = serial.ci95
+    assert lo < serial.fraction < hi and math.isclose(serial.fraction, serial.n_ok / 40)
