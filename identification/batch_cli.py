@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt import PARAM_NAMES, InputError
 from ipmc_opt import parallel
 
 __all__ = ["register", "batch_main"]
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
     subparsers : argparse._SubParsersAction
         The ``ipmc`` subcommand collection.
     """
-    from .cli import _nonnegative_int, _positive_int
+    from .cli import _nonnegative_int, add_fit_arguments
 
     p = subparsers.add_parser(
         "identify-batch", help="identify each strip of a lot (one fit per sample, on Dask)",
@@ -42,16 +42,8 @@ def register(subparsers) -> None:
     p.add_argument("data", nargs="+", metavar="DATA", help="measured files (.csv, .h5, .hdf5, .mat)")
     p.add_argument("--out", required=True, metavar="LOT/", help="output folder (created; its parent must exist)")
     p.add_argument("--group-by", default="sample", metavar="KEY", help="metadata key naming the sample (default sample)")
-    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters to fit (default: all not fixed)")
-    p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
-    p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a result file); default: reference strip")
-    p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
-                   help="noise sigma of a channel [SI] (default: estimated from each record)")
-    p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT")
-    p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="starts per sample (default 1)")
+    add_fit_arguments(p)  # --free, --fix, --start, --multistart (per sample), --solver, --n-segments, ...
     p.add_argument("--seed", type=_nonnegative_int, default=0, metavar="N", help="base seed of the per-sample seeds (default 0)")
-    p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
-    p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="iteration limit per fit (default 60)")
     p.add_argument("--plot", metavar="FIG.png", help="figure of each parameter across the lot, outliers marked")
     p.add_argument("--force", action="store_true", help="replace result files of other inputs or options")
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
@@ -73,17 +65,9 @@ def batch_main(args: argparse.Namespace) -> int:
         0 when every sample converged, 1 otherwise.
     """
     from .batch import BatchOptions, run_batch
-    from .cli import _parse_assignments, _parse_free
+    from .cli import fit_settings
 
-    free = _parse_free(args.free)
-    fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
-    sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
-    base = Parameters.from_json(args.start) if args.start else Parameters.reference()
-    for name, value in fixed.items():
-        try:
-            base.entries[name].check(value)
-        except InputError as exc:
-            raise InputError(f"--fix {name}={value:g}: {exc}") from None
+    free, fixed, sigma, base = fit_settings(args)
     if free is not None and set(free) & set(fixed):
         raise InputError(f"parameter {sorted(set(free) & set(fixed))[0]} is both in --free and --fix; give it in one")
     options = BatchOptions(free=None if free is None else tuple(free), fixed=fixed,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 
-__all__ = ["register", "identify_main", "validate_main"]
+__all__ = ["register", "identify_main", "validate_main", "add_fit_arguments", "fit_settings"]
 
 
 def register(subparsers) -> None:
@@ -37,18 +37,10 @@ def register(subparsers) -> None:
                     "included) and write the result file. Exit status: 0 converged, 1 not converged, 2 bad input.")
     p.add_argument("data", nargs="+", metavar="DATA", help="measured files (.csv, .h5, .hdf5, .mat)")
     p.add_argument("--out", required=True, metavar="RESULT.json", help="result file to write")
-    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters to fit (default: all not fixed)")
-    p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
-    p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a previous result file); default: reference strip")
+    add_fit_arguments(p)
     p.add_argument("--plot", metavar="FIG.png", help="plot data vs model per experiment and channel, with residuals")
     p.add_argument("--force", action="store_true", help="overwrite an existing result file")
-    p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
-    p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
     p.add_argument("--jobs", type=_positive_int, default=None, metavar="N", help="deprecated: use --workers")
-    p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
-    p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
-    p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
-                   help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
     p.add_argument("--quiet", action="store_true", help="do not print the result table")
     from ipmc_opt import parallel
 
@@ -69,6 +61,51 @@ def register(subparsers) -> None:
     v.add_argument("--max-nrmse", type=float, default=None, metavar="X",
                    help="exit with status 1 when any channel's NRMSE exceeds X (e.g. 0.05)")
     v.set_defaults(func=validate_main)
+
+
+def add_fit_arguments(p) -> None:
+    """Add the fit options shared by ``identify`` and ``identify-batch`` (free, fixed, start, solver, ...).
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The subcommand's parser.
+    """
+    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters to fit (default: all not fixed)")
+    p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
+    p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a previous result file); default: reference strip")
+    p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
+    p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
+    p.add_argument("--n-segments", type=_positive_int, default=10, metavar="N", help="model segments (default 10)")
+    p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
+    p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
+                   help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
+
+
+def fit_settings(args: argparse.Namespace) -> tuple[list[str] | None, dict[str, float], dict[str, float] | None, Parameters]:
+    """Checked ``--free``, ``--fix``, ``--sigma`` and ``--start`` of `add_fit_arguments`.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed arguments.
+
+    Returns
+    -------
+    (free, fixed, sigma, start)
+        Free names (None: all not fixed), fixed values [SI], noise sigmas [SI]
+        (None: estimated) and the start parameters.
+    """
+    free = _parse_free(args.free)
+    fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
+    sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
+    base = Parameters.from_json(args.start) if args.start else Parameters.reference()
+    for name, value in fixed.items():
+        try:
+            base.entries[name].check(value)
+        except InputError as exc:
+            raise InputError(f"--fix {name}={value:g}: {exc}") from None
+    return free, fixed, sigma, base
 
 
 def _positive_int(text: str) -> int:
@@ -166,15 +203,7 @@ def identify_main(args: argparse.Namespace) -> int:
 
     _check_output(args.out, args.force, "--out")
     _check_plot(args.plot)
-    free = _parse_free(args.free)
-    fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
-    sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
-    base = Parameters.from_json(args.start) if args.start else Parameters.reference()
-    for name, value in fixed.items():
-        try:
-            base.entries[name].check(value)
-        except InputError as exc:
-            raise InputError(f"--fix {name}={value:g}: {exc}") from None
+    free, fixed, sigma, base = fit_settings(args)
     runner = _multistart_runner(args)
     experiments = _read_all(args.data)
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
