@@ -528,8 +528,8 @@ def _status_of(result: Mapping) -> tuple[str, str]:
     return "not_converged", f"solver {s.get('status')}: {s.get('message', '')}".strip()
 
 
-def check_outputs(out: Path, tasks: Sequence[SampleTask], plot: Path | None, force: bool,
-                  batch_hash: str) -> tuple[list[SampleTask], dict[str, dict]]:
+def check_outputs(out: Path, tasks: Sequence[SampleTask], plot: Path | None,
+                  force: bool) -> tuple[list[SampleTask], dict[str, dict]]:
     """Check the output folder before any work; find the samples already done.
 
     Parameters
@@ -541,10 +541,8 @@ def check_outputs(out: Path, tasks: Sequence[SampleTask], plot: Path | None, for
     plot : Path or None
         Figure path.
     force : bool
-        Overwrite conflicting files (result files of other inputs, an earlier
-        summary of another batch).
-    batch_hash : str
-        Hash of this batch (an earlier summary with the same hash is ours).
+        Overwrite conflicting files (result files of other inputs or options,
+        a summary or figure that identify-batch did not write).
 
     Returns
     -------
@@ -579,7 +577,9 @@ def check_outputs(out: Path, tasks: Sequence[SampleTask], plot: Path | None, for
             conflicts.append(str(path))
         todo.append(t)
     prev_summary = _read_previous(out / SUMMARY_JSON) if (out / SUMMARY_JSON).exists() else None
-    ours = prev_summary is not None and prev_summary.get("batch_hash") == batch_hash
+    # An earlier summary of identify-batch in this folder is rebuilt from the result files
+    # (e.g. after strips were added to the lot); anything else there is not ours to replace.
+    ours = prev_summary is not None and "batch_hash" in prev_summary and "samples" in prev_summary
     for p in (out / SUMMARY_JSON, out / SUMMARY_CSV, plot):
         if p is not None and p.exists() and not ours:
             conflicts.append(str(p))
@@ -661,7 +661,7 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
     plot_path = None if plot is None else Path(plot)
     tasks = plan_batch(paths, options, group_by)
     batch_hash = hashlib.sha256("".join(t.hash for t in tasks).encode()).hexdigest()
-    todo, done = check_outputs(out, tasks, plot_path, force, batch_hash)
+    todo, done = check_outputs(out, tasks, plot_path, force)
     out.mkdir(exist_ok=True)
     records: dict[str, dict] = {}
     for t in tasks:
@@ -672,11 +672,11 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
             records[t.sample] = rec
     runner = Runner(scheduler=scheduler, workers=workers, label=label, progress=progress)
     if progress and done:
-        runner._line(f"{len(done)} of {len(tasks)} samples already done in {out} (resumed, not refitted)")
+        runner.log(f"{len(done)} of {len(tasks)} samples already done in {out} (resumed, not refitted)")
     if todo:
         with runner as run:
             if progress:
-                run._line(f"fitting {len(todo)} sample{'s' * (len(todo) != 1)} {run.describe()}")
+                run.log(f"fitting {len(todo)} sample{'s' * (len(todo) != 1)} {run.describe()}")
 
             def describe(o) -> str:
                 if not o.ok:

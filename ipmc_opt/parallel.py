@@ -385,7 +385,7 @@ class Runner:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
         if interrupted:
-            self._line("interrupted: pending tasks cancelled, workers shut down")
+            self.log("interrupted: pending tasks cancelled, workers shut down")
 
     # ---- work ------------------------------------------------------------------------
     def share(self, obj: Any) -> Any:
@@ -519,9 +519,10 @@ class Runner:
             return
         text = describe(out) if describe is not None else ("done" if out.ok else f"failed: {_one_line(out.error)}")
         when = f"{out.seconds:.1f} s" if self.serial else f"{out.seconds:.1f} s after submission"
-        self._line(f"[{done}/{total}] {names[out.index]}: {text} ({when})")
+        self.log(f"[{done}/{total}] {names[out.index]}: {text} ({when})")
 
-    def _line(self, text: str) -> None:
+    def log(self, text: str) -> None:
+        """Print ``label: text`` on the progress stream (when progress is on)."""
         if self.progress:
             self._write(f"{self.label}: {text}\n")
 

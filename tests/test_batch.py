@@ -5,7 +5,7 @@ The lot (examples/make_example_lot.py): 12 strips drawn from a known population
 example set's generating values), two injected outliers (strip-04: c_A x 1.8,
 strip-09: alpha_0 x 0.6) and one corrupt file (strip-13). To keep the tests
 short each strip has one 3 s record at 100 Hz and three free parameters, and
-the strips are simulated with the fit's own discretisation (10 segments), so
+the strips are simulated with the fit's own discretisation (6 segments), so
 the 95 % intervals are exact statements and "recovered within the interval"
 can be tested; the batch's behaviour does not depend on this choice.
 """
@@ -32,6 +32,7 @@ from ipmc_opt.parallel import Runner, resolve_scheduler, worker_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 FREE = ("c_A", "r_c", "alpha_0")
+NSEG = 6
 OUTLIERS = {"strip-04", "strip-09"}
 
 
@@ -45,19 +46,19 @@ def _lot_module():
 @pytest.fixture(scope="module")
 def lot(tmp_path_factory):
     folder = tmp_path_factory.mktemp("lot")
-    truth = _lot_module().write_lot(folder, n_samples=12, n_segments=10, substeps=1)
+    truth = _lot_module().write_lot(folder, n_samples=12, n_segments=NSEG, substeps=1)
     files = sorted(str(p) for p in folder.glob("*.csv"))
     return folder, files, truth
 
 
 def _options(folder: Path) -> BatchOptions:
     start = json.loads((folder / "start.json").read_text())
-    return BatchOptions(free=FREE, start=start)
+    return BatchOptions(free=FREE, start=start, n_segments=NSEG)
 
 
 def _cli_args(folder: Path, files, out, *extra):
     return ["identify-batch", *files, "--free", ",".join(FREE), "--start", str(folder / "start.json"),
-            "--out", str(out), *map(str, extra)]
+            "--n-segments", str(NSEG), "--out", str(out), *map(str, extra)]
 
 
 @pytest.fixture(scope="module")
@@ -136,22 +137,7 @@ def test_lot_recovered_outliers_flagged_corrupt_reported(lot, serial):
 # Dask: a 2-worker LocalCluster gives the serial results, also when a worker dies
 # ---------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_cluster_equals_serial(lot, serial, cluster, tmp_path, capsys):
-    folder, files, _ = lot
-    c, _ = cluster
-    status = ipmc_cli.main(_cli_args(folder, files, tmp_path / "lot", "--scheduler", c.scheduler_address))
-    captured = capsys.readouterr()
-    assert status == 1, captured.err  # the corrupt sample
-    assert "[13/13]" in captured.err  # one progress line per task when not on a terminal
-    dask = json.loads((tmp_path / "lot" / "summary.json").read_text())
-    ref = json.loads((serial[0] / "summary.json").read_text())
-    assert _values(dask) == _values(ref)  # bit-identical: per-sample seeds, same code path
-    assert [s["outlier"] for s in dask["samples"]] == [s["outlier"] for s in ref["samples"]]
-    assert dask["population"] == ref["population"]
-
-
-@pytest.mark.slow
-def test_killed_worker_loses_no_sample(lot, serial, cluster, tmp_path):
+def test_cluster_equals_serial_and_a_killed_worker_loses_no_sample(lot, serial, cluster, tmp_path, capsys):
     folder, files, _ = lot
     c, client = cluster
     out = tmp_path / "lot"
@@ -162,20 +148,25 @@ def test_killed_worker_loses_no_sample(lot, serial, cluster, tmp_path):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list(out.glob("strip-*.json")):
             time.sleep(0.05)
-        pids = client.run(os.getpid)
-        pid = sorted(pids.values())[0]
+        pid = sorted(client.run(os.getpid).values())[0]
         os.kill(pid, signal.SIGKILL)
         killed.append(pid)
 
     thread = threading.Thread(target=kill_one)
     thread.start()
-    batch = run_batch(files, out, _options(folder), scheduler=c.scheduler_address)
+    status = ipmc_cli.main(_cli_args(folder, files, out, "--scheduler", c.scheduler_address))
     thread.join()
+    captured = capsys.readouterr()
     assert killed, "no worker was killed"
+    assert status == 1, captured.err  # the corrupt sample
+    assert "[13/13]" in captured.err  # one progress line per task when not on a terminal
+    dask = json.loads((out / "summary.json").read_text())
     ref = json.loads((serial[0] / "summary.json").read_text())
-    assert _values(batch.to_dict()) == _values(ref)
-    assert [s["status"] for s in batch.samples] == ["converged"] * 12 + ["error"]
-    client.wait_for_workers(2, timeout=60)  # the nanny restarted it; the cluster stays usable
+    assert [s["status"] for s in dask["samples"]] == ["converged"] * 12 + ["error"]
+    assert _values(dask) == _values(ref)  # bit-identical: per-sample seeds, same code path
+    assert [s["outlier"] for s in dask["samples"]] == [s["outlier"] for s in ref["samples"]]
+    assert dask["population"] == ref["population"]
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the worker; the cluster stays usable
 
 
 # ---------------------------------------------------------------------------------
@@ -289,6 +280,10 @@ def test_conflicting_outputs_refused_without_force(tmp_path, capsys):
     assert status == 2 and "--force" in err and "s1.json" in err
     assert (out / "s1.json").read_text() == '{"batch": {"hash": "another"}}\n'
     assert not (out / "summary.json").exists()
+    (out / "s1.json").unlink()
+    (out / "summary.json").write_text("{}\n")  # not written by identify-batch: not replaced without --force
+    assert ipmc_cli.main(["identify-batch", f, "--out", str(out), "--free", "c_A", "--scheduler", "none", "--quiet"]) == 2
+    assert "summary.json" in capsys.readouterr().err and (out / "summary.json").read_text() == "{}\n"
     (tmp_path / "file").write_text("x")
     assert ipmc_cli.main(["identify-batch", f, "--out", str(tmp_path / "file"), "--scheduler", "none"]) == 2
     assert ipmc_cli.main(["identify-batch", f, "--out", str(tmp_path / "no" / "lot"), "--scheduler", "none"]) == 2
