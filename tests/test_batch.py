@@ -228,9 +228,12 @@ def test_interrupted_batch_resumes_without_refitting(lot, serial, cluster, tmp_p
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("strip-*.json") if p.name in finished} == finished
     ref = json.loads((serial[0] / "summary.json").read_text())
     assert _values(batch.to_dict()) == _values(ref)
-    # A third run refits nothing at all.
-    again = run_batch(files, out, _options(folder), scheduler="none")
-    assert all(s["resumed"] for s in again.samples if s["status"] != "error")
+    # A third run, without the corrupt file, refits nothing, rebuilds the summary and exits 0.
+    good = [f for f in files if "corrupt" not in f]
+    again = run_batch(good, out, _options(folder), scheduler="none")
+    assert len(again.samples) == 12 and all(s["resumed"] for s in again.samples)
+    assert again.exit_status == 0
+    assert json.loads((out / "summary.json").read_text())["population"]["n_samples"] == 12
 
 
 # ---------------------------------------------------------------------------------
@@ -252,6 +255,11 @@ def test_grouping_by_metadata_with_stem_fallback(tmp_path):
     groups = group_files([a1, b, a2])
     assert groups == {"strip A": [str(Path(a1).resolve()), str(Path(a2).resolve())], "b": [str(Path(b).resolve())]}
     assert list(group_files([a1, b], key="operator")) == ["a1", "b"]  # key absent: file stems
+    from identification.data import read_experiment, write_hdf5
+
+    h5 = tmp_path / "a3.h5"
+    write_hdf5(read_experiment(a1), h5)  # binary formats are grouped by their metadata too
+    assert list(group_files([a1, str(h5)])) == ["strip A"]
     with pytest.raises(InputError, match="given twice"):
         group_files([a1, a1])
     with pytest.raises(InputError, match="does not exist"):
