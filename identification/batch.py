@@ -25,7 +25,10 @@ Outliers: a sample is flagged when, on any parameter free in it, its robust
 z-score ``(x - median) / sqrt(spread^2 + stderr^2)`` exceeds `Z_OUTLIER`
 (3.5) in the fit's internal coordinate (log value for log-scaled
 parameters); the estimate's own standard error in the denominator keeps a
-poorly determined parameter from flagging a good strip. It is also flagged
+poorly determined parameter from flagging a good strip. Median and spread are
+those of the strips that look like the population (within 7 x 1.4826 MAD of
+the median, then iterated to within 3.5 spreads): the MAD alone is too noisy
+a scale for a dozen strips. It is also flagged
 when its worst NRMSE is far above the lot's (robust z of the log NRMSE above
 3.5 and more than twice the median).
 """
@@ -331,6 +334,22 @@ def _robust(values: np.ndarray) -> tuple[float, float]:
     return med, _MAD_TO_SD * float(np.median(np.abs(values - med)))
 
 
+def _population_spread(x: np.ndarray, med: float, mad_spread: float, z_limit: float) -> tuple[float, float] | None:
+    """Median and standard deviation of the values that look like the population (None: too few)."""
+    if not mad_spread > 0:
+        return None
+    inl = np.abs(x - med) <= 2 * z_limit * mad_spread
+    for _ in range(20):
+        if inl.sum() < 3:
+            return None
+        m, sd = float(np.median(x[inl])), float(np.std(x[inl], ddof=1))
+        new = np.abs(x - m) <= z_limit * sd if sd > 0 else inl
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    return m, sd
+
+
 def _worst_nrmse(result: Mapping) -> float:
     vals = [float(d["nrmse"]) for ch in result.get("fit", {}).values() for d in ch.values() if d.get("nrmse") is not None]
     return max(vals) if vals else float("nan")
@@ -381,7 +400,15 @@ def population_summary(records: Sequence[dict[str, Any]], z_limit: float = Z_OUT
             continue
         x = np.array([v[0] for v in pts.values()])
         se = np.array([v[1] for v in pts.values()])
-        med, spread = _robust(x)
+        med0, mad0 = _robust(x)
+        # The MAD of a dozen strips is a noisy scale (it made a -1.9 sigma strip of a 9-strip
+        # lot an outlier in a trial), so the spread is re-estimated as the standard deviation of
+        # the strips that look like the population: start from those within twice the limit of
+        # the MAD-based score and iterate "within the limit of the current spread" to a fixed
+        # point. These scores use the values alone, so a poorly determined estimate (large
+        # stderr, not flagged below) cannot inflate the spread that judges the others.
+        refined = _population_spread(x, med0, mad0, z_limit)
+        med, spread = refined if refined is not None else (med0, mad0)
         intrinsic = math.sqrt(max(spread ** 2 - float(np.median(se[np.isfinite(se)] ** 2)) if np.isfinite(se).any() else 0.0, 0.0))
         log = _is_log(n)
         pop[n] = {"median": math.exp(med) if log else med,
@@ -431,8 +458,10 @@ def population_summary(records: Sequence[dict[str, Any]], z_limit: float = Z_OUT
         "parameters": pop,
         "correlation": corr,
         "nrmse": {"median_of_worst": nrmse_med},
-        "method": (f"converged samples only; median and robust spread (1.4826 x MAD) in the fit's internal coordinate "
-                   f"(log value for log-scaled parameters: spread is then relative); outlier when "
+        "method": (f"converged samples only; in the fit's internal coordinate (log value for log-scaled parameters: "
+                   f"spread is then relative) median and spread are the median and standard deviation of the samples "
+                   f"that look like the population (within {2 * z_limit:g} x 1.4826 MAD of the median, then iterated "
+                   f"to those within {z_limit:g} spreads); outlier when "
                    f"|x - median| / sqrt(spread^2 + stderr^2) > {z_limit:g} on any parameter, or when the worst NRMSE "
                    f"has a robust z > {z_limit:g} on a log scale (spread at least {_NRMSE_SPREAD_FLOOR:g}) and exceeds {_NRMSE_RATIO:g} x the median; correlation "
                    f"(Pearson, internal coordinates) over the samples that are not outliers; spread_intrinsic removes "

@@ -359,3 +359,13 @@ def test_scheduler_resolution(monkeypatch):
     assert resolve_scheduler(None) == "none"
     with pytest.raises(InputError, match="not a scheduler address"):
         resolve_scheduler("cluster")
+
+
+def test_small_lot_with_a_narrow_mad_flags_only_the_real_outlier():
+    # c_A of a 9-strip trial lot (6 % population): the MAD of these values is 2.5 %, which made
+    # the ordinary strip at 26.8 look like a -4.6 "robust z" outlier; only 52.1 is one.
+    values = [29.97, 28.41, 30.10, 52.08, 30.14, 31.31, 26.78, 29.59, 30.28]
+    records = [_record(f"s{k}", {"c_A": v}, {"c_A": 0.035}) for k, v in enumerate(values)]
+    pop = population_summary(records)
+    assert {r["sample"] for r in records if r["outlier"]} == {"s3"}
+    assert 0.03 < pop["parameters"]["c_A"]["spread"] < 0.07
