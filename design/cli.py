@@ -39,10 +39,18 @@ def register(subparsers) -> None:
     p.add_argument("--plot", metavar="FIG.png", help="figure of the optimum (range/workspace or flow curves)")
     p.add_argument("--no-derivative-free", action="store_true",
                    help="skip the differential-evolution comparison (it takes ~100x longer)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search and the yield draws (default 0)")
     p.add_argument("--strips", type=int, default=None, metavar="N",
                    help="stepper: number of strips n_a (default: the spec's mechanism.n_strips)")
+    p.add_argument("--yield", dest="yield_source", metavar="LOT.json",
+                   help="also evaluate the optimum with strips drawn from a lot (summary.json of ipmc identify-batch) "
+                        "or from one identification result; adds \"yield\" to the result (manipulator, pump)")
+    p.add_argument("--samples", type=int, default=200, metavar="N", help="strips drawn for --yield (default 200)")
+    p.add_argument("--yield-plot", metavar="FIG.png", help="histograms of the --yield study")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    from ipmc_opt import parallel
+
+    parallel.add_arguments(p)  # where the --yield evaluations run (a LocalCluster by default)
     p.set_defaults(func=run)
 
 
@@ -54,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
-    plan.check(inputs=[args.spec])
+    plan.add(args.yield_plot, "--yield-plot", FIGURE)
+    plan.check(inputs=[args.spec, args.yield_source])
     if args.seed < 0:
         raise InputError(f"--seed {args.seed}: a seed must be an integer >= 0")
     if args.strips is not None:
@@ -62,15 +71,40 @@ def run(args: argparse.Namespace) -> int:
     if args.plot and args.device not in ("manipulator", "pump"):
         raise InputError(f"--plot is available for the manipulator and the pump, not the {args.device}")
     spec = load_spec(args.device, args.spec)
+    draws = runner = nominal = None
+    if args.yield_source is not None:
+        from ipmc_opt import parallel
+
+        from .yield_study import nominal_parameters, population_draws
+
+        if args.device not in ("manipulator", "pump"):
+            raise InputError(f"--yield is available for the manipulator and the pump, not the {args.device}")
+        draws = population_draws(args.yield_source, args.samples, seed=args.seed)  # checked before any work
+        runner = parallel.runner_from_args(args, "ipmc design --yield")
+        # The design is made for the lot's median strip; the draws then say how many strips it serves.
+        nominal = nominal_parameters(args.yield_source)
+        print(f"ipmc design: designing for the median strip of {args.yield_source} "
+              f"({', '.join(f'{k} = {v:.4g}' for k, v in nominal.items())}; others: reference strip)")
     record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free, seed=args.seed,
-                                   strips=args.strips)
-    status, message = 0, ""
+                                   strips=args.strips, params=nominal)
+    status, message, study = 0, "", None
     if args.device in ("manipulator", "pump"):
         result, device = native
         if result.feasible:  # the result's own converter turns NaN into null: check the numbers that matter first
             check_finite_result("design result", {"objective": result.objective.get("value"), "x": result.x},
                                 cause="the device model did not evaluate at the optimum")
         text = str(result)
+        if draws is not None and result.feasible:
+            from .yield_study import design_yield
+
+            study = design_yield(device, result.x, draws, scheduler=runner.scheduler, workers=runner.workers,
+                                 progress=True, source=str(args.yield_source))
+            record["yield"] = study.to_dict()
+            text += "\n" + str(study)
+            if args.yield_plot:
+                from .yield_study import plot_yield
+
+                plan.write(args.yield_plot, lambda tmp: plot_yield(study).savefig(tmp, dpi=120))
         if not result.feasible:
             binding = [c for c in result.conflicting if c not in result.violated]
             message = (f"ipmc design: infeasible specification; conflicting constraints: "
@@ -102,13 +136,14 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def design(spec, *, derivative_free: bool = True, seed: int = 0):
+def design(spec, *, derivative_free: bool = True, seed: int = 0, params=None):
     """Optimise the manipulator or pump of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the
     flow-maximising frequency of the optimum within its limits, and the
-    flow there. (`design.pipeline.design_device` designs any of the six devices.)
+    flow there. ``params`` is the strip material (default: the reference
+    strip). (`design.pipeline.design_device` designs any of the six devices.)
     """
     from .pipeline import _optimised
 
-    return _optimised(spec, derivative_free, seed)
+    return _optimised(spec, derivative_free, seed, params)

@@ -69,7 +69,7 @@ def _strip(section: dict, n_segments: int | None = None) -> StripActuator:
 
 
 def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool = False, seed: int = 0,
-                  strips: int | None = None) -> tuple[dict, Any]:
+                  strips: int | None = None, params: Any = None) -> tuple[dict, Any]:
     """Design the device ``kind`` from ``spec``.
 
     Parameters
@@ -84,6 +84,8 @@ def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool 
         Seed of the derivative-free search and the IPOPT restarts.
     strips : int, optional
         Stepper only: number of strips (overrides ``mechanism.n_strips``).
+    params : Parameters, optional
+        Optimised devices only: the strip material to design for (default: the reference strip).
 
     Returns
     -------
@@ -100,7 +102,10 @@ def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool 
         raise InputError(f"the specification is for a {spec.kind!r}, not a {kind!r}")
     if strips is not None and kind != "stepper":
         raise InputError("--strips applies to the stepper motor only")
-    record, native = _BUILDERS[kind](spec, derivative_free=derivative_free, seed=seed, strips=strips)
+    if params is not None and kind not in ("manipulator", "pump"):
+        raise InputError("a strip material other than the reference (--yield) applies to the manipulator and the pump")
+    extra = {} if params is None else {"params": params}
+    record, native = _BUILDERS[kind](spec, derivative_free=derivative_free, seed=seed, strips=strips, **extra)
     record = {"device": kind, **record, "spec": {"sources": [_source(p) for p in spec.sources],
                                                  "values": spec.to_dict()}}
     return _finite(record), native
@@ -114,15 +119,15 @@ def _source(path: str) -> str:
 
 
 # ---- optimised devices ------------------------------------------------------------------
-def _optimised(spec: Spec, derivative_free: bool, seed: int):
+def _optimised(spec: Spec, derivative_free: bool, seed: int, params: Any = None):
     if spec.kind == "manipulator":
         from .micromanipulator import Micromanipulator
 
-        device = Micromanipulator(spec)
+        device = Micromanipulator(spec, params=params)
         return device.optimize(derivative_free=derivative_free, seed=seed), device
     from .micropump import Micropump
 
-    device = Micropump(spec)
+    device = Micropump(spec, params=params)
     result = device.optimize(derivative_free=derivative_free, seed=seed)
     if result.feasible:
         f_best, q_best = device.best_frequency(result.x)
@@ -142,8 +147,8 @@ def _from_result(result, sampled: dict) -> dict:
             "sampled_device": sampled}
 
 
-def _pump(spec: Spec, derivative_free: bool, seed: int, strips=None):
-    result, device = _optimised(spec, derivative_free, seed)
+def _pump(spec: Spec, derivative_free: bool, seed: int, strips=None, params=None):
+    result, device = _optimised(spec, derivative_free, seed, params)
     v = {k: val["value"] for k, val in result.variables.items()}
     sampled = {"strip": _strip_section(spec, v["strip_length"], v["strip_width"], spec["strip"]["thickness"]),
                "mechanism": {"membrane_radius": v["membrane_radius"], "membrane_thickness": v["membrane_thickness"],
@@ -153,8 +158,8 @@ def _pump(spec: Spec, derivative_free: bool, seed: int, strips=None):
     return _from_result(result, sampled), (result, device)
 
 
-def _manipulator(spec: Spec, derivative_free: bool, seed: int, strips=None):
-    result, device = _optimised(spec, derivative_free, seed)
+def _manipulator(spec: Spec, derivative_free: bool, seed: int, strips=None, params=None):
+    result, device = _optimised(spec, derivative_free, seed, params)
     v = {k: val["value"] for k, val in result.variables.items()}
     sampled = {"strip": _strip_section(spec, v["strip_length"], v["strip_width"], v["strip_thickness"]),
                "mechanism": {"lever_arm": v["lever_arm"], "hinge_stiffness": spec["mechanism"]["hinge_stiffness"],

@@ -5,6 +5,7 @@
     ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N] [--design DESIGN.json]
     ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
+                        [--scheduler ADDRESS|local|none] [--workers N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
 surgical, manipulator2d). Every case prints and writes (under ``comparison``) the tuned
@@ -56,6 +57,9 @@ def register(subparsers) -> None:
     p.add_argument("--design", metavar="DESIGN.json", help="tune the device of this design file "
                    "of ipmc design (default: the shipped default design)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    from ipmc_opt import parallel
+
+    parallel.add_arguments(p)  # where the stability study's runs go (a LocalCluster by default)
     p.set_defaults(func=handler)
 
 
@@ -114,9 +118,13 @@ def handler(args: argparse.Namespace) -> int:
     if case == "stability":
         from .cases.position import stability_study
 
+        from ipmc_opt import parallel
+
         runs = _int("--runs", args.runs, 1, MAX_RUNS)
+        runner = parallel.runner_from_args(args, "ipmc tune stability")  # checks --scheduler / --workers
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
         extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
+        extra.update(scheduler=runner.scheduler, workers=runner.workers, progress=True)
         data = stability_study(n_runs=runs, seed=seed, **extra)
         plan.write_json(args.out, data)
         plan.commit()
