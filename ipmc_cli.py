@@ -17,9 +17,20 @@ import sys
 _CLI_MODULES = ("ipmc_opt.cli", "identification.cli", "design.cli", "tuning.cli")
 
 
+def _version() -> str:
+    """Installed version of the ipmc-opt distribution (pyproject.toml), or a note when not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ipmc-opt")
+    except PackageNotFoundError:  # run from a source tree without `pip install -e .`
+        return "(not installed: run pip install -e . in the repository)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the ``ipmc`` argument parser with every available subcommand."""
     parser = argparse.ArgumentParser(prog="ipmc", description="IPMC actuator modelling, identification, design and tuning.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in _CLI_MODULES:
