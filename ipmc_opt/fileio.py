@@ -127,10 +127,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: 
     os.close(fd)
     try:
         write(tmp)
-        # mkstemp creates the file private (0600); give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        _give_default_mode(tmp)
         os.replace(tmp, target)
     except BaseException:
         try:
@@ -138,6 +135,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: 
         except OSError:
             pass
         raise
+
+
+def _give_default_mode(tmp: str) -> None:
+    # mkstemp creates the file private (0600); give it the mode a plain open() would.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
@@ -203,3 +207,40 @@ def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Non
     """Save a matplotlib figure to ``path`` atomically; the format follows the extension (PNG default)."""
     suffix = Path(path).suffix or ".png"
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix.lstrip(".")), suffix)
+
+
+def write_outputs_atomic(payloads: Mapping[str | os.PathLike, bytes]) -> None:
+    """Write several files all or nothing: every content is staged first, then renamed into place.
+
+    A command that produces several outputs (a table, a figure, a model file)
+    renders each to bytes and hands them here together, so a failure while
+    staging leaves no output (and no existing file) changed.
+
+    Parameters
+    ----------
+    payloads : mapping
+        Target path -> file content (bytes).
+    """
+    staged: list[tuple[str, Path]] = []
+    try:
+        for path, content in payloads.items():
+            target = Path(path)
+            folder = target.parent if str(target.parent) else Path(".")
+            if not folder.is_dir():
+                raise InputError(f"{target}: the folder {folder} does not exist")
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix + ".tmp", dir=folder)
+            staged.append((tmp, target))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(content)
+                fh.flush()
+                os.fsync(fh.fileno())
+            _give_default_mode(tmp)
+        for tmp, target in staged:
+            os.replace(tmp, target)
+    except BaseException:
+        for tmp, _ in staged:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        raise

@@ -111,3 +111,47 @@ def linearize(n: int, p: np.ndarray, g: np.ndarray, voltage: float = 0.0) -> Lin
     """Numeric `LinearModel` for parameter vector ``p`` and geometry vector ``g``."""
     A, B, C, D = (np.asarray(M, dtype=float) for M in linear_system_function(n)(p, g, float(voltage)))
     return LinearModel(A, B, C, D, DAE_OUTPUTS, float(voltage))
+
+
+def state_names(n: int) -> tuple[str, ...]:
+    """Names of the ``2 n + 8`` states of the linear (and DAE) model, in order.
+
+    ``v_k`` are the double-layer capacitor voltages [V] and ``r_k`` the
+    relaxation states (charge units) of segment k (1 = clamp); then the
+    first-mode filter's value and rate for the displacement, the tip's
+    inward shortening ``L - tip_x``, ``tip_y`` and the tip angle.
+    """
+    modes = []
+    for name in ("displacement", "shortening", "tip_y", "tip_angle"):
+        modes += [f"mode_{name}", f"mode_{name}_rate"]
+    return tuple([f"v_{k + 1}" for k in range(n)] + [f"r_{k + 1}" for k in range(n)] + modes)
+
+
+def operating_point(n: int, p: np.ndarray, g: np.ndarray, voltage: float = 0.0) -> dict[str, np.ndarray]:
+    """DC operating point about which `linearize` expands the DAE.
+
+    Parameters
+    ----------
+    n : int
+        Number of segments.
+    p : ndarray
+        Parameter vector (``PARAM_NAMES`` order, SI).
+    g : ndarray
+        Geometry vector (`ipmc_opt.Geometry.vector`).
+    voltage : float, optional
+        Operating voltage [V].
+
+    Returns
+    -------
+    dict
+        ``x`` (states, `state_names` order), ``z`` (algebraic node voltages
+        and link currents), ``y`` (outputs, `DAE_OUTPUTS` order, SI) and
+        ``residual``: the largest absolute DAE right-hand side at the point
+        (zero up to rounding at a true steady state).
+    """
+    p_dm, g_dm = ca.DM(np.asarray(p, dtype=float)), ca.DM(np.asarray(g, dtype=float))
+    x, z = steady_point(n, float(voltage), p_dm, g_dm)
+    ode, alg, y = dae_function(n)(x, z, float(voltage), p_dm, g_dm)
+    residual = float(max(np.max(np.abs(np.asarray(ode))), np.max(np.abs(np.asarray(alg)))))
+    return {"x": np.asarray(x, dtype=float).ravel(), "z": np.asarray(z, dtype=float).ravel(),
+            "y": np.asarray(y, dtype=float).ravel(), "residual": residual}

@@ -1,0 +1,57 @@
+"""Constants and fixtures shared by the test files.
+
+Paths are resolved from this file, so the suite runs from any working
+directory and from a clone with nothing beside it.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+import ipmc_opt
+
+#: Repository root (the folder holding pyproject.toml).
+REPO = Path(__file__).resolve().parents[1]
+#: The shipped synthetic example measurements.
+EXAMPLE_DATA = REPO / "examples" / "data"
+#: Generating parameters of the example data (an identify-compatible parameter file).
+TRUE_PARAMETERS = EXAMPLE_DATA / "TRUE_PARAMETERS.json"
+#: Held-out example record for validation.
+VALIDATION_DATA = EXAMPLE_DATA / "validation"
+#: Walk-through notebooks, executed by tests/test_notebooks.py and rendered by the docs.
+NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+#: The reference strip of the model documentation [m].
+REFERENCE_GEOMETRY = ipmc_opt.Geometry(length=30e-3, width=5e-3, thickness=0.2e-3)
+#: White sensor noise of the example data (examples/make_example_data.py) [SI].
+EXAMPLE_NOISE = {"current_A": 2e-4, "displacement_m": 1.5e-6, "force_N": 1e-4}
+
+
+def find_chromium() -> str | None:
+    """Path of a headless-capable Chromium, or None (the screenshot tests then skip)."""
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """Run ``ipmc`` in-process: ``run_cli(argv) -> (exit status, stdout, stderr)``."""
+    import ipmc_cli
+
+    def run(argv: list[str]) -> tuple[int, str, str]:
+        code = ipmc_cli.main([str(a) for a in argv])
+        captured = capsys.readouterr()
+        return code, captured.out, captured.err
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def reference_params() -> ipmc_opt.Parameters:
+    """The reference strip's parameter set."""
+    return ipmc_opt.Parameters.reference()
