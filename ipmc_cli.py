@@ -14,7 +14,7 @@ import sys
 
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
-_CLI_MODULES = ("ipmc_opt.cli", "ipmc_opt.linear_cli", "identification.cli", "design.cli", "tuning.cli")
+_CLI_MODULES = ("ipmc_opt.cli", "ipmc_opt.linear_cli", "identification.cli", "identification.html_report", "design.cli", "tuning.cli")
 
 
 def _version() -> str:

@@ -479,6 +479,8 @@ class IPMCIdentifier:
             "n_segments": int(self.n_segments),
             "solves": int(runs),
             "starts": starts_summary,
+            # the weights of the final solve [SI], so the residual can be re-evaluated (ipmc report)
+            "noise_sigma": noise,
         }
         final = ipmc_opt.Parameters({n: _replace_entry(fitted.entries[n], estimates[n]) for n in PARAM_NAMES})
         self.params_ = final
