@@ -15,8 +15,8 @@ from identification import curve_fit
 from identification.curve_fit import CurveFitWarning, model_function
 from identification.nist import MODELS, load_problems, lre, min_lre, read_problem
 
-NIST = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nist"
-needs_nist = pytest.mark.skipif(not NIST.is_dir(), reason=f"NIST StRD data not found at {NIST} (shared/ must sit beside the clone)")
+NIST = Path(__file__).resolve().parents[1] / "data" / "nist"  # NIST StRD, public domain (data/nist/README.md)
+needs_nist = pytest.mark.skipif(not NIST.is_dir(), reason=f"NIST StRD data not found at {NIST}")
 
 
 def f_ca(x, a, b, c):
