@@ -11,8 +11,9 @@ import pytest
 import ipmc_opt
 from identification.data import read_experiment
 from identification.fit import IPMCIdentifier, validate
+from conftest import EXAMPLE_DATA
 
-DATA = Path(__file__).resolve().parents[1] / "examples" / "data"
+DATA = EXAMPLE_DATA
 TIGHT = ("c_A", "r_c", "r_p", "alpha_0", "E")  # within 5 %; the rest within 15 %
 
 
