@@ -30,7 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
-from ipmc_opt.fileio import write_outputs_atomic
+from ipmc_opt.fileio import check_output_path, write_outputs_atomic
 
 __all__ = ["register", "report_main", "report_context", "render_report", "SECTIONS"]
 
@@ -316,16 +316,9 @@ def render_report(context: dict[str, Any]) -> str:
 
 
 def _check_out(path: str, force: bool) -> None:
-    p = Path(path)
-    if p.suffix.lower() not in (".html", ".htm"):
+    if Path(path).suffix.lower() not in (".html", ".htm"):
         raise InputError(f"--out {path}: the report is HTML; give a name ending in .html")
-    if p.is_dir():
-        raise InputError(f"--out {path}: is a folder; give a file name")
-    folder = p.parent if str(p.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"--out {path}: the folder {folder} does not exist")
-    if p.exists() and not force:
-        raise InputError(f"--out {path}: file exists; use --force to overwrite it")
+    check_output_path(path, force, "--out")
 
 
 def report_main(args: argparse.Namespace) -> int:

@@ -209,6 +209,34 @@ def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Non
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix.lstrip(".")), suffix)
 
 
+def check_output_path(path: str | os.PathLike, force: bool, option: str = "--out") -> Path:
+    """Check, before any work, that a command may write ``path``; return it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file.
+    force : bool
+        Whether an existing file may be replaced (``--force``).
+    option : str, optional
+        The option that named the file, for the message.
+
+    Raises
+    ------
+    ipmc_opt.InputError
+        The path is a folder, its folder does not exist, or it exists without ``force``.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {path}: is a folder; give a file name")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"{option} {path}: the folder {folder} does not exist")
+    if p.exists() and not force:
+        raise InputError(f"{option} {path}: file exists; use --force to overwrite it")
+    return p
+
+
 def write_outputs_atomic(payloads: Mapping[str | os.PathLike, bytes]) -> None:
     """Write several files all or nothing: every content is staged first, then renamed into place.
 

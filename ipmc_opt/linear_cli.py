@@ -25,7 +25,7 @@ import numpy as np
 
 from .cli import SAFE_VOLTAGE
 from .errors import InputError
-from .fileio import csv_table_text, write_outputs_atomic
+from .fileio import check_output_path, csv_table_text, write_outputs_atomic
 from .geometry import Geometry
 from .linear import LinearModel, operating_point, state_names
 from .model import IPMCModel
@@ -77,17 +77,8 @@ def _check_outputs(args: argparse.Namespace) -> list[Path]:
     named = [("--out", args.out), ("--plot", args.plot), ("--ss", args.ss)]
     paths = []
     for option, value in named:
-        if value is None:
-            continue
-        path = Path(value)
-        if path.is_dir():
-            raise InputError(f"{option} {value}: is a folder; give a file name")
-        folder = path.parent if str(path.parent) else Path(".")
-        if not folder.is_dir():
-            raise InputError(f"{option} {value}: the folder {folder} does not exist")
-        if path.exists() and not args.force:
-            raise InputError(f"{option} {value}: file exists; use --force to overwrite it")
-        paths.append(path.resolve())
+        if value is not None:
+            paths.append(check_output_path(value, args.force, option).resolve())
     if len(set(paths)) != len(paths):
         raise InputError("--out, --plot and --ss must name different files")
     if args.ss is not None and Path(args.ss).suffix.lower() not in SS_FORMATS:
