@@ -55,3 +55,49 @@ def run_cli(capsys):
 def reference_params() -> ipmc_opt.Parameters:
     """The reference strip's parameter set."""
     return ipmc_opt.Parameters.reference()
+
+
+def _source_tree(dest: Path) -> Path:
+    """Copy the files a clone would have (tracked, plus new files not ignored) to ``dest``.
+
+    Building there proves the site needs nothing beside the repository. Outside a git
+    checkout (an unpacked archive) the repository itself is used.
+    """
+    import subprocess
+
+    try:
+        listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO,
+                                capture_output=True, check=True, timeout=60).stdout.decode().split("\0")
+    except (OSError, subprocess.SubprocessError):
+        return REPO
+    for name in filter(None, listed):
+        src = REPO / name
+        if src.is_symlink():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            (dest / name).symlink_to(src.readlink())
+        elif src.is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+    return dest
+
+
+@pytest.fixture(scope="session")
+def docs_build(tmp_path_factory) -> Path:
+    """Build the documentation once per test session, warnings as errors; return the build folder.
+
+    The build executes the notebooks (myst-nb); ``<build>/jupyter_execute`` then holds the
+    executed copies, which tests/test_notebooks.py checks instead of running them again.
+    Tests that use this fixture carry ``@pytest.mark.xdist_group("docs")``, so under
+    ``pytest -n auto`` one worker builds it for all of them.
+    """
+    import subprocess
+    import sys
+
+    root = _source_tree(tmp_path_factory.mktemp("clone"))
+    out = tmp_path_factory.mktemp("docs_build")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "IPMC_DOCS_EXECUTE"}
+    run = subprocess.run([sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html",
+                          str(root / "docs"), str(out / "html")], capture_output=True, text=True, env=env, timeout=1800)
+    if run.returncode != 0:
+        pytest.fail(f"sphinx-build -W failed (exit {run.returncode}):\n{run.stderr[-6000:]}", pytrace=False)
+    return out
