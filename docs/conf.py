@@ -74,7 +74,8 @@ html_theme_options = {
     "show_toc_level": 2,
     "header_links_before_dropdown": 5,
 }
-html_sidebars = {"index": []}
+# The guide pages have no sub-pages: no empty "section navigation" column beside them.
+html_sidebars = {"*": [], "notebooks/*": []}
 
 
 # ---- docstrings written for help() as well -------------------------------------------
