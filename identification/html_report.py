@@ -104,7 +104,7 @@ def _correlation_figure(corr: np.ndarray, names: Sequence[str]) -> str:
     from matplotlib.figure import Figure
 
     k = len(names)
-    fig = Figure(figsize=(1.6 + 0.48 * k, 1.2 + 0.42 * k))
+    fig = Figure(figsize=(2.2 + 0.6 * k, 1.6 + 0.52 * k))
     ax = fig.subplots()
     image = ax.imshow(np.nan_to_num(corr, nan=0.0), cmap="RdBu_r", vmin=-1, vmax=1)
     ax.set_xticks(range(k), names, rotation=60, ha="right", fontsize=8)
