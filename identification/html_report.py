@@ -155,9 +155,9 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
         Unreadable or inconsistent inputs.
     """
     from .data import read_experiment
-    from .fit import predict, validate
+    from .fit import predict
     from .least_squares import correlation, covariance_from_jacobian, identifiability
-    from .residuals import ResidualProblem
+    from .residuals import ResidualProblem, estimate_noise_sigma
 
     result = _read_result(result_path)
     solver = result.get("solver", {}) if isinstance(result.get("solver"), dict) else {}
@@ -213,13 +213,8 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
 
     predictions = predict(params, experiments, n_segments=n_segments)
     stored_fit = result.get("fit", {}) if isinstance(result.get("fit"), dict) else {}
-    fit_blocks = []
-    for e, pr in zip(experiments, predictions):
-        table = validate(params, [e], n_segments=n_segments)
-        (_, channels), = table.items()
-        fit_blocks.append({"name": e.name, "description": str(e),
-                           "rows": [{"channel": c, "nrmse": f"{100 * d['nrmse']:.3f} %"} for c, d in channels.items()],
-                           "figure": _fit_figure(e, pr, f"{e.name}: data and model")})
+    fit_blocks = [_file_block(e, pr, b.sigma, f"{e.name}: data and model")
+                  for e, pr, b in zip(experiments, predictions, problem.blocks)]
     missing = [f for f in stored_fit if f not in {e.name for e in experiments}]
     if missing:
         notes.append(f"the result was fitted to files not given here: {', '.join(missing)}")
@@ -241,11 +236,8 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
     validation = []
     if held_out:
         for e, pr in zip(held_out, predict(params, held_out, n_segments=n_segments)):
-            table = validate(params, [e], n_segments=n_segments)
-            (_, channels), = table.items()
-            validation.append({"name": e.name, "description": str(e),
-                               "rows": [{"channel": c, "nrmse": f"{100 * d['nrmse']:.3f} %"} for c, d in channels.items()],
-                               "figure": _fit_figure(e, pr, f"{e.name} (held out): data and prediction")})
+            sigma = {c: estimate_noise_sigma(e.channels[c]) for c in pr}
+            validation.append(_file_block(e, pr, sigma, f"{e.name} (held out): data and prediction"))
 
     return {
         "title": f"IPMC identification report: {Path(result_path).name}",
@@ -263,6 +255,20 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
         "validation": validation,
         "notes": notes,
     }
+
+
+def _file_block(experiment, prediction: dict[str, np.ndarray], sigma: dict[str, float], title: str) -> dict[str, Any]:
+    """One file's rows (NRMSE, and residual RMS over the noise sigma: about 1 at the noise floor) and figure."""
+    from .residuals import nrmse
+
+    rows = []
+    for c, model in prediction.items():
+        data = experiment.channels[c]
+        rms = float(np.sqrt(np.mean((model - data) ** 2)))
+        rows.append({"channel": c, "nrmse": f"{100 * nrmse(model, data):.3f} %",
+                     "floor": f"{rms / sigma[c]:.2f}" if sigma.get(c) else "—"})
+    return {"name": experiment.name, "description": str(experiment), "rows": rows,
+            "figure": _fit_figure(experiment, prediction, title)}
 
 
 def _stored_sigma(solver: dict, experiments: Sequence, notes: list[str]) -> list | None:

@@ -110,6 +110,12 @@ def test_report_has_every_section_and_reads_offline(small_fit, run_cli):
     # the table shows the result file's numbers
     result = json.loads((small_fit / "result.json").read_text())
     assert f"{result['parameters']['c_A']['value']:.6g}" in page.text("parameters")
+    # the noise-floor column: residual RMS over the fit's weights, about 1 for a correct model
+    import re
+
+    fit_html = html.split('id="fit"', 1)[1].split('id="correlation"', 1)[0]
+    floors = [float(x) for x in re.findall(r"<td>(\d+\.\d\d)</td></tr>", fit_html)]
+    assert len(floors) == 2 and all(0.7 < f < 1.5 for f in floors), floors
     # the recomputed standard errors agree with the fit's own
     assert "agree with the result file within" in html
     note = html.split("agree with the result file within", 1)[1].split("%", 1)[0]
