@@ -21,12 +21,24 @@ from ipmc_opt.errors import NumericalError
 
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
-_CLI_MODULES = ("ipmc_opt.cli", "identification.cli", "identification.batch_cli", "design.cli", "tuning.cli")
+_CLI_MODULES = ("ipmc_opt.cli", "ipmc_opt.linear_cli", "identification.cli", "identification.batch_cli",
+                "identification.html_report", "design.cli", "tuning.cli")
+
+
+def _version() -> str:
+    """Installed version of the ipmc-opt distribution (pyproject.toml), or a note when not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ipmc-opt")
+    except PackageNotFoundError:  # run from a source tree without `pip install -e .`
+        return "(not installed: run pip install -e . in the repository)"
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the ``ipmc`` argument parser with every available subcommand."""
     parser = argparse.ArgumentParser(prog="ipmc", description="IPMC actuator modelling, identification, design and tuning.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     # consumed by main() wherever it stands; declared here for --help
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error (also IPMC_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

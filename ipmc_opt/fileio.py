@@ -503,6 +503,24 @@ class OutputPlan:
         """
         self.write(path, lambda tmp: _write_utf8(tmp, text))
 
+    def write_bytes(self, path: str | os.PathLike, content: bytes) -> None:
+        """Stage binary ``content`` (an encoded figure, an ``.npz`` or ``.mat`` file) for ``path``.
+
+        Parameters
+        ----------
+        path : path-like
+            A registered output.
+        content : bytes
+            The complete file content.
+        """
+        def _write(tmp: str) -> None:
+            with open(tmp, "wb") as fh:
+                fh.write(content)
+                fh.flush()
+                os.fsync(fh.fileno())
+
+        self.write(path, _write)
+
     def write_json(self, path: str | os.PathLike, data: Any) -> None:
         """Stage strict JSON of ``data`` (`json_text`) for ``path``; NaN raises `NumericalError`.
 
