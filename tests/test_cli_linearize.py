@@ -104,7 +104,7 @@ def test_printed_summary_in_human_units(tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, message", [
     (["--voltage", "5"], "electrolyse"),
-    (["--ss", "model.txt"], "unknown format"),
+    (["--ss", "model.txt"], "unknown file type"),
     (["--plot", "bode.xyz"], "unknown image format"),
     (["--fmin", "10", "--fmax", "1"], "--fmax"),
     (["--voltage", "nan"], "--voltage"),
