@@ -132,9 +132,9 @@ def test_failure_while_rendering_leaves_no_file(tmp_path, monkeypatch):
         raise RuntimeError("simulated failure while rendering the model file")
 
     monkeypatch.setattr(linear_cli, "state_space_payload", broken)
-    with pytest.raises(RuntimeError):
-        ipmc_cli.main(["linearize", str(TRUE_PARAMETERS), "--out", str(tmp_path / "fr.csv"), "--plot", str(tmp_path / "b.png"),
-                       "--ss", str(tmp_path / "m.npz"), *ARGS])
+    # an unexpected exception is the entry point's internal error (exit 3), after the staged outputs are discarded
+    assert ipmc_cli.main(["linearize", str(TRUE_PARAMETERS), "--out", str(tmp_path / "fr.csv"), "--plot",
+                          str(tmp_path / "b.png"), "--ss", str(tmp_path / "m.npz"), *ARGS]) == 3
     assert list(tmp_path.iterdir()) == []
 
 
