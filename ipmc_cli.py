@@ -135,8 +135,15 @@ def _main(debug: bool, argv: list[str]) -> int:
         return status
 
     try:
-        status = args.func(args)
-        return int(0 if status is None else status)
+        try:
+            status = args.func(args)
+            return int(0 if status is None else status)
+        except BaseException:
+            # a failed command writes nothing: its staged outputs go now, not when its frames are collected
+            from ipmc_opt.fileio import discard_uncommitted
+
+            discard_uncommitted()
+            raise
     except KeyboardInterrupt:
         print("ipmc: interrupted", file=sys.stderr)
         return 130

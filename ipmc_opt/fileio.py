@@ -345,6 +345,19 @@ def _remove_quietly(path: str | os.PathLike | None) -> None:
         pass
 
 
+#: Plans not yet committed or discarded. A command that fails is unwound by the entry point, which then
+#: discards them (`discard_uncommitted`): the garbage collector alone may keep a failed command's frames,
+#: and with them its staged files, alive for as long as the exception's traceback is referenced.
+_OPEN_PLANS: "weakref.WeakSet[OutputPlan]" = weakref.WeakSet()
+
+
+def discard_uncommitted() -> None:
+    """Discard the staged files of every `OutputPlan` that was neither committed nor discarded."""
+    for plan in list(_OPEN_PLANS):
+        if not plan._committed:
+            plan.discard()
+
+
 class OutputPlan:
     """Every file a command writes: registered and checked before work, written together at the end.
 
@@ -383,6 +396,7 @@ class OutputPlan:
         self._checked = False
         self._committed = False
         self._finalizer = weakref.finalize(self, OutputPlan._cleanup, self._outputs)
+        _OPEN_PLANS.add(self)
 
     # ---- registration and checks ------------------------------------------------------
     def add(self, path: str | os.PathLike | None, option: str = "--out", suffixes: Any = None) -> Path | None:
@@ -573,11 +587,13 @@ class OutputPlan:
             self.discard()
             raise
         self._committed = True
+        _OPEN_PLANS.discard(self)
         return [o.path for o in staged]
 
     def discard(self) -> None:
         """Remove every staged temporary file; nothing of this plan is written."""
         OutputPlan._cleanup(self._outputs)
+        _OPEN_PLANS.discard(self)
 
     @staticmethod
     def _cleanup(outputs: dict[str, _Output]) -> None:
