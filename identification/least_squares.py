@@ -537,6 +537,24 @@ def solve_ipopt_gauss_newton(
 
 # ---------------------------------------------------------------- uncertainty
 
+def _singular_values_and_vectors(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Singular values and the full (n x n) right singular vectors of an (m x n) matrix.
+
+    Never forms anything m x m (nor m x n besides the one working copy): a tall
+    matrix is reduced to its n x n triangular factor first, whose singular values
+    and right vectors are those of J. With m in the hundreds of thousands a full
+    SVD's U would be m x m (80 000 residuals: 47.7 GiB).
+    """
+    m, n = J.shape
+    if m > n:
+        R = np.linalg.qr(J, mode="r")
+        _, s, VT = np.linalg.svd(R, full_matrices=False)
+    else:
+        # Wide (m <= n) is small: at most n x n; full VT gives the null-space directions too.
+        _, s, VT = np.linalg.svd(J, full_matrices=True)
+    return s, VT
+
+
 def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | None = None, absolute_sigma: bool = False) -> np.ndarray:
     """Parameter covariance from the Gauss-Newton matrix at the optimum.
 
@@ -567,7 +585,7 @@ def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | No
     cov = np.full((n, n), np.inf)
     if not np.all(np.isfinite(J)) or n == 0:
         return cov
-    _, s, VT = np.linalg.svd(J, full_matrices=False)
+    s, VT = _singular_values_and_vectors(J)
     if s.size == 0 or s[0] == 0:
         return cov
     keep = s > _EPS * max(J.shape) * s[0]
@@ -739,7 +757,7 @@ def identifiability(jacobian: np.ndarray, names: Sequence[str] | None = None, rt
         raise InputError(f"rtol = {rtol!r} must be > 0")
     scale = np.linalg.norm(J, axis=0)
     Js = J / np.where(scale > 0, scale, 1.0)
-    _, s, VT = np.linalg.svd(Js, full_matrices=True)
+    s, VT = _singular_values_and_vectors(Js)
     sv = np.zeros(n)
     sv[: s.size] = s
     smax = sv[0] if sv.size else 0.0
