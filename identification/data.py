@@ -19,6 +19,8 @@ that names the file, the line (CSV) or variable, and what is wrong.
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 import os
 import re
@@ -165,7 +167,7 @@ def _sample_of_message(message: str) -> int | None:
 class _Where:
     """Formats "file, line N" (CSV) or "file, sample N" (binary formats)."""
 
-    def __init__(self, source: str, row_lines: np.ndarray | None = None, meta_lines: Mapping[str, int] | None = None):
+    def __init__(self, source: str, row_lines: Any = None, meta_lines: Mapping[str, int] | None = None):
         self.source = source
         self.row_lines = row_lines
         self.meta_lines = dict(meta_lines or {})
@@ -248,31 +250,152 @@ def _rename(raw: dict[str, np.ndarray], source: str, where_of: Callable[[str], s
         canon = COLUMNS[q]
         if canon in out:
             raise InputError(f"{where_of(name)}: columns {names[canon]!r} and {name!r} are the same quantity; keep one")
-        out[canon] = np.asarray(values, dtype=float).ravel() * factor
+        arr = np.asarray(values, dtype=float).ravel()
+        # No copy for SI columns: the reader's table rows become the Experiment's arrays.
+        out[canon] = arr if factor == 1.0 else arr * factor
         names[canon] = name
     return out, names
 
 
 # ---------------------------------------------------------------- CSV
 
-def _open_text(path: Path, source: str) -> str:
+#: Data lines parsed per block: large enough that numpy does the number parsing,
+#: small enough that the block's Python strings stay a few MB whatever the file size.
+_BLOCK_LINES = 1 << 13
+
+
+class _RowLines:
+    """Line number of data row k without one stored integer per row.
+
+    Rows follow each other line by line except across blank lines; only those
+    gaps are kept (row index where a gap ends, cumulative blank lines so far).
+    """
+
+    def __init__(self, first_line: int) -> None:
+        self.first_line = first_line
+        self.gap_rows: list[int] = []
+        self.gap_total: list[int] = []
+        self.n_rows = 0
+
+    def skip(self, row: int, blanks: int) -> None:
+        total = (self.gap_total[-1] if self.gap_total else 0) + blanks
+        if self.gap_rows and self.gap_rows[-1] == row:
+            self.gap_total[-1] = total
+        else:
+            self.gap_rows.append(row)
+            self.gap_total.append(total)
+
+    def __len__(self) -> int:
+        return self.n_rows
+
+    def __getitem__(self, k: int) -> int:
+        j = bisect.bisect_right(self.gap_rows, k) - 1
+        return self.first_line + k + (self.gap_total[j] if j >= 0 else 0)
+
+
+def _open_binary(path: Path, source: str):
     if not path.exists():
         raise InputError(f"{source}: file does not exist")
     if path.is_dir():
         raise InputError(f"{source}: is a directory, not a data file")
     try:
-        data = path.read_bytes()
+        return open(path, "rb")
     except OSError as exc:
         raise InputError(f"{source}: unreadable file ({exc.strerror or exc})") from None
+
+
+def _count_lines(fh) -> int:
+    """Number of lines of a binary file (a last line without newline counts), read in 1 MiB blocks."""
+    n, last = 0, b"\n"
+    while True:
+        block = fh.read(1 << 20)
+        if not block:
+            break
+        n += block.count(b"\n")
+        last = block[-1:]
+    fh.seek(0)
+    return n + (last != b"\n")
+
+
+def _decode_text(raw: bytes, source: str, line: int) -> str:
     try:
-        return data.decode("utf-8-sig")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise InputError(f"{source}, line {line}: unreadable file: not UTF-8 text (byte 0x{data[exc.start]:02x})") from None
+        line += raw[: exc.start].count(b"\n")
+        raise InputError(f"{source}, line {line}: unreadable file: not UTF-8 text (byte 0x{raw[exc.start]:02x})") from None
+
+
+def _parse_row(line: str, lineno: int, source: str, header: list[str]) -> list[float]:
+    """One data row, with the file-and-line message of the first bad cell."""
+    cells = line.split(",")
+    if len(cells) != len(header):
+        raise InputError(f"{source}, line {lineno}: ragged row: {len(cells)} values but the header has {len(header)} columns")
+    row = []
+    for c, cell in enumerate(cells):
+        try:
+            # Python's float() reads "1_0" as 10 (digit grouping): a typo in a data file, refused.
+            if "_" in cell:
+                raise ValueError
+            v = float(cell)
+        except ValueError:
+            raise InputError(f"{source}, line {lineno}: non-numeric value {cell.strip()!r} in column {header[c]}") from None
+        if not math.isfinite(v):
+            raise InputError(f"{source}, line {lineno}: non-finite value {cell.strip()!r} in column {header[c]}")
+        row.append(v)
+    return row
+
+
+def _parse_block(lines: list[str], first_line: int, source: str, header: list[str], out: np.ndarray, at: int,
+                 where: _RowLines) -> int:
+    """Parse a block of data lines into ``out[:, at:]`` (column-major); returns the number of rows."""
+    ncol = len(header)
+    rows = [s for s in lines if s.strip()]
+    if len(rows) != len(lines):
+        k = at
+        run = 0
+        for s in lines:
+            if s.strip():
+                if run:
+                    where.skip(k, run)
+                    run = 0
+                k += 1
+            else:
+                run += 1
+        if run:
+            where.skip(k, run)
+    nr = len(rows)
+    if nr == 0:
+        return 0
+    joined = ",".join(rows)
+    cells = joined.split(",")
+    vals = None
+    if len(cells) == nr * ncol and "_" not in joined:
+        try:
+            vals = np.array(cells, dtype=float)
+        except ValueError:
+            vals = None
+        if vals is not None and not np.isfinite(vals).all():
+            vals = None
+    del cells, joined
+    if vals is None:
+        # Something is wrong in this block: find the line and say what (the fast path cannot).
+        vals = np.empty(nr * ncol)
+        j = 0
+        for off, s in enumerate(lines):
+            if not s.strip():
+                continue
+            vals[j * ncol:(j + 1) * ncol] = _parse_row(s, first_line + off, source, header)
+            j += 1
+    out[:, at:at + nr] = vals.reshape(nr, ncol).T
+    return nr
 
 
 def read_csv(path: str | os.PathLike) -> Experiment:
     """Read one experiment from a CSV file in the interfaces.md format.
+
+    The numbers are parsed block by block straight into one preallocated
+    float array (column-major), so reading needs about the data's size in
+    float64 (plus a few MB), not a Python list per row.
 
     Parameters
     ----------
@@ -290,31 +413,49 @@ def read_csv(path: str | os.PathLike) -> Experiment:
         With the file name, line and problem for any bad input.
     """
     source = os.fspath(path)
-    text = _open_text(Path(path), source)
-    if not text.strip():
-        raise InputError(f"{source}: empty file")
-    lines = text.splitlines()
+    with _open_binary(Path(path), source) as fh:
+        try:
+            n_lines = _count_lines(fh)
+            return _read_csv_stream(fh, n_lines, source)
+        except OSError as exc:
+            raise InputError(f"{source}: unreadable file ({exc.strerror or exc})") from None
+
+
+def _read_csv_stream(fh, n_lines: int, source: str) -> Experiment:
     meta: dict[str, Any] = {}
     meta_lines: dict[str, int] = {}
     comments: list[str] = []
-    i = 0
-    while i < len(lines) and (lines[i].lstrip().startswith("#") or not lines[i].strip()):
-        body = lines[i].lstrip()[1:].strip() if lines[i].strip() else ""
+    lineno = 0
+    header_text = None
+    seen_text = False
+    it = iter(fh)
+    for raw in it:
+        lineno += 1
+        if lineno == 1 and raw.startswith(b"\xef\xbb\xbf"):
+            raw = raw[3:]
+        line = _decode_text(raw, source, lineno).rstrip("\r\n")
+        if line.strip():
+            seen_text = True
+        if not (line.lstrip().startswith("#") or not line.strip()):
+            header_text = line
+            break
+        body = line.lstrip()[1:].strip() if line.strip() else ""
         if body:
             key, sep, value = body.partition(":")
             if sep and key.strip() and " " not in key.strip():
                 k = key.strip()
                 if k in meta:
-                    raise InputError(f"{source}, line {i + 1}: metadata key {k!r} given twice (first on line {meta_lines[k]})")
+                    raise InputError(f"{source}, line {lineno}: metadata key {k!r} given twice (first on line {meta_lines[k]})")
                 meta[k] = value.strip()
-                meta_lines[k] = i + 1
+                meta_lines[k] = lineno
             else:
                 comments.append(body)
-        i += 1
-    if i >= len(lines):
+    if not seen_text:
+        raise InputError(f"{source}: empty file")
+    if header_text is None:
         raise InputError(f"{source}: empty file: no header row after the metadata (expected e.g. time_s,voltage_V,current_A)")
-    header_line = i + 1
-    header = [h.strip() for h in lines[i].split(",")]
+    header_line = lineno
+    header = [h.strip() for h in header_text.split(",")]
     for k, h in enumerate(header):
         if not h:
             raise InputError(f"{source}, line {header_line}: header column {k + 1} is empty")
@@ -325,35 +466,28 @@ def read_csv(path: str | os.PathLike) -> Experiment:
         seen[h] = 1
     # Names are checked before the numbers so a wrong header is reported as such.
     _rename({h: np.zeros(0) for h in header}, source, lambda name: f"{source}, line {header_line}")
-    ncol = len(header)
-    rows: list[list[float]] = []
-    row_lines: list[int] = []
-    for j in range(i + 1, len(lines)):
-        line = lines[j]
-        if not line.strip():
-            continue
-        cells = line.split(",")
-        if len(cells) != ncol:
-            raise InputError(f"{source}, line {j + 1}: ragged row: {len(cells)} values but the header has {ncol} columns")
-        row = []
-        for c, cell in enumerate(cells):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"{source}, line {j + 1}: non-numeric value {cell.strip()!r} in column {header[c]}") from None
-            if not math.isfinite(v):
-                raise InputError(f"{source}, line {j + 1}: non-finite value {cell.strip()!r} in column {header[c]}")
-            row.append(v)
-        rows.append(row)
-        row_lines.append(j + 1)
-    if not rows:
+    # Every remaining line may be a data row: one column-major table of that size.
+    table = np.empty((len(header), max(n_lines - header_line, 0)))
+    rows_at = _RowLines(header_line + 1)
+    n_rows = 0
+    while True:
+        block = list(itertools.islice(it, _BLOCK_LINES))
+        if not block:
+            break
+        text = _decode_text(b"".join(block), source, lineno + 1)
+        lines = text.split("\n")
+        if len(lines) > len(block):  # the last line ended in a newline
+            lines.pop()
+        n_rows += _parse_block(lines, lineno + 1, source, header, table, n_rows, rows_at)
+        lineno += len(block)
+    if n_rows == 0:
         raise InputError(f"{source}, line {header_line}: empty file: the header is not followed by any data rows")
-    table = np.array(rows, dtype=float)
-    raw = {h: table[:, c] for c, h in enumerate(header)}
-    columns, names = _rename(raw, source, lambda name: f"{source}, line {header_line}")
+    rows_at.n_rows = n_rows
+    raw_columns = {h: table[c, :n_rows] for c, h in enumerate(header)}
+    columns, names = _rename(raw_columns, source, lambda name: f"{source}, line {header_line}")
     if comments:
         meta["comments"] = comments
-    where = _Where(source, np.array(row_lines), meta_lines)
+    where = _Where(source, rows_at, meta_lines)
     return _build(source, columns, meta, where, names)
 
 

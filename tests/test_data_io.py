@@ -164,6 +164,9 @@ def _bad(tmp_path, text: str | bytes, name: str = "bad.csv") -> str:
     ("non-numeric metadata", "# length_m: long\n# width_m: 0.005\n# thickness_m: 0.0002\ntime_s,voltage_V,current_A\n" + GOOD_ROWS, 1,
      "not a number"),
     ("duplicate column", HEAD + "time_s,voltage_V,current_A,current_A\n0,0,0,0\n", 4, "twice"),
+    ("digit separator", HEAD + "time_s,voltage_V,current_A\n0.000,0.0,0.0\n0.001,1_0,0.01\n", 6, "non-numeric value '1_0'"),
+    ("blank lines before a bad step", HEAD + "time_s,voltage_V,current_A\n0.000,0.0,0.0\n\n\n0.001,1.0,0.01\n\n0.001,1.0,0.02\n",
+     10, "not increasing"),
     ("header not followed by data", HEAD + "time_s,voltage_V,current_A\n", 4, "empty file"),
 ])
 def test_bad_csv_names_file_and_line(tmp_path, case, text, line, words):
@@ -185,6 +188,62 @@ def test_bad_csv_names_file_and_line(tmp_path, case, text, line, words):
 def test_bad_csv_names_file_and_problem(tmp_path, case, text, words):
     msg = _bad(tmp_path, text)
     assert words in msg, msg
+
+
+def _rows(n: int, dt: float = 1e-3) -> str:
+    t = np.arange(n) * dt
+    return "".join(f"{float(a)!r},{float(np.sin(a))!r},{float(0.01 * np.cos(a))!r}\n" for a in t)
+
+
+@pytest.mark.parametrize("where", [0, 6, 7, 12, 29])
+def test_bad_cell_in_a_later_block_names_its_line(tmp_path, monkeypatch, where):
+    # Blocks of 7 lines (the reader parses blocks of lines at once): the line
+    # number must survive block boundaries, blank lines and the fast path.
+    monkeypatch.setattr(data, "_BLOCK_LINES", 7)
+    lines = (HEAD + "time_s,voltage_V,current_A\n" + _rows(30)).splitlines(keepends=True)
+    lines.insert(4 + 3, "\n")  # a blank line inside the first block: later rows shift by one
+    k = 4 + where + (1 if where >= 3 else 0)  # 0-based index of data row `where` in `lines`
+    lines[k] = lines[k].replace(",", ",x", 1)
+    msg = _bad(tmp_path, "".join(lines))
+    assert f"line {k + 1}:" in msg and "non-numeric value 'x" in msg, msg
+
+
+def test_csv_blocks_crlf_and_blank_lines_give_the_same_numbers(tmp_path, monkeypatch):
+    monkeypatch.setattr(data, "_BLOCK_LINES", 5)
+    body = _rows(23)
+    plain, crlf = tmp_path / "a.csv", tmp_path / "b.csv"
+    plain.write_text(HEAD + "time_s,voltage_V,current_A\n" + body)
+    crlf.write_bytes(("\ufeff" + HEAD + "time_s,voltage_V,current_A\n" + body.replace("\n", "\n\n", 3) + "\n").replace("\n", "\r\n").encode())
+    a, b = read_experiment(plain), read_experiment(crlf)
+    assert a.t.size == b.t.size == 23
+    expected = np.array([[float(c) for c in row.split(",")] for row in body.splitlines()])
+    np.testing.assert_array_equal(a.t, expected[:, 0])
+    np.testing.assert_array_equal(b.channels["current_A"], expected[:, 2])
+    # Rows past a blank line are still reported on their own line.
+    bad = tmp_path / "c.csv"
+    bad.write_text(HEAD + "time_s,voltage_V,current_A\n" + body.replace("\n", "\n\n", 1) + "1.0,0,nan\n")
+    msg = _bad(tmp_path, bad.read_text(), name="c.csv")
+    assert f"line {4 + 23 + 1 + 1}:" in msg and "non-finite" in msg, msg
+
+
+def test_csv_reader_memory_is_about_the_float_size(tmp_path):
+    import tracemalloc
+
+    n = 200_000
+    path = tmp_path / "big.csv"
+    t = np.arange(n) * 1e-3
+    with open(path, "w") as fh:
+        fh.write(HEAD + "time_s,voltage_V,current_A,displacement_m\n")
+        np.savetxt(fh, np.column_stack([t, np.sin(t), 1e-3 * np.cos(t), 1e-5 * np.sin(3 * t)]), fmt="%.17g", delimiter=",")
+    floats = 4 * n * 8  # 6.4 MB of float64; the file is 2.6x that, a list of Python floats per row ~12x
+    tracemalloc.start()
+    try:
+        exp = read_experiment(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert exp.t.size == n and exp.channels["displacement_m"][-1] == pytest.approx(1e-5 * np.sin(3 * t[-1]), rel=1e-15)
+    assert peak < 3.0 * floats, f"reading {path.stat().st_size / 1e6:.1f} MB took {peak / 1e6:.1f} MB (floats: {floats / 1e6:.1f} MB)"
 
 
 def test_unreadable_csv_not_utf8(tmp_path):
