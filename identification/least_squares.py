@@ -33,6 +33,7 @@ from typing import Any, Callable, Sequence
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 
 from ipmc_opt import InputError
 
@@ -304,7 +305,7 @@ def levenberg_marquardt(
         free = active == 0
         return LeastSquaresResult(
             x=x.copy(), cost=0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("nan"), residual=r.copy(),
-            jacobian=J.copy(), iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
+            jacobian=J, iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
             success=status == "converged", seconds=time.perf_counter() - t_start,
             optimality=_cosine_optimality(J, r, free) if np.all(np.isfinite(J)) and np.all(np.isfinite(r)) else float("nan"),
             active_mask=active.copy(), solver="lm")
@@ -342,8 +343,10 @@ def levenberg_marquardt(
         nf = int(free.sum())
         # One orthogonal factorisation per linearisation; each damping trial then
         # solves only the small stacked system [R; sqrt(lam) I] (as MINPACK's qrsolv).
-        Q, R = np.linalg.qr(Jf)
-        qtr = Q.T @ r
+        # Q is never formed (it would be one more m x n array): Q^T r comes out of the
+        # same Householder sweep, which overwrites the scaled copy Jf.
+        qtr, R = scipy.linalg.qr_multiply(Jf, r, mode="right", overwrite_a=True)
+        del Jf
         eye, zeros = np.eye(nf), np.zeros(nf)
         while True:
             A = np.vstack([R, math.sqrt(lam) * eye])
@@ -537,17 +540,18 @@ def solve_ipopt_gauss_newton(
 
 # ---------------------------------------------------------------- uncertainty
 
-def _singular_values_and_vectors(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Singular values and the full (n x n) right singular vectors of an (m x n) matrix.
 
     Never forms anything m x m (nor m x n besides the one working copy): a tall
     matrix is reduced to its n x n triangular factor first, whose singular values
     and right vectors are those of J. With m in the hundreds of thousands a full
-    SVD's U would be m x m (80 000 residuals: 47.7 GiB).
+    SVD's U would be m x m (80 000 residuals: 47.7 GiB). ``overwrite`` lets the
+    factorisation work in J itself (a scratch copy of the caller).
     """
     m, n = J.shape
     if m > n:
-        R = np.linalg.qr(J, mode="r")
+        R = scipy.linalg.qr(J, mode="r", overwrite_a=overwrite, check_finite=False)[0][:n]
         _, s, VT = np.linalg.svd(R, full_matrices=False)
     else:
         # Wide (m <= n) is small: at most n x n; full VT gives the null-space directions too.
@@ -757,7 +761,8 @@ def identifiability(jacobian: np.ndarray, names: Sequence[str] | None = None, rt
         raise InputError(f"rtol = {rtol!r} must be > 0")
     scale = np.linalg.norm(J, axis=0)
     Js = J / np.where(scale > 0, scale, 1.0)
-    s, VT = _singular_values_and_vectors(Js)
+    s, VT = _singular_values_and_vectors(Js, overwrite=True)
+    del Js
     sv = np.zeros(n)
     sv[: s.size] = s
     smax = sv[0] if sv.size else 0.0
