@@ -551,7 +551,10 @@ def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tupl
     """
     m, n = J.shape
     if m > n:
-        R = scipy.linalg.qr(J, mode="r", overwrite_a=overwrite, check_finite=False)[0][:n]
+        # "raw": the Householder form in place; its top n rows hold R (mode "r" would copy m x n).
+        qr, _tau = scipy.linalg.qr(J, mode="raw", overwrite_a=overwrite, check_finite=False)[0]
+        R = np.triu(qr[:n])
+        del qr
         _, s, VT = np.linalg.svd(R, full_matrices=False)
     else:
         # Wide (m <= n) is small: at most n x n; full VT gives the null-space directions too.
