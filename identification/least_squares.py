@@ -722,11 +722,12 @@ class Identifiability:
         Returns
         -------
         dict
-            ``names``, ``singular_values``, ``condition_number``,
-            ``column_scale``, ``combinations``, ``rtol``.
+            ``names``, ``singular_values``, ``condition_number`` (None
+            when infinite), ``column_scale``, ``combinations``, ``rtol``.
         """
         return {"names": list(self.names), "singular_values": [float(v) for v in self.singular_values],
-                "condition_number": float(self.condition_number), "column_scale": [float(v) for v in self.column_scale],
+                # Strict JSON: an infinite condition number (rank deficient) is written as null.
+                "condition_number": float(self.condition_number) if math.isfinite(self.condition_number) else None, "column_scale": [float(v) for v in self.column_scale],
                 "combinations": [c.to_dict() for c in self.combinations], "rtol": float(self.rtol)}
 
 
@@ -762,8 +763,11 @@ def identifiability(jacobian: np.ndarray, names: Sequence[str] | None = None, rt
         raise InputError("jacobian contains non-finite values; identifiability needs a finite Jacobian")
     if not rtol > 0:
         raise InputError(f"rtol = {rtol!r} must be > 0")
-    scale = np.linalg.norm(J, axis=0)
-    Js = J / np.where(scale > 0, scale, 1.0)
+    scale = _colnorms(J)
+    # One scaled copy, in LAPACK's (Fortran) order so the factorisation overwrites it
+    # instead of making a second copy.
+    Js = np.empty(J.shape, order="F")
+    np.divide(J, np.where(scale > 0, scale, 1.0), out=Js)
     s, VT = _singular_values_and_vectors(Js, overwrite=True)
     del Js
     sv = np.zeros(n)

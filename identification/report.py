@@ -121,12 +121,16 @@ class IdentificationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ipmc identify`` result-file structure of interfaces.md."""
-        return {
+        out = {
             "parameters": {n: e.to_dict() for n, e in self.parameters.items()},
             "fit": {f: {c: {k: float(v) for k, v in d.items()} for c, d in ch.items()} for f, ch in self.fit.items()},
             "solver": _jsonable(self.solver),
             "warnings": [str(w) for w in self.warnings],
         }
+        if self.identifiability is not None:
+            # Singular values of the column-scaled Jacobian (thin factorisation, any record length).
+            out["identifiability"] = self.identifiability.to_dict()
+        return out
 
     def to_json(self, path: str | os.PathLike | None = None, indent: int = 2) -> str:
         """JSON text of `to_dict`; written atomically to ``path`` when given."""
