@@ -57,13 +57,13 @@ def test_eighty_thousand_residuals_identify_with_the_full_result(tmp_path):
     # records at 500 Hz, current and displacement. E is fixed (no force record: only
     # alpha_0 * E is seen), the rest is fitted from the reference start.
     true = ipmc_opt.Parameters.reference().replace(c_A=33.0, r_c=27.0, alpha_0=0.12, tau=7.0, zeta=0.11)
-    exps = synthetic_experiments(4, 20.0, 500.0, params=true, seed=3)
+    exps = synthetic_experiments(4, 20.0, 500.0, params=true, n_segments=4, seed=3)
     paths = []
     for e in exps:
         paths.append(tmp_path / f"{e.source}.csv")
         write_csv(e, paths[-1])
     out, fig = tmp_path / "r.json", tmp_path / "r.png"
-    status = ipmc_cli.main(["identify", *map(str, paths), "--out", str(out), "--plot", str(fig), "--fix", "E=2e8", "--quiet"])
+    status = ipmc_cli.main(["identify", *map(str, paths), "--out", str(out), "--plot", str(fig), "--fix", "E=2e8", "--n-segments", "4", "--quiet"])
     assert status == 0
     res = json.loads(out.read_text())
     assert res["solver"]["status"] == "converged" and res["solver"]["n_data"] == 80_000
