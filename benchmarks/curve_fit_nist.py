@@ -1,6 +1,6 @@
 """NIST StRD nonlinear regression: certified digits and time, identification.curve_fit vs scipy.
 
-For every problem in ``../shared/data/nist`` and both certified starts, fits with
+For every problem in ``tests/data/nist`` (the 27 NIST StRD files) and both certified starts, fits with
 ``identification.curve_fit`` (exact CasADi Jacobian, scaled Levenberg-Marquardt)
 and with ``scipy.optimize.curve_fit(method="lm")`` (MINPACK with
 finite-difference Jacobian, default tolerances), and prints the smallest number
@@ -31,7 +31,7 @@ from identification.curve_fit import curve_fit
 from identification.curve_fit import model_function
 from identification.nist import load_problems, min_lre
 
-DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nist"
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "nist"
 
 
 def _best_time(fn, repeat: int) -> tuple[float, object]:

@@ -230,8 +230,14 @@ def curve_fit(
         When the solver does not converge (as scipy: "Optimal parameters not
         found").
     ipmc_opt.InputError
-        For inconsistent inputs.
+        For inconsistent inputs (a ValueError): shapes, non-finite data,
+        complex values, `p0` outside `bounds`.
     """
+    # Complex values would lose their imaginary part silently in a float conversion.
+    for label, value in (("xdata", xdata), ("ydata", ydata), ("p0", p0), ("sigma", sigma)):
+        if value is not None and np.iscomplexobj(value):
+            raise InputError(f"{label} is complex; curve_fit fits real data and parameters "
+                             "(fit real and imaginary parts as two real channels, e.g. stacked)")
     ydata = np.asarray(ydata, dtype=float)
     x = np.asarray(xdata, dtype=float)
     if check_finite and (not np.all(np.isfinite(ydata)) or not np.all(np.isfinite(x))):
@@ -277,7 +283,15 @@ def curve_fit(
     fun_model = model_function(f, n, x2.shape[0], n_points)
 
     lo, hi = _as_bounds(bounds, n)
-    y0, J0 = (np.asarray(v) for v in fun_model(x2, np.clip(p0, lo, hi)))
+    if not np.all(np.isfinite(p0)):
+        raise InputError(f"p0 = {list(p0)} contains non-finite values; give a finite start")
+    outside = np.flatnonzero((p0 < lo) | (p0 > hi))
+    if outside.size:
+        # As scipy: a start outside the box is refused, not silently clipped.
+        k = int(outside[0])
+        raise InputError(f"p0[{k}] = {float(p0[k])!r} is outside its bounds [{float(lo[k])!r}, {float(hi[k])!r}]; "
+                         "give a start inside the bounds (x0 is infeasible)")
+    y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
     bad = np.flatnonzero(~np.isfinite(y0.ravel()))
     if bad.size or not np.all(np.isfinite(J0)):
         k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])

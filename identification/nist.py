@@ -72,6 +72,16 @@ MODELS: dict[str, Callable] = {
     # log[y] = b1 - b2*x1*exp[-b3*x2]: the fitted response is log(y); x = (x1, x2).
     "Nelson": lambda m: lambda x, b1, b2, b3: b1 - b2 * x[0] * m.exp(-b3 * x[1]),
     "Roszman1": lambda m: lambda x, b1, b2, b3, b4: b1 - b2 * x - m.arctan(b3 / (x - b4)) / m.pi,
+    # Higher difficulty, not in the shared set (files from the NIST StRD site, public domain).
+    "MGH09": lambda m: lambda x, b1, b2, b3, b4: b1 * (x**2 + x * b2) / (x**2 + x * b3 + b4),
+    "MGH10": lambda m: lambda x, b1, b2, b3: b1 * m.exp(b2 / (x + b3)),
+    "Thurber": lambda m: lambda x, b1, b2, b3, b4, b5, b6, b7: (
+        (b1 + b2 * x + b3 * x**2 + b4 * x**3) / (1 + b5 * x + b6 * x**2 + b7 * x**3)),
+    "BoxBOD": lambda m: lambda x, b1, b2: b1 * (1 - m.exp(-b2 * x)),
+    "Rat42": lambda m: lambda x, b1, b2, b3: b1 / (1 + m.exp(b2 - b3 * x)),
+    "Rat43": lambda m: lambda x, b1, b2, b3, b4: b1 / ((1 + m.exp(b2 - b3 * x)) ** (1 / b4)),
+    "Eckerle4": lambda m: lambda x, b1, b2, b3: (b1 / b2) * m.exp(-0.5 * ((x - b3) / b2) ** 2),
+    "Bennett5": lambda m: lambda x, b1, b2, b3: b1 * (b2 + x) ** (-1 / b3),
 }
 #: Problems whose model is fitted to a transformed response.
 _RESPONSE = {"Nelson": np.log}

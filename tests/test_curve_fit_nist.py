@@ -15,8 +15,8 @@ from identification import curve_fit
 from identification.curve_fit import CurveFitWarning, model_function
 from identification.nist import MODELS, load_problems, lre, min_lre, read_problem
 
-NIST = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nist"
-needs_nist = pytest.mark.skipif(not NIST.is_dir(), reason=f"NIST StRD data not found at {NIST} (shared/ must sit beside the clone)")
+#: The 27 NIST StRD problems, shipped with the tests (see data/nist/README.md).
+NIST = Path(__file__).resolve().parent / "data" / "nist"
 
 
 def f_ca(x, a, b, c):
@@ -111,6 +111,11 @@ def test_multidimensional_xdata_and_vector_mode():
     ({"xdata": np.ones(7)}, "points"),
     ({"ydata": np.r_[np.nan, np.zeros(49)]}, "non-finite"),
     ({"bogus": 1}, "unknown keyword"),
+    ({"bounds": ([0, 0, 0.6], [10, 10, 1])}, r"p0\[2\] = 0.0 is outside its bounds"),
+    ({"bounds": (2.0, np.inf)}, r"p0\[0\] = 1.0 is outside"),
+    ({"ydata": np.ones(50) + 1j}, "ydata is complex"),
+    ({"xdata": np.linspace(0, 4, 50) * (1 + 0j)}, "xdata is complex"),
+    ({"sigma": np.ones(50, dtype=complex)}, "sigma is complex"),
 ])
 def test_bad_input(kwargs, words):
     x, y = _data()
@@ -118,6 +123,20 @@ def test_bad_input(kwargs, words):
     args.update({k: kwargs.pop(k) for k in list(kwargs) if k in args})
     with pytest.raises(ipmc_opt.InputError, match=words):
         curve_fit(f_ca, args["xdata"], args["ydata"], p0=[1, 1, 0], **kwargs)
+
+
+def test_p0_outside_bounds_is_refused_like_scipy_and_complex_p0_too():
+    x, y = _data()
+    bounds = ([0, 0, 0.6], [10, 10, 1])
+    with pytest.raises(ValueError):  # scipy's own behaviour, for comparison
+        scipy.optimize.curve_fit(f_np, x, y, p0=[1, 1, 0], bounds=bounds)
+    with pytest.raises(ValueError, match="outside its bounds"):  # InputError is a ValueError
+        curve_fit(f_ca, x, y, p0=[1, 1, 0], bounds=bounds)
+    with pytest.raises(ipmc_opt.InputError, match="p0 is complex"):
+        curve_fit(f_ca, x, y, p0=[1 + 1j, 1, 0])
+    # On the bound is inside.
+    popt, _ = curve_fit(f_ca, x, y, p0=[1, 1, 0.6], bounds=bounds)
+    assert popt[2] == 0.6
 
 
 def test_not_casadi_compatible_model():
@@ -150,7 +169,6 @@ def test_lre():
 
 # ---------------------------------------------------------------- NIST StRD
 
-@needs_nist
 def test_reader_parses_mgh17_and_nelson():
     p = read_problem(NIST / "MGH17.dat")
     assert p.name == "MGH17" and p.n_parameters == 5 and p.n_observations == 33 == p.y.size
@@ -173,7 +191,6 @@ def test_reader_rejects_other_files(tmp_path):
         read_problem(path)
 
 
-@needs_nist
 def test_certified_values_are_a_stationary_point_of_our_model():
     # Checks each hand-written formula: the certified residual sum of squares is reproduced.
     for p in load_problems(NIST):
@@ -184,8 +201,6 @@ def test_certified_values_are_a_stationary_point_of_our_model():
 
 
 def _nist_cases():
-    if not NIST.is_dir():
-        return [pytest.param("missing", 0, marks=needs_nist)]
     return [(p.stem, s) for p in sorted(NIST.glob("*.dat")) if p.stem in MODELS for s in (0, 1)]
 
 
@@ -207,7 +222,6 @@ def test_nist_digits_at_least_where_scipy_reaches_six(name, start):
     assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits:.2f})"
 
 
-@needs_nist
 def test_nist_end_game_runs_to_machine_precision():
     # With the cost test off (curve_fit's default) the gradient-judged end game
     # reaches >= 9 digits everywhere; stopping on ftol=1e-10 leaves digits behind.
@@ -222,7 +236,6 @@ def test_nist_end_game_runs_to_machine_precision():
     assert worst >= 9
 
 
-@needs_nist
 def test_ipopt_stalled_at_the_optimum_counts_as_converged_and_divergence_fails():
     p = read_problem(NIST / "Gauss1.dat")
     popt, _, info, mesg, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], method="ipopt", tol=1e-14, full_output=True)
