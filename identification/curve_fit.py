@@ -14,8 +14,11 @@ traced on the whole data vector instead.
 from __future__ import annotations
 
 import inspect
+import math
+import types
 import warnings
 import weakref
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import casadi as ca
@@ -53,8 +56,8 @@ def _as_expression(value: Any) -> ca.SX:
     raise TypeError(f"model returned {type(value).__name__}")
 
 
-def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.Function, bool]:
-    """Build ``(X[n_dims x N], p[n]) -> (y[N], J[N x n])`` for f; returns (function, pointwise)."""
+def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.Function, ca.Function | None]:
+    """Build ``(X[n_dims x N], p[n]) -> (y[N], J[N x n])`` for f; returns (function, one-point function or None)."""
     p = ca.SX.sym("p", n_params)
     args = [p[i] for i in range(n_params)]
     # Point by point: one sample's x as a scalar (1-D data) or an n_dims vector.
@@ -72,7 +75,7 @@ def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.F
             yy, jj = mapped(X, P)
             J = ca.reshape(jj, n_params, n_points).T
             fun = ca.Function("curve_fit_model", [X, P], [yy.T, J], ["x", "p"], ["y", "jac"])
-            return fun, True
+            return fun, point
     except Exception:  # noqa: BLE001 - fall back to tracing on the whole vector
         pass
     # Whole vector: x as an N column (1-D data) or a list of n_dims columns.
@@ -88,7 +91,7 @@ def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.F
         raise InputError(f"f returned {y.numel()} values for {n_points} data points; it must return one value per point")
     y = ca.vec(y)
     fun = ca.Function("curve_fit_model", [X, p], [y, ca.jacobian(y, p)], ["x", "p"], ["y", "jac"])
-    return fun, False
+    return fun, None
 
 
 def model_function(f: Callable, n_params: int, n_dims: int, n_points: int) -> ca.Function:
@@ -110,16 +113,149 @@ def model_function(f: Callable, n_params: int, n_dims: int, n_points: int) -> ca
     casadi.Function
         ``(x[n_dims x N], p[n_params]) -> (y[N], jac[N x n_params])``.
     """
-    key = (int(n_params), int(n_dims), int(n_points))
+    return _traced(f, n_params, n_dims, n_points).fun
+
+
+@dataclass(frozen=True)
+class _Traced:
+    """A traced model: the CasADi Function and, for point-wise models, its numpy replay."""
+
+    fun: ca.Function
+    evaluator: Callable | None
+
+
+#: Structure key -> _Traced, bounded (oldest dropped first).
+_BY_STRUCTURE: dict[tuple, _Traced] = {}
+_MAX_TRACED = 256
+
+
+def _freeze(value: Any) -> Any:
+    """Hashable stand-in of a value a model may close over; raises TypeError when there is none."""
+    if value is None or isinstance(value, (bool, int, float, complex, str, bytes)):
+        return (type(value).__name__, value)
+    if isinstance(value, np.ndarray):
+        return ("ndarray", value.shape, value.dtype.str, value.tobytes())
+    if isinstance(value, (ca.DM, ca.SX, ca.MX)):
+        return (type(value).__name__, value.shape, str(value))
+    if isinstance(value, (tuple, list)):
+        return (type(value).__name__, tuple(_freeze(v) for v in value))
+    if isinstance(value, (types.ModuleType, types.BuiltinFunctionType)) or callable(value) or isinstance(value, types.SimpleNamespace):
+        return ("object", id(value))  # modules, functions, namespaces of functions: one object each
+    raise TypeError(type(value).__name__)
+
+
+def _structure_key(f: Callable, shapes: tuple) -> tuple | None:
+    """What a trace of f depends on: its code, closure, defaults and the globals it reads.
+
+    Two lambdas written in the same place (a model built in a loop or per
+    call) share one trace, which an identity key would miss; a different
+    closure value (another constant or array) gives another key. None when f
+    is not a plain Python function or closes over something without a stable
+    value (then f itself, weakly, is the key).
+    """
+    code = getattr(f, "__code__", None)
+    if code is None or not isinstance(f, types.FunctionType):
+        return None
+    try:
+        cells = tuple(_freeze(c.cell_contents) for c in (f.__closure__ or ()))
+        defaults = _freeze(f.__defaults__)
+        glob = tuple((name, _freeze(f.__globals__[name])) for name in code.co_names if name in f.__globals__)
+    except (TypeError, ValueError):
+        return None
+    return (code, cells, defaults, glob, shapes)
+
+
+def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
+    shapes = (int(n_params), int(n_dims), int(n_points))
+    key = _structure_key(f, shapes)
+    if key is not None:
+        hit = _BY_STRUCTURE.get(key)
+        if hit is None:
+            hit = _build_traced(f, *shapes)
+            if len(_BY_STRUCTURE) >= _MAX_TRACED:
+                _BY_STRUCTURE.pop(next(iter(_BY_STRUCTURE)))
+            _BY_STRUCTURE[key] = hit
+        return hit
     try:
         per_f = _CACHE.setdefault(f, {})
     except TypeError:  # not weak-referenceable: trace without caching
-        return _trace(f, n_params, n_dims, n_points)[0]
-    fun = per_f.get(key)
-    if fun is None:
-        fun = _trace(f, n_params, n_dims, n_points)[0]
-        per_f[key] = fun
-    return fun
+        return _build_traced(f, *shapes)
+    hit = per_f.get(shapes)
+    if hit is None:
+        hit = per_f[shapes] = _build_traced(f, *shapes)
+    return hit
+
+
+def _build_traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
+    fun, point = _trace(f, n_params, n_dims, n_points)
+    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None)
+
+
+# ---------------------------------------------------------------- numpy evaluator
+
+def _op_table() -> dict[int, str]:
+    """CasADi SX operation code -> numpy expression template (``{0}``, ``{1}``: operands)."""
+    names = {
+        "OP_ASSIGN": "{0}", "OP_ADD": "({0} + {1})", "OP_SUB": "({0} - {1})", "OP_MUL": "({0} * {1})",
+        "OP_DIV": "({0} / {1})", "OP_NEG": "(-{0})", "OP_EXP": "_np.exp({0})", "OP_LOG": "_np.log({0})",
+        "OP_POW": "_np.power({0}, {1})", "OP_CONSTPOW": "_np.power({0}, {1})", "OP_SQRT": "_np.sqrt({0})",
+        "OP_SQ": "({0} * {0})", "OP_TWICE": "(2.0 * {0})", "OP_SIN": "_np.sin({0})", "OP_COS": "_np.cos({0})",
+        "OP_TAN": "_np.tan({0})", "OP_ASIN": "_np.arcsin({0})", "OP_ACOS": "_np.arccos({0})",
+        "OP_ATAN": "_np.arctan({0})", "OP_ATAN2": "_np.arctan2({0}, {1})", "OP_SINH": "_np.sinh({0})",
+        "OP_COSH": "_np.cosh({0})", "OP_TANH": "_np.tanh({0})", "OP_ASINH": "_np.arcsinh({0})",
+        "OP_ACOSH": "_np.arccosh({0})", "OP_ATANH": "_np.arctanh({0})", "OP_FABS": "_np.abs({0})",
+        "OP_SIGN": "_np.sign({0})", "OP_FLOOR": "_np.floor({0})", "OP_CEIL": "_np.ceil({0})",
+        "OP_FMOD": "_np.fmod({0}, {1})", "OP_FMIN": "_np.fmin({0}, {1})", "OP_FMAX": "_np.fmax({0}, {1})",
+        "OP_COPYSIGN": "_np.copysign({0}, {1})", "OP_INV": "(1.0 / {0})", "OP_HYPOT": "_np.hypot({0}, {1})",
+        "OP_LOG1P": "_np.log1p({0})", "OP_EXPM1": "_np.expm1({0})",
+        "OP_LT": "_np.less({0}, {1}) * 1.0", "OP_LE": "_np.less_equal({0}, {1}) * 1.0",
+        "OP_EQ": "_np.equal({0}, {1}) * 1.0", "OP_NE": "_np.not_equal({0}, {1}) * 1.0",
+        "OP_NOT": "_np.equal({0}, 0.0) * 1.0", "OP_AND": "_np.logical_and({0}, {1}) * 1.0",
+        "OP_OR": "_np.logical_or({0}, {1}) * 1.0", "OP_IF_ELSE_ZERO": "_np.where({0} != 0.0, {1}, 0.0)",
+    }
+    return {getattr(ca, k): v for k, v in names.items() if hasattr(ca, k)}
+
+
+_OPS = _op_table()
+
+
+def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable | None:
+    """Vectorised numpy code of a one-point SX Function ``(x, p) -> (y, dy/dp)``.
+
+    The CasADi call from Python costs tens of microseconds whatever the graph
+    (argument conversion), which is the whole budget of a small fit's
+    iteration; the point graph's few instructions, replayed as numpy
+    operations on the data vectors, cost about a microsecond each. Returns
+    ``ev(X, p, y_out, J_out)`` (writes into the given arrays), or None when the
+    graph uses an operation without a numpy counterpart (then the CasADi
+    Function is used).
+    """
+    lines = ["def _ev(X, p, y_out, J_out):"]
+    lines += [f"    x{k} = X[{k}]" for k in range(n_dims)]
+    lines += [f"    p{k} = p[{k}]" for k in range(n_params)]
+    rows, cols = point.sparsity_out(1).get_triplet()
+    jac_col = {nz: (r, c) for nz, (r, c) in enumerate(zip(rows, cols))}
+    ids_input, ids_output, ids_const = ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST
+    for k in range(point.n_instructions()):
+        op = point.instruction_id(k)
+        ins, outs = point.instruction_input(k), point.instruction_output(k)
+        if op == ids_input:
+            lines.append(f"    w{outs[0]} = {'x' if ins[0] == 0 else 'p'}{ins[1]}")
+        elif op == ids_output:
+            if outs[0] == 0:
+                lines.append(f"    y_out[:] = w{ins[0]}")
+            else:
+                lines.append(f"    J_out[:, {jac_col[outs[1]][1]}] = w{ins[0]}")
+        elif op == ids_const:
+            v = point.instruction_constant(k)
+            lines.append(f"    w{outs[0]} = _np.float64({float(v)!r})" if math.isfinite(v) else f"    w{outs[0]} = _np.float64('{v}')")
+        elif op in _OPS:
+            lines.append(f"    w{outs[0]} = " + _OPS[op].format(*[f"w{i}" for i in ins]))
+        else:
+            return None
+    namespace: dict[str, Any] = {"_np": np}
+    exec(compile("\n".join(lines), f"<curve_fit model {point.name()}>", "exec"), namespace)  # noqa: S102 - generated from the traced graph
+    return namespace["_ev"]
 
 
 def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[int, int], kind: str) -> ca.Function:
@@ -280,7 +416,8 @@ def curve_fit(
         else:
             raise InputError(f"sigma has shape {s.shape}; it must be ({n_points},) or ({n_points}, {n_points})")
 
-    fun_model = model_function(f, n, x2.shape[0], n_points)
+    traced = _traced(f, n, x2.shape[0], n_points)
+    fun_model = traced.fun
 
     lo, hi = _as_bounds(bounds, n)
     if not np.all(np.isfinite(p0)):
@@ -316,11 +453,21 @@ def curve_fit(
         if unknown:
             raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iterations (maxfev)")
 
-        x_dm = ca.DM(x2)  # converted once, not on every evaluation
+        ev = traced.evaluator
+        if ev is not None:
+            xc = np.ascontiguousarray(x2)
 
-        def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            yy, jj = fun_model(x_dm, pv)
-            return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
+            def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                yy, jj = np.empty(n_points), np.zeros((n_points, n))
+                with np.errstate(all="ignore"):  # overflow at trial points: the LM shortens the step
+                    ev(xc, pv, yy, jj)
+                return transform(yy - y), transform(jj)
+        else:
+            x_dm = ca.DM(x2)  # converted once, not on every evaluation
+
+            def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                yy, jj = fun_model(x_dm, pv)
+                return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
 
         # Run to machine precision: no cost test (it stops on rounding noise of the
         # cost); the exact Jacobian lets the end game go on the gradient until the
