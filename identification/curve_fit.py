@@ -283,6 +283,51 @@ def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[i
     return per_f[key]
 
 
+#: Restart sequence of the LM (strategy, initial damping): Moré's trust region first
+#: (MINPACK's path, fewest iterations on most problems); then Nielsen's damping update,
+#: which crosses long curved valleys differently (Bennett5); then heavy initial damping,
+#: short gradient-like first steps that keep an exponential rate from running off to
+#: a plateau (BoxBOD from start 1).
+_RESTARTS = (("trust-region", 1e-3), ("nielsen", 1e-3), ("nielsen", 1e2))
+
+
+def _degenerate(res, J0: np.ndarray) -> bool:
+    """True when a parameter stopped influencing the fit (its column all but vanished).
+
+    A point where the model no longer depends on a parameter (a rate run off
+    to infinity, an amplitude to zero) is stationary for LM, but it is an
+    asymptote, not the optimum the data define: worth another start.
+    """
+    c0 = np.sqrt(np.einsum("ij,ij->j", J0, J0))
+    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian))
+    return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
+
+
+def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict):
+    """LM from p0 with the `_RESTARTS` strategies until one converges to a non-degenerate point.
+
+    The user's own ``strategy``/``damping`` keywords pin the first attempt.
+    Among converged attempts the lowest cost wins; when none converges, the
+    last attempt's result (with its message) is returned.
+    """
+    fixed = {k: kwargs.pop(k) for k in ("strategy", "damping") if k in kwargs}
+    plan = [(fixed.get("strategy", "trust-region"), fixed.get("damping", 1e-3))] if fixed else []
+    plan += [sd for sd in _RESTARTS if sd not in plan]
+    J0 = residual(p0)[1]
+    best = last = None
+    for strategy, damping in plan:
+        last = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, strategy=strategy,
+                                   damping=damping, **kwargs)
+        if last.status == "converged":
+            if best is None or last.cost < best.cost:
+                best = last
+            if not _degenerate(last, J0):
+                break
+        elif last.status == "stopped":  # the callback asked to stop: no restart
+            break
+    return best if best is not None else last
+
+
 def _n_params_from_signature(f: Callable) -> int:
     try:
         sig = inspect.signature(f)
@@ -344,10 +389,13 @@ def curve_fit(
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs
         Passed to the solver: ``max_iterations`` (alias ``maxfev``; default
-        ``200 * (n + 1)``), ``ftol`` (default 0: off), ``xtol``, ``gtol``
-        (default 1e-15 each),
-        ``x_scale``, ``callback``, ``damping`` (lm); ``tol``, ``options``,
-        ``print_level`` (ipopt).
+        ``200 * (n + 1)``, per attempt), ``ftol`` (default 0: off), ``xtol``,
+        ``gtol`` (default 1e-15 each), ``x_scale``, ``callback``,
+        ``damping``, ``strategy`` (``"trust-region"`` or ``"nielsen"``: the
+        first attempt; lm); ``tol``, ``options``, ``print_level`` (ipopt).
+        The lm solve restarts from `p0` with the other strategies when an
+        attempt fails or ends where a parameter no longer influences the
+        model; the lowest converged cost is returned.
 
     Returns
     -------
@@ -428,7 +476,12 @@ def curve_fit(
         k = int(outside[0])
         raise InputError(f"p0[{k}] = {float(p0[k])!r} is outside its bounds [{float(lo[k])!r}, {float(hi[k])!r}]; "
                          "give a start inside the bounds (x0 is infeasible)")
-    y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
+    if traced.evaluator is not None:
+        y0, J0 = np.empty(n_points), np.zeros((n_points, n))
+        with np.errstate(all="ignore"):
+            traced.evaluator(np.ascontiguousarray(x2), p0, y0, J0)
+    else:
+        y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
     bad = np.flatnonzero(~np.isfinite(y0.ravel()))
     if bad.size or not np.all(np.isfinite(J0)):
         k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])
@@ -449,7 +502,7 @@ def curve_fit(
             raise InputError(f"unknown keyword(s) {sorted(unknown)} for method 'ipopt'; allowed tol, options, print_level, max_iterations")
         res = solve_ipopt_gauss_newton(resid, p0, bounds=bounds, args=args, max_iterations=max_iterations, **kwargs)
     else:
-        unknown = set(kwargs) - {"ftol", "xtol", "gtol", "x_scale", "callback", "damping"}
+        unknown = set(kwargs) - {"ftol", "xtol", "gtol", "x_scale", "callback", "damping", "strategy"}
         if unknown:
             raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iterations (maxfev)")
 
@@ -475,7 +528,7 @@ def curve_fit(
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, **kwargs)
+        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs)
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")

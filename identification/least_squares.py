@@ -227,6 +227,7 @@ def levenberg_marquardt(
     callback: Callable[[int, np.ndarray, float], Any] | None = None,
     damping: float = 1e-3,
     residual: Callable[[np.ndarray], np.ndarray] | None = None,
+    strategy: str = "nielsen",
 ) -> LeastSquaresResult:
     """Minimise ``0.5 * ||r(x)||^2`` subject to bounds with a scaled Levenberg-Marquardt method.
 
@@ -264,6 +265,10 @@ def levenberg_marquardt(
         ``residual(x) -> r`` alone, when it is much cheaper than `fun`: trial
         points are then evaluated without the Jacobian, and `fun` is called
         only at accepted points (``n_jacobians`` in the result counts those).
+    strategy : {"nielsen", "trust-region"}, optional
+        How the damping follows the gain ratio: Nielsen's smooth update of the
+        damping itself (default), or Moré's trust radius in scaled coordinates
+        with the damping solved for each radius (MINPACK's ``lmder``).
 
     Returns
     -------
@@ -276,6 +281,15 @@ def levenberg_marquardt(
         Bad `x0`, `bounds`, `x_scale`, tolerances, or a residual/Jacobian of
         inconsistent shape.
     """
+    # Overflow at trial points is expected (the step is then shortened): one error
+    # state for the whole solve instead of a context manager per evaluation.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        return _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+                                    strategy)
+
+
+def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+                         strategy) -> LeastSquaresResult:
     t_start = time.perf_counter()
     x = np.array(x0, dtype=float).ravel()
     n = x.size
@@ -289,6 +303,8 @@ def levenberg_marquardt(
     for name, tol in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
         if not (tol >= 0 and np.isfinite(tol)):
             raise InputError(f"{name} = {tol!r} must be a finite number >= 0")
+    if strategy not in ("nielsen", "trust-region"):
+        raise InputError(f"strategy = {strategy!r}; allowed 'nielsen' or 'trust-region'")
     fixed_scale = x_scale is not None
     if fixed_scale:
         xs = np.broadcast_to(np.asarray(x_scale, dtype=float), (n,))
@@ -321,49 +337,72 @@ def levenberg_marquardt(
     lam = max(lam, 1e-300)
     nu = 2.0
     active = zero_active.copy()
+    bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+    all_free = np.ones(n, dtype=bool)
+    trust = strategy == "trust-region"
+    # Moré's trust radius in scaled coordinates, as MINPACK (factor 100).
+    delta = 100.0 * _norm(D * x) or 100.0
 
     for iteration in range(1, int(max_iterations) + 1):
         g = J.T @ r
-        # Hold a variable at its bound only while the descent direction points out of the box.
-        span = np.maximum(1.0, np.abs(x))
-        at_lo = (x <= lo + 4 * _EPS * span) & (g > 0)
-        at_hi = (x >= hi - 4 * _EPS * span) & (g < 0)
-        active = np.where(at_lo, -1, np.where(at_hi, 1, 0))
-        free = active == 0
+        if bounded:
+            # Hold a variable at its bound only while the descent direction points out of the box.
+            span = np.maximum(1.0, np.abs(x))
+            at_lo = (x <= lo + 4 * _EPS * span) & (g > 0)
+            at_hi = (x >= hi - 4 * _EPS * span) & (g < 0)
+            active = np.where(at_lo, -1, np.where(at_hi, 1, 0))
+            free = active == 0
+        else:
+            free = all_free
         if cost == 0.0:
             return done("converged", "the residual is exactly zero", iteration - 1, active)
-        if _cosine_optimality(J, r, free) <= gtol:
-            return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
-        if not np.any(free):
-            return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
         colnorm = _colnorms(J)
+        rnorm = math.sqrt(2.0 * cost)
+        cosines = np.where(colnorm > 0, np.abs(g) / (colnorm * rnorm), 0.0)
+        if not np.any(free) or float(np.max(cosines[free])) <= gtol:
+            if not np.any(free):
+                return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
+            return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
         if not fixed_scale:
             D = np.maximum(D, colnorm)
-        Jf = J[:, free] / D[free]
         nf = int(free.sum())
-        # One orthogonal factorisation per linearisation; each damping trial then
-        # solves only the small stacked system [R; sqrt(lam) I] (as MINPACK's qrsolv).
-        # Q is never formed (it would be one more m x n array): Q^T r comes out of the
-        # same Householder sweep, which overwrites the scaled copy Jf.
-        qtr, R = scipy.linalg.qr_multiply(Jf, r, mode="right", overwrite_a=True)
-        del Jf
-        eye, zeros = np.eye(nf), np.zeros(nf)
+        Df = D[free] if nf < n else D
+        Jf = (J[:, free] if nf < n else J) / Df
+        # One factorisation per linearisation: the SVD of the scaled Jacobian (of its
+        # triangular factor when tall), so each damping trial is O(n) -- the damped step
+        # min ||Jf q + r||^2 + lam ||q||^2 is -V diag(s / (s^2 + lam)) U^T r, never the
+        # normal equations (which square the condition number).
+        try:
+            if m > 8 * nf:
+                # Q is never formed (it would be one more m x n array): Q^T r comes out of
+                # the same Householder sweep, which overwrites the scaled copy Jf.
+                qtr, R = scipy.linalg.qr_multiply(Jf, r, mode="right", overwrite_a=True)
+                del Jf
+                Ur, s, VT = np.linalg.svd(R, full_matrices=False)
+                utr = Ur.T @ qtr
+            else:
+                U, s, VT = np.linalg.svd(Jf, full_matrices=False)
+                utr = U.T @ r
+                del Jf
+        except np.linalg.LinAlgError:
+            return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
+        s2, sutr = s * s, s * utr
+        xnorm = _norm(D * x)
         while True:
-            A = np.vstack([R, math.sqrt(lam) * eye])
-            b = np.concatenate([-qtr, zeros])
-            try:
-                q = np.linalg.lstsq(A, b, rcond=None)[0]
-            except np.linalg.LinAlgError:
-                return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
-            p = np.zeros(n)
-            p[free] = q / D[free]
-            x_new = np.clip(x + p, lo, hi)
+            if trust:
+                lam = _trust_region_damping(s, utr, delta, lam)
+            q = -(VT.T @ (sutr / (s2 + lam))) if lam > 0 or np.all(s > 0) else -(VT.T @ np.where(s > 0, utr / np.where(s > 0, s, 1.0), 0.0))
+            if nf < n:
+                p = np.zeros(n)
+                p[free] = q / Df
+            else:
+                p = q / Df
+            x_new = np.clip(x + p, lo, hi) if bounded else x + p
             step = x_new - x
             Js = J @ step
             # Predicted reduction written without the cancellation of cost - 0.5||r + Js||^2.
             pred = -float(r @ Js) - 0.5 * float(Js @ Js)
             dnorm = _norm(D * step)
-            xnorm = _norm(D * x)
             if dnorm <= xtol * (xtol + xnorm):
                 return done("converged", f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", iteration, active)
             if residual is None:
@@ -372,8 +411,7 @@ def levenberg_marquardt(
             else:
                 r_new, J_new = _call_residual(residual, x_new, m), None
             nfev += 1
-            with np.errstate(over="ignore", invalid="ignore"):
-                cost_new = 0.5 * float(r_new @ r_new)
+            cost_new = 0.5 * float(r_new @ r_new)
             if math.isfinite(cost_new) and (J_new is None or np.isfinite(J_new).all()):
                 actred = cost - cost_new
             else:
@@ -385,10 +423,24 @@ def levenberg_marquardt(
                 r_new, J_new = _call(fun, x_new, m, n)
                 njev += 1
                 accepted = bool(np.isfinite(J_new).all())
+            if trust:
+                # MINPACK's radius update (lmder): shrink on a poor ratio, grow on a good one.
+                if rho <= 0.25:
+                    if actred >= 0 or not math.isfinite(actred):
+                        temp = 0.5
+                    else:
+                        dirder = -2.0 * pred - float(Js @ Js)  # directional derivative of 2*cost, scaled as lmder
+                        temp = 0.5 * dirder / (dirder + actred) if dirder + actred != 0 else 0.1
+                    if not (0.1 <= temp) or not math.isfinite(cost_new) or cost_new >= 100.0 * cost:
+                        temp = 0.1
+                    delta = temp * min(delta, dnorm / 0.1)
+                elif lam == 0.0 or rho >= 0.75:
+                    delta = dnorm / 0.5
             if accepted:
                 x, r, J, cost = x_new, r_new, J_new, cost_new
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
+                if not trust:
+                    lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
             # MINPACK's test: the model predicts, and the trial shows, no relative progress left.
             if rel_act <= ftol and rel_pred <= ftol and rho <= 2.0 and np.isfinite(actred):
                 return done("converged", f"cost test: relative reduction below ftol={ftol:g}", iteration, active)
@@ -403,16 +455,52 @@ def levenberg_marquardt(
                     x, r, J, cost = x_new, r_new, J_new, 0.5 * float(r_new @ r_new)
                     accepted = True
                     nu = 2.0
-            if not accepted:
-                lam *= nu
-                nu *= 2.0
             if accepted:
                 break
-            if lam > 1e300 or nu > 1e300:
-                return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
+            if trust:
+                if delta <= 1e-300 or delta <= _EPS * xnorm * 1e-3:
+                    return done("failed", "no step reduces the cost (trust region collapsed)", iteration, active)
+            else:
+                lam *= nu
+                nu *= 2.0
+                if lam > 1e300 or nu > 1e300:
+                    return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
         if callback is not None and callback(iteration, x.copy(), cost):
             return done("stopped", "stopped by the callback", iteration, active)
     return done("max_iterations", f"reached max_iterations={max_iterations} before the convergence tests passed", int(max_iterations), active)
+
+
+def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
+    """Damping for which the scaled step ``||diag(s/(s^2+lam)) U^T r||`` meets the trust radius.
+
+    Moré's lmpar on the singular values: 0 when the Gauss-Newton step is inside
+    the radius, else the root of ``phi(lam) = ||q(lam)|| - delta`` (decreasing
+    and convex) by Newton's method on ``1/||q||`` safeguarded by bisection,
+    to 10 % of the radius as MINPACK.
+    """
+    sutr = s * utr
+    s2 = s * s
+    if np.all(s > 0):
+        gn = _norm(utr / s)
+        if gn <= 1.1 * delta:
+            return 0.0
+    lo, hi = 0.0, _norm(sutr) / delta  # ||q(hi)|| <= delta
+    lam = min(max(lam0, lo), hi) if lam0 > 0 else hi * 1e-3
+    for _ in range(30):
+        q = sutr / (s2 + lam)
+        qn = _norm(q)
+        phi = qn - delta
+        if abs(phi) <= 0.1 * delta:
+            return lam
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        # d||q||/dlam = -sum(q^2 / (s^2 + lam)) / ||q||; Newton on 1/||q|| - 1/delta (Hebden).
+        dq = -float(np.sum(q * q / (s2 + lam))) / qn if qn > 0 else 0.0
+        new = lam - (phi / delta) * (qn * qn / dq) / qn * 1.0 if dq != 0 else 0.5 * (lo + hi)
+        lam = new if lo < new < hi else 0.5 * (lo + hi) if hi > lo else hi
+    return lam
 
 
 # ---------------------------------------------------------------- IPOPT (Gauss-Newton)
@@ -550,6 +638,10 @@ def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tupl
     factorisation work in J itself (a scratch copy of the caller).
     """
     m, n = J.shape
+    if m <= 8 * n:
+        # Small: the thin SVD of J itself (U is only m x n) is the cheapest call.
+        _, s, VT = np.linalg.svd(J, full_matrices=m < n)
+        return s, VT
     if m > n:
         # "raw": the Householder form in place; its top n rows hold R (mode "r" would copy m x n).
         qr, _tau = scipy.linalg.qr(J, mode="raw", overwrite_a=overwrite, check_finite=False)[0]
