@@ -303,17 +303,17 @@ def _degenerate(res, J0: np.ndarray) -> bool:
     return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
 
 
-def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict):
+def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict, J0: np.ndarray):
     """LM from p0 with the `_RESTARTS` strategies until one converges to a non-degenerate point.
 
-    The user's own ``strategy``/``damping`` keywords pin the first attempt.
+    The user's own ``strategy``/``damping`` keywords pin the first attempt;
+    ``J0`` is the (weighted) Jacobian at p0, the reference of `_degenerate`.
     Among converged attempts the lowest cost wins; when none converges, the
     last attempt's result (with its message) is returned.
     """
     fixed = {k: kwargs.pop(k) for k in ("strategy", "damping") if k in kwargs}
     plan = [(fixed.get("strategy", "trust-region"), fixed.get("damping", 1e-3))] if fixed else []
     plan += [sd for sd in _RESTARTS if sd not in plan]
-    J0 = residual(p0)[1]
     best = last = None
     for strategy, damping in plan:
         last = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, strategy=strategy,
@@ -511,10 +511,11 @@ def curve_fit(
             xc = np.ascontiguousarray(x2)
 
             def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                # Called inside the LM's error state (overflow at a trial point shortens the step).
                 yy, jj = np.empty(n_points), np.zeros((n_points, n))
-                with np.errstate(all="ignore"):  # overflow at trial points: the LM shortens the step
-                    ev(xc, pv, yy, jj)
-                return transform(yy - y), transform(jj)
+                ev(xc, pv, yy, jj)
+                yy -= y
+                return (yy, jj) if sigma is None else (transform(yy), transform(jj))
         else:
             x_dm = ca.DM(x2)  # converted once, not on every evaluation
 
@@ -528,7 +529,7 @@ def curve_fit(
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs)
+        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, transform(J0))
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")

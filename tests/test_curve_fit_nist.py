@@ -205,21 +205,59 @@ def _nist_cases():
 
 
 @pytest.mark.parametrize("name,start", _nist_cases())
-def test_nist_digits_at_least_where_scipy_reaches_six(name, start):
+def test_nist_nine_digits_wherever_minpack_reaches_seven_and_never_a_failure_where_it_succeeds(name, start):
+    # All 27 StRD problems (8 of higher difficulty) from both certified starts.
     p = read_problem(NIST / f"{name}.dat")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        popt, _ = curve_fit(p.model(), p.x, p.response, p.starts[start])
         try:
             ref, _ = scipy.optimize.curve_fit(p.model("numpy"), p.x, p.response, p.starts[start], method="lm")
             scipy_digits = min_lre(ref, p.certified)
         except RuntimeError:
-            scipy_digits = 0.0
+            scipy_digits = None  # MINPACK gave up
+        popt, _ = curve_fit(p.model(), p.x, p.response, p.starts[start])  # a RuntimeError here fails the test
     ours = min_lre(popt, p.certified)
-    if scipy_digits >= 6:
-        assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits, scipy {scipy_digits:.2f}"
-    # Stronger than the target: with exact derivatives every shared problem reaches 6 digits.
-    assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits:.2f})"
+    if scipy_digits is not None and scipy_digits >= 7:
+        assert ours >= 9, f"{name} start {start + 1}: ours {ours:.2f} digits, scipy {scipy_digits:.2f}"
+    # Stronger than the target: the exact Jacobian, the restarts and the end game give 9 digits everywhere.
+    assert ours >= 9, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits})"
+
+
+def test_restarts_reach_what_one_strategy_misses():
+    # MGH10 from start 1 (Nielsen damping alone runs out of iterations; Moré's trust
+    # region gets there) and BoxBOD from start 1 (the trust region runs the rate off to a
+    # plateau, b2 -> inf; the heavily damped restart does not).
+    from identification.least_squares import levenberg_marquardt
+
+    for name, lost in (("MGH10", "nielsen"), ("BoxBOD", "trust-region")):
+        p = read_problem(NIST / f"{name}.dat")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            popt, _, info, _, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], full_output=True)
+            assert min_lre(popt, p.certified) >= 9, name
+            fun = model_function(p.model(), p.n_parameters, 1, p.y.size)
+            X = p.x.reshape(1, -1)
+
+            def rj(b):
+                y, J = fun(X, b)
+                return np.asarray(y).ravel() - p.response, np.asarray(J)
+
+            one = levenberg_marquardt(rj, p.starts[0], strategy=lost, max_iterations=800, ftol=0, xtol=1e-15, gtol=1e-15)
+        assert not (one.success and min_lre(one.x, p.certified) >= 9), f"{name}: {lost} alone already succeeds; the test lost its point"
+
+
+def test_trace_cache_is_keyed_by_structure_not_identity():
+    x, y = _data()
+    seen = set()
+    for _ in range(3):
+        popt, _ = curve_fit(lambda x, a, b, c: a * ca.exp(-b * x) + c, x, y, p0=[1, 1, 0])  # a new lambda each time
+        seen.add(id(model_function(lambda x, a, b, c: a * ca.exp(-b * x) + c, 3, 1, 50)))
+    assert len(seen) == 1  # one trace for the three (same code, same closure)
+    k = 2.0
+    f1 = (lambda k: lambda x, a: a * ca.exp(-k * x))(k)
+    f2 = (lambda k: lambda x, a: a * ca.exp(-k * x))(3.0)
+    assert model_function(f1, 1, 1, 50) is not model_function(f2, 1, 1, 50)  # another closure value, another trace
+    np.testing.assert_allclose(curve_fit(f2, x, 2.0 * np.exp(-3.0 * x), p0=[1.0])[0], [2.0], rtol=1e-12)
 
 
 def test_nist_end_game_runs_to_machine_precision():
