@@ -120,7 +120,15 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", type=int, default=0, help="random starts for the LM vs IPOPT robustness run")
     ap.add_argument("--spread", type=float, default=3.0, help="random starts: log-parameters x/÷ up to this factor")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scaling", action="store_true",
+                    help="instead: time and peak memory per LM iteration at 1e4, 1e5, 1e6 residuals (synthetic records)")
+    ap.add_argument("--scaling-child", nargs=2, type=float, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.scaling_child:
+        _scaling_child(int(args.scaling_child[0]), args.scaling_child[1])
+        return 0
+    if args.scaling:
+        return scaling()
 
     files = sorted(glob.glob(str(Path(args.data) / "*.csv")))
     exps = [read_experiment(f) for f in files]
@@ -189,6 +197,79 @@ def main(argv=None) -> int:
             print(f"{label:<9} reached the optimum from {len(ok)}/{len(rs)} starts; time mean {np.mean([r['seconds'] for r in rs]):.2f} s, "
                   f"iterations mean {np.mean([r['iterations'] for r in rs]):.1f}; final costs "
                   + ", ".join(f"{r['cost']:.6g}" for r in rs), flush=True)
+    return 0
+
+
+# ---------------------------------------------------------------- --scaling
+
+#: (records, seconds per record) at 1 kHz, two channels: 1e4, 1e5, 1e6 residuals. The
+#: two larger sizes share the record length, so graph building is the same and only
+#: the number of residuals changes.
+_SCALING_SIZES = ((1, 5.0), (1, 50.0), (10, 50.0))
+_SCALING_ITERATIONS = 2
+_SCALING_FREE = [n for n in ipmc_opt.PARAM_NAMES if n not in ("E", "R_0")]  # identifiable with one segment
+
+
+def _scaling_child(records: int, seconds: float) -> None:
+    """One size in a fresh process: print a JSON line with time and memory per LM iteration."""
+    import json
+    import resource
+    import tracemalloc
+
+    from identification.least_squares import levenberg_marquardt
+    from identification.synthetic import synthetic_experiments
+
+    exps = synthetic_experiments(records, seconds, 1000.0, n_segments=1, seed=records)
+    problem = ResidualProblem(exps, ipmc_opt.Parameters.reference(), _SCALING_FREE, n_segments=1)
+    z0 = problem.x0() + 0.01  # close start: the iterations do real steps
+    t0 = time.perf_counter()
+    problem.residual(z0)
+    problem.residual_and_jacobian(z0)  # builds (and caches) the graphs: not part of an iteration
+    build = time.perf_counter() - t0
+    rss_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    res = levenberg_marquardt(problem, z0, bounds=problem.bounds(100.0), max_iterations=_SCALING_ITERATIONS,
+                              residual=problem.residual, ftol=0.0, xtol=0.0, gtol=0.0)
+    seconds_lm = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    print(json.dumps({"m": problem.n_data, "p": len(_SCALING_FREE), "iterations": res.iterations, "evaluations": res.n_evaluations,
+                      "s_per_iteration": seconds_lm / max(res.iterations, 1), "array_peak_mb": peak / 2**20, "build_s": build,
+                      "rss_build_mb": rss_build, "rss_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def scaling() -> int:
+    """Print time and peak memory per LM iteration at 1e4, 1e5 and 1e6 residuals, and their ratios.
+
+    Each size runs in its own process (peak RSS is per process). ``array peak``
+    is what the iteration allocates (numpy arrays, tracemalloc), to be compared
+    with ``m p 8`` bytes, one Jacobian; ``RSS`` is the child's peak resident
+    size, which includes building the CasADi record functions.
+    """
+    import json
+    import subprocess
+    import sys
+
+    rows = []
+    print(f"{'residuals':>10s} {'params':>6s} {'s/iter':>8s} {'arrays MB':>9s} {'/ (m p 8)':>9s} {'RSS MB':>7s} {'build s':>7s} "
+          f"{'t ratio':>7s} {'mem ratio':>9s} {'m ratio':>7s}")
+    for records, seconds in _SCALING_SIZES:
+        proc = subprocess.run([sys.executable, __file__, "--scaling-child", str(records), str(seconds)], cwd=ROOT,
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stderr[-2000:])
+            return 1
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
+        prev = rows[-1] if rows else None
+        rows.append(row)
+        jac_mb = row["m"] * row["p"] * 8 / 2**20
+        ratios = (f"{row['s_per_iteration'] / prev['s_per_iteration']:7.2f} {row['array_peak_mb'] / prev['array_peak_mb']:9.2f} "
+                  f"{row['m'] / prev['m']:7.1f}") if prev else f"{'':7s} {'':9s} {'':7s}"
+        print(f"{row['m']:10d} {row['p']:6d} {row['s_per_iteration']:8.3f} {row['array_peak_mb']:9.1f} {row['array_peak_mb'] / jac_mb:9.2f} "
+              f"{row['rss_peak_mb']:7.0f} {row['build_s']:7.1f} {ratios}", flush=True)
+    print(f"LM iterations per size: {_SCALING_ITERATIONS} (from a start 1 % off in the internal coordinates, one model segment); "
+          "linear growth: time and memory ratios close to the residual ratio")
     return 0
 
 
