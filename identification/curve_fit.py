@@ -167,6 +167,12 @@ def _structure_key(f: Callable, shapes: tuple) -> tuple | None:
 
 def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
     shapes = (int(n_params), int(n_dims), int(n_points))
+    try:  # the same function object again: no need to rebuild its structure key
+        hit = _CACHE[f][shapes]
+        if hit is not None:
+            return hit
+    except (KeyError, TypeError):
+        pass
     key = _structure_key(f, shapes)
     if key is not None:
         hit = _BY_STRUCTURE.get(key)
@@ -175,6 +181,10 @@ def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
             if len(_BY_STRUCTURE) >= _MAX_TRACED:
                 _BY_STRUCTURE.pop(next(iter(_BY_STRUCTURE)))
             _BY_STRUCTURE[key] = hit
+        try:
+            _CACHE.setdefault(f, {})[shapes] = hit
+        except TypeError:
+            pass
         return hit
     try:
         per_f = _CACHE.setdefault(f, {})

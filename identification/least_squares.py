@@ -34,6 +34,7 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 import scipy.linalg
+from scipy.linalg.lapack import dgesdd as _gesdd
 
 from ipmc_opt import InputError
 
@@ -161,6 +162,9 @@ class LeastSquaresResult:
 
 
 def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(bounds, tuple) and len(bounds) == 2 and bounds[0] is not None and bounds[1] is not None \
+            and np.ndim(bounds[0]) == 0 and np.ndim(bounds[1]) == 0 and bounds[0] == -np.inf and bounds[1] == np.inf:
+        return np.full(n, -np.inf), np.full(n, np.inf)  # the common unbounded case, without the checks below
     try:
         lo, hi = bounds
     except (TypeError, ValueError):
@@ -359,7 +363,7 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
         colnorm = _colnorms(J)
         rnorm = math.sqrt(2.0 * cost)
         cosines = np.where(colnorm > 0, np.abs(g) / (colnorm * rnorm), 0.0)
-        if not np.any(free) or float(np.max(cosines[free])) <= gtol:
+        if (float(cosines.max()) <= gtol) if not bounded else (not np.any(free) or float(np.max(cosines[free])) <= gtol):
             if not np.any(free):
                 return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
             return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
@@ -381,17 +385,23 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
                 Ur, s, VT = np.linalg.svd(R, full_matrices=False)
                 utr = Ur.T @ qtr
             else:
-                U, s, VT = np.linalg.svd(Jf, full_matrices=False)
+                # LAPACK directly: numpy's svd wrapper costs three times the small SVD itself.
+                U, s, VT, info = _gesdd(Jf, full_matrices=0)
+                if info != 0:
+                    raise np.linalg.LinAlgError("gesdd did not converge")
                 utr = U.T @ r
                 del Jf
         except np.linalg.LinAlgError:
             return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
         s2, sutr = s * s, s * utr
+        regular = bool(s[-1] > 0) if s.size else True
+        V = VT.T
         xnorm = _norm(D * x)
         while True:
             if trust:
                 lam = _trust_region_damping(s, utr, delta, lam)
-            q = -(VT.T @ (sutr / (s2 + lam))) if lam > 0 or np.all(s > 0) else -(VT.T @ np.where(s > 0, utr / np.where(s > 0, s, 1.0), 0.0))
+            # lam = 0 (a Gauss-Newton step) with a zero singular value: the minimum-norm step.
+            q = -(V @ (sutr / (s2 + lam))) if lam > 0 or regular else -(V @ np.where(s > 0, utr / np.where(s > 0, s, 1.0), 0.0))
             if nf < n:
                 p = np.zeros(n)
                 p[free] = q / Df
