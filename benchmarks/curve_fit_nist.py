@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     print(head)
     print("-" * len(head))
     ratios, rows, ip_digits = [], [], []
+    n_failed = [0, 0]
     for p in problems:
         f, fn = p.model("casadi"), p.model("numpy")
         k = 1 if p.x.ndim == 1 else p.x.shape[0]
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                    maxfev=100000, jac=jac), 1)
             t_ip, ip = _best_time(lambda: curve_fit(f, p.x, p.response, b0, method="ipopt", tol=1e-12), args.repeat)
             d_ours, d_sp = _digits(ours, p.certified), _digits(sp, p.certified)
+            n_failed[0] += isinstance(ours, Exception)
+            n_failed[1] += isinstance(sp, Exception)
             ip_digits.append(_digits(ip, p.certified))
             iters = ours[2]["result"].iterations if not isinstance(ours, Exception) else -1
             ratios.append(t_ours / t_sp)
@@ -96,17 +99,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{p.name:10s} {s + 1:5d} | {d_ours:5.2f} {d_sp:5.2f} | {1e3 * t_ours:10.3f} {1e3 * t_sp:11.3f} {t_ours / t_sp:6.2f} | "
                   f"{iters:5d} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f} | "
                   f"{ip_digits[-1]:5.2f} {1e3 * t_ip:8.2f}")
-    ours_ge6 = sum(d >= 6 for _, _, d, _ in rows)
-    sp_ge6 = sum(d >= 6 for _, _, _, d in rows)
-    target = all(d_o >= 6 for _, _, d_o, d_s in rows if d_s >= 6)
-    fewer = [(n, s, d_o, d_s) for n, s, d_o, d_s in rows if d_o < d_s]
+    ours_ge9 = sum(d >= 9 for _, _, d, _ in rows)
+    sp_ge7 = sum(d >= 7 for _, _, _, d in rows)
+    target = all(d_o >= 9 for _, _, d_o, d_s in rows if d_s >= 7)
+    fewer = [(n, s, d_o, d_s) for n, s, d_o, d_s in rows if d_o < d_s - 0.05]  # 0.05: rounding of the last certified digit
     print("-" * len(head))
-    print(f"cases: {len(rows)}; >= 6 digits: ours {ours_ge6}, scipy {sp_ge6}; target (ours >= 6 wherever scipy >= 6): {'met' if target else 'NOT met'}")
+    print(f"cases: {len(rows)}; ours >= 9 digits: {ours_ge9} (fewest {min(r[2] for r in rows):.2f}); scipy >= 7 digits: {sp_ge7}; "
+          f"target (ours >= 9 wherever scipy >= 7): {'met' if target else 'NOT met'}; "
+          f"ours failed (RuntimeError): {n_failed[0]}, scipy failed: {n_failed[1]}")
     print(f"median digits: ours {np.median([r[2] for r in rows]):.2f}, scipy {np.median([r[3] for r in rows]):.2f}, "
           f"ipopt-GN {np.median(ip_digits):.2f}; >= 6 digits with ipopt-GN: {sum(d >= 6 for d in ip_digits)}")
-    print(f"time ratio ours/scipy (per fit, model traced): median {np.median(ratios):.2f}, range {min(ratios):.2f}..{max(ratios):.2f}")
+    print(f"time ratio ours/scipy (per fit, model traced; best of {args.repeat}, same process): median {np.median(ratios):.2f}, "
+          f"range {min(ratios):.2f}..{max(ratios):.2f}; target <= 2: {'met' if np.median(ratios) <= 2 else 'NOT met'}")
     if fewer:
-        print("ours fewer digits than scipy: " + ", ".join(f"{n} start {s} ({d_o:.2f} vs {d_s:.2f})" for n, s, d_o, d_s in fewer))
+        print("ours fewer digits than scipy (by more than 0.05): " + ", ".join(f"{n} start {s} ({d_o:.2f} vs {d_s:.2f})" for n, s, d_o, d_s in fewer))
     return 0
 
 

@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.optimize
+import scipy.special
 
 import ipmc_opt
 from identification import curve_fit
@@ -284,3 +285,24 @@ def test_ipopt_stalled_at_the_optimum_counts_as_converged_and_divergence_fails()
     with pytest.raises(RuntimeError, match="Optimal parameters not found"):
         curve_fit(n.model(), n.x, n.response, n.starts[0], method="ipopt")
     assert min_lre(curve_fit(n.model(), n.x, n.response, n.starts[0])[0], n.certified) >= 9
+
+
+def test_numpy_replay_of_the_traced_model_matches_casadi_and_falls_back_when_it_cannot():
+    from identification.curve_fit import _traced
+
+    x = np.linspace(0.1, 3.0, 40)
+    many = lambda x, a, b, c: (ca.sqrt(a * x) + ca.tanh(b * x) * ca.fmax(x, c) - ca.atan2(x, a) + ca.log1p(x) ** b  # noqa: E731
+                               + ca.if_else(x > c, a, b) + ca.fabs(ca.sin(x) - c) / ca.cosh(b))
+    t = _traced(many, 3, 1, x.size)
+    assert t.evaluator is not None
+    p = np.array([1.3, 0.7, 1.1])
+    y_ref, J_ref = (np.asarray(v) for v in t.fun(x.reshape(1, -1), p))
+    y, J = np.empty(x.size), np.zeros((x.size, 3))
+    t.evaluator(x.reshape(1, -1), p, y, J)
+    np.testing.assert_allclose(y, y_ref.ravel(), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(J, J_ref, rtol=1e-13, atol=1e-15)
+    # erf has no numpy counterpart in the table: the CasADi Function does the work, same answer.
+    with_erf = lambda x, a, b: a * ca.erf(b * x)  # noqa: E731
+    assert _traced(with_erf, 2, 1, x.size).evaluator is None
+    popt, _ = curve_fit(with_erf, x, 2.0 * scipy.special.erf(0.8 * x), p0=[1.0, 1.0])
+    np.testing.assert_allclose(popt, [2.0, 0.8], rtol=1e-10)

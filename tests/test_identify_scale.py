@@ -115,4 +115,5 @@ def test_a_million_residuals_through_the_cli_stay_below_the_memory_bound(tmp_pat
     assert len(free) == 11 and all(res["parameters"][n]["ci95"] is not None for n in free)
     assert len(res["identifiability"]["singular_values"]) == 11
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    print(f"ipmc identify, 10^6 residuals x 11 parameters: child peak RSS {peak_mb:.0f} MB")
     assert peak_mb < 1500, f"ipmc identify on 10^6 residuals peaked at {peak_mb:.0f} MB"
