@@ -507,6 +507,12 @@ class IPMCIdentifier:
         """
         if not hasattr(self, "params_"):
             raise InputError("IPMCIdentifier is not fitted yet; call fit(experiments) first")
+        experiments = list(experiments)
+        fitted = self.problem_.experiments
+        if len(experiments) == len(fitted) and all(a is b for a, b in zip(experiments, fitted)):
+            # The fitted records themselves (e.g. for the plot): the fit's own graphs give the same
+            # outputs; a new problem would build another record graph (seconds and ~7 kB per sample).
+            return self.problem_.predictions(self.solver_result_.x)
         return predict(self.params_, experiments, n_segments=int(self.n_segments))
 
 

@@ -100,6 +100,10 @@ def test_fit_recovers_parameters_with_intervals_and_result_structure():
     est = IPMCIdentifier(free=free, start=start, n_segments=NSEG).fit(exps)
     res = est.result_
     assert res.converged
+    # Predicting the fitted records reuses the fit's graphs: same outputs as a fresh prediction.
+    for mine, fresh in zip(est.predict(exps), predict(est.params_, exps, n_segments=NSEG)):
+        for c in fresh:
+            np.testing.assert_allclose(mine[c], fresh[c], rtol=1e-12, atol=1e-15)
     for n in free:
         assert est.params_[n] == pytest.approx(TRUE[n], rel=0.02), n
         lo, hi = est.ci95_[n]
