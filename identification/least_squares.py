@@ -212,8 +212,9 @@ def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
     rnorm = _norm(r)
     if rnorm == 0.0 or not free.any():
         return 0.0
-    cn = _colnorms(J[:, free])
-    g = np.abs(J[:, free].T @ r)
+    Jf = J if free.all() else J[:, free]
+    cn = _colnorms(Jf)
+    g = np.abs(Jf.T @ r)
     with np.errstate(invalid="ignore", divide="ignore"):
         cos = np.where(cn > 0, g / (cn * rnorm), 0.0)
     return float(np.max(cos))
@@ -305,7 +306,7 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
     if int(max_iterations) < 0:
         raise InputError(f"max_iterations = {max_iterations!r} must be >= 0")
     for name, tol in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
-        if not (tol >= 0 and np.isfinite(tol)):
+        if not (tol >= 0 and math.isfinite(tol)):
             raise InputError(f"{name} = {tol!r} must be a finite number >= 0")
     if strategy not in ("nielsen", "trust-region"):
         raise InputError(f"strategy = {strategy!r}; allowed 'nielsen' or 'trust-region'")
@@ -322,12 +323,13 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
     nfev = njev = 1
 
     def done(status: str, message: str, iterations: int, active: np.ndarray) -> LeastSquaresResult:
-        free = active == 0
+        # r and J are never modified in place (each evaluation returns new arrays): no copies.
+        finite = bool(np.isfinite(r).all())
         return LeastSquaresResult(
-            x=x.copy(), cost=0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("nan"), residual=r.copy(),
+            x=x.copy(), cost=0.5 * float(r @ r) if finite else float("nan"), residual=r,
             jacobian=J, iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
             success=status == "converged", seconds=time.perf_counter() - t_start,
-            optimality=_cosine_optimality(J, r, free) if np.all(np.isfinite(J)) and np.all(np.isfinite(r)) else float("nan"),
+            optimality=_cosine_optimality(J, r, active == 0) if finite and np.isfinite(J).all() else float("nan"),
             active_mask=active.copy(), solver="lm")
 
     zero_active = np.zeros(n, dtype=int)
