@@ -182,6 +182,8 @@ def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _call(fun: Callable, x: np.ndarray, m: int | None, n: int) -> tuple[np.ndarray, np.ndarray]:
     r, J = fun(x.copy())
+    if np.iscomplexobj(r) or np.iscomplexobj(J):
+        raise InputError("fun returned a complex residual or Jacobian; least squares needs real values (stack real and imaginary parts)")
     r = np.asarray(r, dtype=float).ravel()
     J = np.asarray(J, dtype=float)
     if J.ndim == 1 and n == 1:
@@ -296,6 +298,8 @@ def levenberg_marquardt(
 def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
                          strategy) -> LeastSquaresResult:
     t_start = time.perf_counter()
+    if np.iscomplexobj(x0):
+        raise InputError("x0 is complex; the variables must be real (split real and imaginary parts into two variables)")
     x = np.array(x0, dtype=float).ravel()
     n = x.size
     if n == 0:

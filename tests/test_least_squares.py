@@ -138,10 +138,28 @@ def test_non_finite_start_fails_and_non_finite_trials_are_rejected():
     ({"x_scale": [1.0, -1.0]}, "x_scale"),
     ({"ftol": -1.0}, "ftol"),
     ({"max_iterations": -1}, "max_iterations"),
+    ({"strategy": "dogleg"}, "strategy"),
 ])
 def test_bad_arguments_raise_input_error(kwargs, words):
     with pytest.raises(ipmc_opt.InputError, match=words):
         levenberg_marquardt(rosenbrock, [0.0, 0.0], **kwargs)
+
+
+def test_complex_start_or_residual_is_refused():
+    with pytest.raises(ipmc_opt.InputError, match="x0 is complex"):
+        levenberg_marquardt(rosenbrock, [1j, 0.0])
+    with pytest.raises(ipmc_opt.InputError, match="complex residual"):
+        levenberg_marquardt(lambda x: (x * (1 + 1j), np.eye(2) * (1 + 1j)), [0.5, 0.5])
+
+
+@pytest.mark.parametrize("strategy", ["nielsen", "trust-region"])
+def test_both_strategies_solve_rosenbrock_and_a_rank_deficient_problem(strategy):
+    res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], strategy=strategy, max_iterations=500, ftol=0, xtol=1e-15, gtol=1e-15)
+    assert res.success and np.allclose(res.x, [1.0, 1.0], atol=1e-10)
+    # r = (x0 + x1 - 2): a line of minima; the step is the minimum-norm one, no failure.
+    flat = levenberg_marquardt(lambda x: (np.array([x[0] + x[1] - 2.0]), np.array([[1.0, 1.0]])), [0.0, 0.0], strategy=strategy,
+                               ftol=0, xtol=1e-15, gtol=1e-15)
+    assert flat.success and flat.x.sum() == pytest.approx(2.0, abs=1e-12)
 
 
 def test_bad_jacobian_shape():
