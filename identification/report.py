@@ -186,6 +186,21 @@ def _jsonable(obj: Any) -> Any:
 _LABELS = {"current_A": ("current", 1e3, "mA"), "displacement_m": ("displacement", 1e3, "mm"), "force_N": ("force", 1e3, "mN")}
 
 
+#: Samples per panel drawn one by one; longer records are drawn as a min/max band.
+_MAX_PLOT_POINTS = 20_000
+
+
+def _envelope(t: np.ndarray, v: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bin start times and the min and max of ``v`` over bins of ``k`` samples (last bin partial)."""
+    n_full = (v.size // k) * k
+    lo, hi = v[:n_full].reshape(-1, k).min(axis=1), v[:n_full].reshape(-1, k).max(axis=1)
+    tb = t[:n_full:k]
+    if n_full < v.size:
+        lo, hi = np.append(lo, v[n_full:].min()), np.append(hi, v[n_full:].max())
+        tb = np.append(tb, t[n_full])
+    return tb, lo, hi
+
+
 def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]], path: str | os.PathLike,
              title: str | None = None) -> None:
     """Plot data versus model per experiment and channel, with residuals underneath.
@@ -221,12 +236,26 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
         row, col = 2 * (k // ncol), k % ncol
         label, scale, unit = _LABELS[c]
         ax, axr = axes[row, col], axes[row + 1, col]
-        ax.plot(e.t, scale * e.channels[c], ".", ms=2, color="0.55", label="data")
-        ax.plot(e.t, scale * predictions[i][c], "-", lw=1.2, color="C0", label="model")
+        t_e, data, model = np.asarray(e.t), scale * np.asarray(e.channels[c]), scale * np.asarray(predictions[i][c])
+        k = -(-t_e.size // _MAX_PLOT_POINTS)
+        if k > 1:
+            # A lab-size record (10^5 samples and more) as the min/max band per bin of k samples:
+            # the same picture at a few thousand points instead of seconds of rendering.
+            tb, lo_d, hi_d = _envelope(t_e, data, k)
+            # The outline keeps a band visible where it is thinner than a pixel (smooth stretches).
+            ax.fill_between(tb, lo_d, hi_d, facecolor="0.7", edgecolor="0.55", lw=0.6, label=f"data (min-max per {k} samples)")
+            ax.plot(t_e[::k], model[::k], "-", lw=1.2, color="C0", label="model")
+        else:
+            ax.plot(t_e, data, ".", ms=2, color="0.55", label="data")
+            ax.plot(t_e, model, "-", lw=1.2, color="C0", label="model")
         ax.set_title(f"{getattr(e, 'name', '') or e.source}: {label}", fontsize=9)
         ax.set_ylabel(f"{label} [{unit}]")
         ax.legend(fontsize=7, loc="best")
-        axr.plot(e.t, scale * (e.channels[c] - predictions[i][c]), ".", ms=1.5, color="C3")
+        if k > 1:
+            tb, lo_r, hi_r = _envelope(t_e, data - model, k)
+            axr.fill_between(tb, lo_r, hi_r, facecolor="C3", edgecolor="C3", lw=0.6)
+        else:
+            axr.plot(t_e, data - model, ".", ms=1.5, color="C3")
         axr.axhline(0, color="k", lw=0.6)
         axr.set_ylabel(f"resid. [{unit}]")
         axr.set_xlabel("time [s]")

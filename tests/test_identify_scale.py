@@ -117,3 +117,23 @@ def test_a_million_residuals_through_the_cli_stay_below_the_memory_bound(tmp_pat
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     print(f"ipmc identify, 10^6 residuals x 11 parameters: child peak RSS {peak_mb:.0f} MB")
     assert peak_mb < 1500, f"ipmc identify on 10^6 residuals peaked at {peak_mb:.0f} MB"
+
+
+def test_plot_of_a_long_record_is_a_min_max_band(tmp_path):
+    from identification.data import Experiment
+    from identification.report import _envelope, plot_fit
+
+    t = np.arange(7) * 0.5
+    v = np.array([3.0, -1.0, 2.0, 5.0, 0.0, 4.0, -2.0])
+    tb, lo, hi = _envelope(t, v, 3)
+    np.testing.assert_array_equal(tb, [0.0, 1.5, 3.0])
+    np.testing.assert_array_equal(lo, [-1.0, 0.0, -2.0])
+    np.testing.assert_array_equal(hi, [3.0, 5.0, -2.0])
+    # 300 000 samples, two channels: drawn as bands, the figure is still written.
+    n = 300_000
+    tt = np.arange(n) * 1e-3
+    g = ipmc_opt.Geometry(length=30e-3, width=5e-3, thickness=0.2e-3)
+    exp = Experiment(g, tt, np.sin(tt), {"current_A": 1e-3 * np.sin(tt), "displacement_m": 1e-4 * np.cos(tt)}, source="long.csv")
+    fig = tmp_path / "long.png"
+    plot_fit([exp], [{"current_A": 1e-3 * np.sin(tt) * 1.01, "displacement_m": 1e-4 * np.cos(tt)}], fig)
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
