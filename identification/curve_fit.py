@@ -135,7 +135,9 @@ def _freeze(value: Any) -> Any:
         return (type(value).__name__, value)
     if isinstance(value, np.ndarray):
         return ("ndarray", value.shape, value.dtype.str, value.tobytes())
-    if isinstance(value, (ca.DM, ca.SX, ca.MX)):
+    if isinstance(value, ca.DM):
+        return ("DM", value.shape, np.asarray(value.full()).tobytes())
+    if isinstance(value, (ca.SX, ca.MX)):
         return (type(value).__name__, value.shape, str(value))
     if isinstance(value, (tuple, list)):
         return (type(value).__name__, tuple(_freeze(v) for v in value))
