@@ -655,8 +655,10 @@ def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tupl
     """
     m, n = J.shape
     if m <= 8 * n:
-        # Small: the thin SVD of J itself (U is only m x n) is the cheapest call.
-        _, s, VT = np.linalg.svd(J, full_matrices=m < n)
+        # Small: the thin SVD of J itself (U is only m x n), LAPACK called directly.
+        _, s, VT, info = _gesdd(J, full_matrices=int(m < n))
+        if info != 0:
+            raise np.linalg.LinAlgError("gesdd did not converge")
         return s, VT
     if m > n:
         # "raw": the Householder form in place; its top n rows hold R (mode "r" would copy m x n).
