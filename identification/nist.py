@@ -72,7 +72,7 @@ MODELS: dict[str, Callable] = {
     # log[y] = b1 - b2*x1*exp[-b3*x2]: the fitted response is log(y); x = (x1, x2).
     "Nelson": lambda m: lambda x, b1, b2, b3: b1 - b2 * x[0] * m.exp(-b3 * x[1]),
     "Roszman1": lambda m: lambda x, b1, b2, b3, b4: b1 - b2 * x - m.arctan(b3 / (x - b4)) / m.pi,
-    # Higher difficulty, not in the shared set (files from the NIST StRD site, public domain).
+    # Higher difficulty (NIST StRD files, public domain; see tests/data/nist/README.md).
     "MGH09": lambda m: lambda x, b1, b2, b3, b4: b1 * (x**2 + x * b2) / (x**2 + x * b3 + b4),
     "MGH10": lambda m: lambda x, b1, b2, b3: b1 * m.exp(b2 / (x + b3)),
     "Thurber": lambda m: lambda x, b1, b2, b3, b4, b5, b6, b7: (
