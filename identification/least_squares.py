@@ -182,10 +182,11 @@ def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _call(fun: Callable, x: np.ndarray, m: int | None, n: int) -> tuple[np.ndarray, np.ndarray]:
     r, J = fun(x.copy())
-    if np.iscomplexobj(r) or np.iscomplexobj(J):
+    r, J = np.asarray(r), np.asarray(J)
+    if r.dtype.kind == "c" or J.dtype.kind == "c":
         raise InputError("fun returned a complex residual or Jacobian; least squares needs real values (stack real and imaginary parts)")
-    r = np.asarray(r, dtype=float).ravel()
-    J = np.asarray(J, dtype=float)
+    r = r.astype(float, copy=False).ravel()
+    J = J.astype(float, copy=False)
     if J.ndim == 1 and n == 1:
         J = J.reshape(-1, 1)
     if J.shape != (r.size, n):
