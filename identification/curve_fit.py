@@ -14,8 +14,11 @@ traced on the whole data vector instead.
 from __future__ import annotations
 
 import inspect
+import math
+import types
 import warnings
 import weakref
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import casadi as ca
@@ -53,8 +56,8 @@ def _as_expression(value: Any) -> ca.SX:
     raise TypeError(f"model returned {type(value).__name__}")
 
 
-def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.Function, bool]:
-    """Build ``(X[n_dims x N], p[n]) -> (y[N], J[N x n])`` for f; returns (function, pointwise)."""
+def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.Function, ca.Function | None]:
+    """Build ``(X[n_dims x N], p[n]) -> (y[N], J[N x n])`` for f; returns (function, one-point function or None)."""
     p = ca.SX.sym("p", n_params)
     args = [p[i] for i in range(n_params)]
     # Point by point: one sample's x as a scalar (1-D data) or an n_dims vector.
@@ -72,7 +75,7 @@ def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.F
             yy, jj = mapped(X, P)
             J = ca.reshape(jj, n_params, n_points).T
             fun = ca.Function("curve_fit_model", [X, P], [yy.T, J], ["x", "p"], ["y", "jac"])
-            return fun, True
+            return fun, point
     except Exception:  # noqa: BLE001 - fall back to tracing on the whole vector
         pass
     # Whole vector: x as an N column (1-D data) or a list of n_dims columns.
@@ -88,7 +91,7 @@ def _trace(f: Callable, n_params: int, n_dims: int, n_points: int) -> tuple[ca.F
         raise InputError(f"f returned {y.numel()} values for {n_points} data points; it must return one value per point")
     y = ca.vec(y)
     fun = ca.Function("curve_fit_model", [X, p], [y, ca.jacobian(y, p)], ["x", "p"], ["y", "jac"])
-    return fun, False
+    return fun, None
 
 
 def model_function(f: Callable, n_params: int, n_dims: int, n_points: int) -> ca.Function:
@@ -110,16 +113,161 @@ def model_function(f: Callable, n_params: int, n_dims: int, n_points: int) -> ca
     casadi.Function
         ``(x[n_dims x N], p[n_params]) -> (y[N], jac[N x n_params])``.
     """
-    key = (int(n_params), int(n_dims), int(n_points))
+    return _traced(f, n_params, n_dims, n_points).fun
+
+
+@dataclass(frozen=True)
+class _Traced:
+    """A traced model: the CasADi Function and, for point-wise models, its numpy replay."""
+
+    fun: ca.Function
+    evaluator: Callable | None
+
+
+#: Structure key -> _Traced, bounded (oldest dropped first).
+_BY_STRUCTURE: dict[tuple, _Traced] = {}
+_MAX_TRACED = 256
+
+
+def _freeze(value: Any) -> Any:
+    """Hashable stand-in of a value a model may close over; raises TypeError when there is none."""
+    if value is None or isinstance(value, (bool, int, float, complex, str, bytes)):
+        return (type(value).__name__, value)
+    if isinstance(value, np.ndarray):
+        return ("ndarray", value.shape, value.dtype.str, value.tobytes())
+    if isinstance(value, ca.DM):
+        return ("DM", value.shape, np.asarray(value.full()).tobytes())
+    if isinstance(value, (ca.SX, ca.MX)):
+        return (type(value).__name__, value.shape, str(value))
+    if isinstance(value, (tuple, list)):
+        return (type(value).__name__, tuple(_freeze(v) for v in value))
+    if isinstance(value, (types.ModuleType, types.BuiltinFunctionType)) or callable(value) or isinstance(value, types.SimpleNamespace):
+        return ("object", id(value))  # modules, functions, namespaces of functions: one object each
+    raise TypeError(type(value).__name__)
+
+
+def _structure_key(f: Callable, shapes: tuple) -> tuple | None:
+    """What a trace of f depends on: its code, closure, defaults and the globals it reads.
+
+    Two lambdas written in the same place (a model built in a loop or per
+    call) share one trace, which an identity key would miss; a different
+    closure value (another constant or array) gives another key. None when f
+    is not a plain Python function or closes over something without a stable
+    value (then f itself, weakly, is the key).
+    """
+    code = getattr(f, "__code__", None)
+    if code is None or not isinstance(f, types.FunctionType):
+        return None
+    try:
+        cells = tuple(_freeze(c.cell_contents) for c in (f.__closure__ or ()))
+        defaults = _freeze(f.__defaults__)
+        glob = tuple((name, _freeze(f.__globals__[name])) for name in code.co_names if name in f.__globals__)
+    except (TypeError, ValueError):
+        return None
+    return (code, cells, defaults, glob, shapes)
+
+
+def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
+    shapes = (int(n_params), int(n_dims), int(n_points))
+    try:  # the same function object again: no need to rebuild its structure key
+        hit = _CACHE[f][shapes]
+        if hit is not None:
+            return hit
+    except (KeyError, TypeError):
+        pass
+    key = _structure_key(f, shapes)
+    if key is not None:
+        hit = _BY_STRUCTURE.get(key)
+        if hit is None:
+            hit = _build_traced(f, *shapes)
+            if len(_BY_STRUCTURE) >= _MAX_TRACED:
+                _BY_STRUCTURE.pop(next(iter(_BY_STRUCTURE)))
+            _BY_STRUCTURE[key] = hit
+        try:
+            _CACHE.setdefault(f, {})[shapes] = hit
+        except TypeError:
+            pass
+        return hit
     try:
         per_f = _CACHE.setdefault(f, {})
     except TypeError:  # not weak-referenceable: trace without caching
-        return _trace(f, n_params, n_dims, n_points)[0]
-    fun = per_f.get(key)
-    if fun is None:
-        fun = _trace(f, n_params, n_dims, n_points)[0]
-        per_f[key] = fun
-    return fun
+        return _build_traced(f, *shapes)
+    hit = per_f.get(shapes)
+    if hit is None:
+        hit = per_f[shapes] = _build_traced(f, *shapes)
+    return hit
+
+
+def _build_traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
+    fun, point = _trace(f, n_params, n_dims, n_points)
+    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None)
+
+
+# ---------------------------------------------------------------- numpy evaluator
+
+def _op_table() -> dict[int, str]:
+    """CasADi SX operation code -> numpy expression template (``{0}``, ``{1}``: operands)."""
+    names = {
+        "OP_ASSIGN": "{0}", "OP_ADD": "({0} + {1})", "OP_SUB": "({0} - {1})", "OP_MUL": "({0} * {1})",
+        "OP_DIV": "({0} / {1})", "OP_NEG": "(-{0})", "OP_EXP": "_np.exp({0})", "OP_LOG": "_np.log({0})",
+        "OP_POW": "_np.power({0}, {1})", "OP_CONSTPOW": "_np.power({0}, {1})", "OP_SQRT": "_np.sqrt({0})",
+        "OP_SQ": "({0} * {0})", "OP_TWICE": "(2.0 * {0})", "OP_SIN": "_np.sin({0})", "OP_COS": "_np.cos({0})",
+        "OP_TAN": "_np.tan({0})", "OP_ASIN": "_np.arcsin({0})", "OP_ACOS": "_np.arccos({0})",
+        "OP_ATAN": "_np.arctan({0})", "OP_ATAN2": "_np.arctan2({0}, {1})", "OP_SINH": "_np.sinh({0})",
+        "OP_COSH": "_np.cosh({0})", "OP_TANH": "_np.tanh({0})", "OP_ASINH": "_np.arcsinh({0})",
+        "OP_ACOSH": "_np.arccosh({0})", "OP_ATANH": "_np.arctanh({0})", "OP_FABS": "_np.abs({0})",
+        "OP_SIGN": "_np.sign({0})", "OP_FLOOR": "_np.floor({0})", "OP_CEIL": "_np.ceil({0})",
+        "OP_FMOD": "_np.fmod({0}, {1})", "OP_FMIN": "_np.fmin({0}, {1})", "OP_FMAX": "_np.fmax({0}, {1})",
+        "OP_COPYSIGN": "_np.copysign({0}, {1})", "OP_INV": "(1.0 / {0})", "OP_HYPOT": "_np.hypot({0}, {1})",
+        "OP_LOG1P": "_np.log1p({0})", "OP_EXPM1": "_np.expm1({0})",
+        "OP_LT": "_np.less({0}, {1}) * 1.0", "OP_LE": "_np.less_equal({0}, {1}) * 1.0",
+        "OP_EQ": "_np.equal({0}, {1}) * 1.0", "OP_NE": "_np.not_equal({0}, {1}) * 1.0",
+        "OP_NOT": "_np.equal({0}, 0.0) * 1.0", "OP_AND": "_np.logical_and({0}, {1}) * 1.0",
+        "OP_OR": "_np.logical_or({0}, {1}) * 1.0", "OP_IF_ELSE_ZERO": "_np.where({0} != 0.0, {1}, 0.0)",
+    }
+    return {getattr(ca, k): v for k, v in names.items() if hasattr(ca, k)}
+
+
+_OPS = _op_table()
+
+
+def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable | None:
+    """Vectorised numpy code of a one-point SX Function ``(x, p) -> (y, dy/dp)``.
+
+    The CasADi call from Python costs tens of microseconds whatever the graph
+    (argument conversion), which is the whole budget of a small fit's
+    iteration; the point graph's few instructions, replayed as numpy
+    operations on the data vectors, cost about a microsecond each. Returns
+    ``ev(X, p, y_out, J_out)`` (writes into the given arrays), or None when the
+    graph uses an operation without a numpy counterpart (then the CasADi
+    Function is used).
+    """
+    lines = ["def _ev(X, p, y_out, J_out):"]
+    lines += [f"    x{k} = X[{k}]" for k in range(n_dims)]
+    lines += [f"    p{k} = p[{k}]" for k in range(n_params)]
+    rows, cols = point.sparsity_out(1).get_triplet()
+    jac_col = {nz: (r, c) for nz, (r, c) in enumerate(zip(rows, cols))}
+    ids_input, ids_output, ids_const = ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST
+    for k in range(point.n_instructions()):
+        op = point.instruction_id(k)
+        ins, outs = point.instruction_input(k), point.instruction_output(k)
+        if op == ids_input:
+            lines.append(f"    w{outs[0]} = {'x' if ins[0] == 0 else 'p'}{ins[1]}")
+        elif op == ids_output:
+            if outs[0] == 0:
+                lines.append(f"    y_out[:] = w{ins[0]}")
+            else:
+                lines.append(f"    J_out[:, {jac_col[outs[1]][1]}] = w{ins[0]}")
+        elif op == ids_const:
+            v = point.instruction_constant(k)
+            lines.append(f"    w{outs[0]} = _np.float64({float(v)!r})" if math.isfinite(v) else f"    w{outs[0]} = _np.float64('{v}')")
+        elif op in _OPS:
+            lines.append(f"    w{outs[0]} = " + _OPS[op].format(*[f"w{i}" for i in ins]))
+        else:
+            return None
+    namespace: dict[str, Any] = {"_np": np}
+    exec(compile("\n".join(lines), f"<curve_fit model {point.name()}>", "exec"), namespace)  # noqa: S102 - generated from the traced graph
+    return namespace["_ev"]
 
 
 def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[int, int], kind: str) -> ca.Function:
@@ -145,6 +293,51 @@ def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[i
         e = ca.mtimes(Linv, e)
     per_f[key] = ca.Function("curve_fit_residual", ins, [e])
     return per_f[key]
+
+
+#: Restart sequence of the LM (strategy, initial damping): Moré's trust region first
+#: (MINPACK's path, fewest iterations on most problems); then Nielsen's damping update,
+#: which crosses long curved valleys differently (Bennett5); then heavy initial damping,
+#: short gradient-like first steps that keep an exponential rate from running off to
+#: a plateau (BoxBOD from start 1).
+_RESTARTS = (("trust-region", 1e-3), ("nielsen", 1e-3), ("nielsen", 1e2))
+
+
+def _degenerate(res, J0: np.ndarray) -> bool:
+    """True when a parameter stopped influencing the fit (its column all but vanished).
+
+    A point where the model no longer depends on a parameter (a rate run off
+    to infinity, an amplitude to zero) is stationary for LM, but it is an
+    asymptote, not the optimum the data define: worth another start.
+    """
+    c0 = np.sqrt(np.einsum("ij,ij->j", J0, J0))
+    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian))
+    return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
+
+
+def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict, J0: np.ndarray):
+    """LM from p0 with the `_RESTARTS` strategies until one converges to a non-degenerate point.
+
+    The user's own ``strategy``/``damping`` keywords pin the first attempt;
+    ``J0`` is the (weighted) Jacobian at p0, the reference of `_degenerate`.
+    Among converged attempts the lowest cost wins; when none converges, the
+    last attempt's result (with its message) is returned.
+    """
+    fixed = {k: kwargs.pop(k) for k in ("strategy", "damping") if k in kwargs}
+    plan = [(fixed.get("strategy", "trust-region"), fixed.get("damping", 1e-3))] if fixed else []
+    plan += [sd for sd in _RESTARTS if sd not in plan]
+    best = last = None
+    for strategy, damping in plan:
+        last = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, strategy=strategy,
+                                   damping=damping, **kwargs)
+        if last.status == "converged":
+            if best is None or last.cost < best.cost:
+                best = last
+            if not _degenerate(last, J0):
+                break
+        elif last.status == "stopped":  # the callback asked to stop: no restart
+            break
+    return best if best is not None else last
 
 
 def _n_params_from_signature(f: Callable) -> int:
@@ -208,10 +401,13 @@ def curve_fit(
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs
         Passed to the solver: ``max_iterations`` (alias ``maxfev``; default
-        ``200 * (n + 1)``), ``ftol`` (default 0: off), ``xtol``, ``gtol``
-        (default 1e-15 each),
-        ``x_scale``, ``callback``, ``damping`` (lm); ``tol``, ``options``,
-        ``print_level`` (ipopt).
+        ``200 * (n + 1)``, per attempt), ``ftol`` (default 0: off), ``xtol``,
+        ``gtol`` (default 1e-15 each), ``x_scale``, ``callback``,
+        ``damping``, ``strategy`` (``"trust-region"`` or ``"nielsen"``: the
+        first attempt; lm); ``tol``, ``options``, ``print_level`` (ipopt).
+        The lm solve restarts from `p0` with the other strategies when an
+        attempt fails or ends where a parameter no longer influences the
+        model; the lowest converged cost is returned.
 
     Returns
     -------
@@ -230,8 +426,14 @@ def curve_fit(
         When the solver does not converge (as scipy: "Optimal parameters not
         found").
     ipmc_opt.InputError
-        For inconsistent inputs.
+        For inconsistent inputs (a ValueError): shapes, non-finite data,
+        complex values, `p0` outside `bounds`.
     """
+    # Complex values would lose their imaginary part silently in a float conversion.
+    for label, value in (("xdata", xdata), ("ydata", ydata), ("p0", p0), ("sigma", sigma)):
+        if value is not None and np.iscomplexobj(value):
+            raise InputError(f"{label} is complex; curve_fit fits real data and parameters "
+                             "(fit real and imaginary parts as two real channels, e.g. stacked)")
     ydata = np.asarray(ydata, dtype=float)
     x = np.asarray(xdata, dtype=float)
     if check_finite and (not np.all(np.isfinite(ydata)) or not np.all(np.isfinite(x))):
@@ -274,10 +476,24 @@ def curve_fit(
         else:
             raise InputError(f"sigma has shape {s.shape}; it must be ({n_points},) or ({n_points}, {n_points})")
 
-    fun_model = model_function(f, n, x2.shape[0], n_points)
+    traced = _traced(f, n, x2.shape[0], n_points)
+    fun_model = traced.fun
 
     lo, hi = _as_bounds(bounds, n)
-    y0, J0 = (np.asarray(v) for v in fun_model(x2, np.clip(p0, lo, hi)))
+    if not np.all(np.isfinite(p0)):
+        raise InputError(f"p0 = {list(p0)} contains non-finite values; give a finite start")
+    outside = np.flatnonzero((p0 < lo) | (p0 > hi))
+    if outside.size:
+        # As scipy: a start outside the box is refused, not silently clipped.
+        k = int(outside[0])
+        raise InputError(f"p0[{k}] = {float(p0[k])!r} is outside its bounds [{float(lo[k])!r}, {float(hi[k])!r}]; "
+                         "give a start inside the bounds (x0 is infeasible)")
+    if traced.evaluator is not None:
+        y0, J0 = np.empty(n_points), np.zeros((n_points, n))
+        with np.errstate(all="ignore"):
+            traced.evaluator(np.ascontiguousarray(x2), p0, y0, J0)
+    else:
+        y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
     bad = np.flatnonzero(~np.isfinite(y0.ravel()))
     if bad.size or not np.all(np.isfinite(J0)):
         k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])
@@ -298,15 +514,26 @@ def curve_fit(
             raise InputError(f"unknown keyword(s) {sorted(unknown)} for method 'ipopt'; allowed tol, options, print_level, max_iterations")
         res = solve_ipopt_gauss_newton(resid, p0, bounds=bounds, args=args, max_iterations=max_iterations, **kwargs)
     else:
-        unknown = set(kwargs) - {"ftol", "xtol", "gtol", "x_scale", "callback", "damping"}
+        unknown = set(kwargs) - {"ftol", "xtol", "gtol", "x_scale", "callback", "damping", "strategy"}
         if unknown:
             raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iterations (maxfev)")
 
-        x_dm = ca.DM(x2)  # converted once, not on every evaluation
+        ev = traced.evaluator
+        if ev is not None:
+            xc = np.ascontiguousarray(x2)
 
-        def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            yy, jj = fun_model(x_dm, pv)
-            return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
+            def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                # Called inside the LM's error state (overflow at a trial point shortens the step).
+                yy, jj = np.empty(n_points), np.zeros((n_points, n))
+                ev(xc, pv, yy, jj)
+                yy -= y
+                return (yy, jj) if sigma is None else (transform(yy), transform(jj))
+        else:
+            x_dm = ca.DM(x2)  # converted once, not on every evaluation
+
+            def residual(pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                yy, jj = fun_model(x_dm, pv)
+                return transform(np.asarray(yy).ravel() - y), transform(np.asarray(jj))
 
         # Run to machine precision: no cost test (it stops on rounding noise of the
         # cost); the exact Jacobian lets the end game go on the gradient until the
@@ -314,7 +541,7 @@ def curve_fit(
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, **kwargs)
+        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, transform(J0))
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")

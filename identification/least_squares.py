@@ -33,6 +33,8 @@ from typing import Any, Callable, Sequence
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
+from scipy.linalg.lapack import dgesdd as _gesdd
 
 from ipmc_opt import InputError
 
@@ -160,6 +162,9 @@ class LeastSquaresResult:
 
 
 def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(bounds, tuple) and len(bounds) == 2 and bounds[0] is not None and bounds[1] is not None \
+            and np.ndim(bounds[0]) == 0 and np.ndim(bounds[1]) == 0 and bounds[0] == -np.inf and bounds[1] == np.inf:
+        return np.full(n, -np.inf), np.full(n, np.inf)  # the common unbounded case, without the checks below
     try:
         lo, hi = bounds
     except (TypeError, ValueError):
@@ -177,8 +182,11 @@ def _as_bounds(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _call(fun: Callable, x: np.ndarray, m: int | None, n: int) -> tuple[np.ndarray, np.ndarray]:
     r, J = fun(x.copy())
-    r = np.asarray(r, dtype=float).ravel()
-    J = np.asarray(J, dtype=float)
+    r, J = np.asarray(r), np.asarray(J)
+    if r.dtype.kind == "c" or J.dtype.kind == "c":
+        raise InputError("fun returned a complex residual or Jacobian; least squares needs real values (stack real and imaginary parts)")
+    r = r.astype(float, copy=False).ravel()
+    J = J.astype(float, copy=False)
     if J.ndim == 1 and n == 1:
         J = J.reshape(-1, 1)
     if J.shape != (r.size, n):
@@ -207,8 +215,9 @@ def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
     rnorm = _norm(r)
     if rnorm == 0.0 or not free.any():
         return 0.0
-    cn = _colnorms(J[:, free])
-    g = np.abs(J[:, free].T @ r)
+    Jf = J if free.all() else J[:, free]
+    cn = _colnorms(Jf)
+    g = np.abs(Jf.T @ r)
     with np.errstate(invalid="ignore", divide="ignore"):
         cos = np.where(cn > 0, g / (cn * rnorm), 0.0)
     return float(np.max(cos))
@@ -226,6 +235,7 @@ def levenberg_marquardt(
     callback: Callable[[int, np.ndarray, float], Any] | None = None,
     damping: float = 1e-3,
     residual: Callable[[np.ndarray], np.ndarray] | None = None,
+    strategy: str = "nielsen",
 ) -> LeastSquaresResult:
     """Minimise ``0.5 * ||r(x)||^2`` subject to bounds with a scaled Levenberg-Marquardt method.
 
@@ -263,6 +273,10 @@ def levenberg_marquardt(
         ``residual(x) -> r`` alone, when it is much cheaper than `fun`: trial
         points are then evaluated without the Jacobian, and `fun` is called
         only at accepted points (``n_jacobians`` in the result counts those).
+    strategy : {"nielsen", "trust-region"}, optional
+        How the damping follows the gain ratio: Nielsen's smooth update of the
+        damping itself (default), or Moré's trust radius in scaled coordinates
+        with the damping solved for each radius (MINPACK's ``lmder``).
 
     Returns
     -------
@@ -275,7 +289,18 @@ def levenberg_marquardt(
         Bad `x0`, `bounds`, `x_scale`, tolerances, or a residual/Jacobian of
         inconsistent shape.
     """
+    # Overflow at trial points is expected (the step is then shortened): one error
+    # state for the whole solve instead of a context manager per evaluation.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        return _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+                                    strategy)
+
+
+def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+                         strategy) -> LeastSquaresResult:
     t_start = time.perf_counter()
+    if np.iscomplexobj(x0):
+        raise InputError("x0 is complex; the variables must be real (split real and imaginary parts into two variables)")
     x = np.array(x0, dtype=float).ravel()
     n = x.size
     if n == 0:
@@ -286,8 +311,10 @@ def levenberg_marquardt(
     if int(max_iterations) < 0:
         raise InputError(f"max_iterations = {max_iterations!r} must be >= 0")
     for name, tol in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
-        if not (tol >= 0 and np.isfinite(tol)):
+        if not (tol >= 0 and math.isfinite(tol)):
             raise InputError(f"{name} = {tol!r} must be a finite number >= 0")
+    if strategy not in ("nielsen", "trust-region"):
+        raise InputError(f"strategy = {strategy!r}; allowed 'nielsen' or 'trust-region'")
     fixed_scale = x_scale is not None
     if fixed_scale:
         xs = np.broadcast_to(np.asarray(x_scale, dtype=float), (n,))
@@ -301,12 +328,13 @@ def levenberg_marquardt(
     nfev = njev = 1
 
     def done(status: str, message: str, iterations: int, active: np.ndarray) -> LeastSquaresResult:
-        free = active == 0
+        # r and J are never modified in place (each evaluation returns new arrays): no copies.
+        finite = bool(np.isfinite(r).all())
         return LeastSquaresResult(
-            x=x.copy(), cost=0.5 * float(r @ r) if np.all(np.isfinite(r)) else float("nan"), residual=r.copy(),
-            jacobian=J.copy(), iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
+            x=x.copy(), cost=0.5 * float(r @ r) if finite else float("nan"), residual=r,
+            jacobian=J, iterations=iterations, n_evaluations=nfev, n_jacobians=njev, status=status, message=message,
             success=status == "converged", seconds=time.perf_counter() - t_start,
-            optimality=_cosine_optimality(J, r, free) if np.all(np.isfinite(J)) and np.all(np.isfinite(r)) else float("nan"),
+            optimality=_cosine_optimality(J, r, active == 0) if finite and np.isfinite(J).all() else float("nan"),
             active_mask=active.copy(), solver="lm")
 
     zero_active = np.zeros(n, dtype=int)
@@ -320,47 +348,78 @@ def levenberg_marquardt(
     lam = max(lam, 1e-300)
     nu = 2.0
     active = zero_active.copy()
+    bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+    all_free = np.ones(n, dtype=bool)
+    trust = strategy == "trust-region"
+    # Moré's trust radius in scaled coordinates, as MINPACK (factor 100).
+    delta = 100.0 * _norm(D * x) or 100.0
 
     for iteration in range(1, int(max_iterations) + 1):
         g = J.T @ r
-        # Hold a variable at its bound only while the descent direction points out of the box.
-        span = np.maximum(1.0, np.abs(x))
-        at_lo = (x <= lo + 4 * _EPS * span) & (g > 0)
-        at_hi = (x >= hi - 4 * _EPS * span) & (g < 0)
-        active = np.where(at_lo, -1, np.where(at_hi, 1, 0))
-        free = active == 0
+        if bounded:
+            # Hold a variable at its bound only while the descent direction points out of the box.
+            span = np.maximum(1.0, np.abs(x))
+            at_lo = (x <= lo + 4 * _EPS * span) & (g > 0)
+            at_hi = (x >= hi - 4 * _EPS * span) & (g < 0)
+            active = np.where(at_lo, -1, np.where(at_hi, 1, 0))
+            free = active == 0
+        else:
+            free = all_free
         if cost == 0.0:
             return done("converged", "the residual is exactly zero", iteration - 1, active)
-        if _cosine_optimality(J, r, free) <= gtol:
-            return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
-        if not np.any(free):
-            return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
         colnorm = _colnorms(J)
+        rnorm = math.sqrt(2.0 * cost)
+        cosines = np.where(colnorm > 0, np.abs(g) / (colnorm * rnorm), 0.0)
+        if (float(cosines.max()) <= gtol) if not bounded else (not np.any(free) or float(np.max(cosines[free])) <= gtol):
+            if not np.any(free):
+                return done("converged", "every variable is held at a bound by the gradient", iteration - 1, active)
+            return done("converged", f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", iteration - 1, active)
         if not fixed_scale:
             D = np.maximum(D, colnorm)
-        Jf = J[:, free] / D[free]
         nf = int(free.sum())
-        # One orthogonal factorisation per linearisation; each damping trial then
-        # solves only the small stacked system [R; sqrt(lam) I] (as MINPACK's qrsolv).
-        Q, R = np.linalg.qr(Jf)
-        qtr = Q.T @ r
-        eye, zeros = np.eye(nf), np.zeros(nf)
+        Df = D[free] if nf < n else D
+        Jf = (J[:, free] if nf < n else J) / Df
+        # One factorisation per linearisation: the SVD of the scaled Jacobian (of its
+        # triangular factor when tall), so each damping trial is O(n) -- the damped step
+        # min ||Jf q + r||^2 + lam ||q||^2 is -V diag(s / (s^2 + lam)) U^T r, never the
+        # normal equations (which square the condition number).
+        try:
+            if m > 8 * nf:
+                # Q is never formed (it would be one more m x n array): Q^T r comes out of
+                # the same Householder sweep, which overwrites the scaled copy Jf.
+                qtr, R = scipy.linalg.qr_multiply(Jf, r, mode="right", overwrite_a=True)
+                del Jf
+                Ur, s, VT = np.linalg.svd(R, full_matrices=False)
+                utr = Ur.T @ qtr
+            else:
+                # LAPACK directly: numpy's svd wrapper costs three times the small SVD itself.
+                U, s, VT, info = _gesdd(Jf, full_matrices=0)
+                if info != 0:
+                    raise np.linalg.LinAlgError("gesdd did not converge")
+                utr = U.T @ r
+                del Jf
+        except np.linalg.LinAlgError:
+            return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
+        s2, sutr = s * s, s * utr
+        regular = bool(s[-1] > 0) if s.size else True
+        V = VT.T
+        xnorm = _norm(D * x)
         while True:
-            A = np.vstack([R, math.sqrt(lam) * eye])
-            b = np.concatenate([-qtr, zeros])
-            try:
-                q = np.linalg.lstsq(A, b, rcond=None)[0]
-            except np.linalg.LinAlgError:
-                return done("failed", "the damped step could not be computed (singular value decomposition did not converge)", iteration, active)
-            p = np.zeros(n)
-            p[free] = q / D[free]
-            x_new = np.clip(x + p, lo, hi)
+            if trust:
+                lam = _trust_region_damping(s, utr, delta, lam)
+            # lam = 0 (a Gauss-Newton step) with a zero singular value: the minimum-norm step.
+            q = -(V @ (sutr / (s2 + lam))) if lam > 0 or regular else -(V @ np.where(s > 0, utr / np.where(s > 0, s, 1.0), 0.0))
+            if nf < n:
+                p = np.zeros(n)
+                p[free] = q / Df
+            else:
+                p = q / Df
+            x_new = np.clip(x + p, lo, hi) if bounded else x + p
             step = x_new - x
             Js = J @ step
             # Predicted reduction written without the cancellation of cost - 0.5||r + Js||^2.
             pred = -float(r @ Js) - 0.5 * float(Js @ Js)
             dnorm = _norm(D * step)
-            xnorm = _norm(D * x)
             if dnorm <= xtol * (xtol + xnorm):
                 return done("converged", f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", iteration, active)
             if residual is None:
@@ -369,8 +428,7 @@ def levenberg_marquardt(
             else:
                 r_new, J_new = _call_residual(residual, x_new, m), None
             nfev += 1
-            with np.errstate(over="ignore", invalid="ignore"):
-                cost_new = 0.5 * float(r_new @ r_new)
+            cost_new = 0.5 * float(r_new @ r_new)
             if math.isfinite(cost_new) and (J_new is None or np.isfinite(J_new).all()):
                 actred = cost - cost_new
             else:
@@ -382,10 +440,24 @@ def levenberg_marquardt(
                 r_new, J_new = _call(fun, x_new, m, n)
                 njev += 1
                 accepted = bool(np.isfinite(J_new).all())
+            if trust:
+                # MINPACK's radius update (lmder): shrink on a poor ratio, grow on a good one.
+                if rho <= 0.25:
+                    if actred >= 0 or not math.isfinite(actred):
+                        temp = 0.5
+                    else:
+                        dirder = -2.0 * pred - float(Js @ Js)  # directional derivative of 2*cost, scaled as lmder
+                        temp = 0.5 * dirder / (dirder + actred) if dirder + actred != 0 else 0.1
+                    if not (0.1 <= temp) or not math.isfinite(cost_new) or cost_new >= 100.0 * cost:
+                        temp = 0.1
+                    delta = temp * min(delta, dnorm / 0.1)
+                elif lam == 0.0 or rho >= 0.75:
+                    delta = dnorm / 0.5
             if accepted:
                 x, r, J, cost = x_new, r_new, J_new, cost_new
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
+                if not trust:
+                    lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
             # MINPACK's test: the model predicts, and the trial shows, no relative progress left.
             if rel_act <= ftol and rel_pred <= ftol and rho <= 2.0 and np.isfinite(actred):
                 return done("converged", f"cost test: relative reduction below ftol={ftol:g}", iteration, active)
@@ -400,16 +472,52 @@ def levenberg_marquardt(
                     x, r, J, cost = x_new, r_new, J_new, 0.5 * float(r_new @ r_new)
                     accepted = True
                     nu = 2.0
-            if not accepted:
-                lam *= nu
-                nu *= 2.0
             if accepted:
                 break
-            if lam > 1e300 or nu > 1e300:
-                return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
+            if trust:
+                if delta <= 1e-300 or delta <= _EPS * xnorm * 1e-3:
+                    return done("failed", "no step reduces the cost (trust region collapsed)", iteration, active)
+            else:
+                lam *= nu
+                nu *= 2.0
+                if lam > 1e300 or nu > 1e300:
+                    return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
         if callback is not None and callback(iteration, x.copy(), cost):
             return done("stopped", "stopped by the callback", iteration, active)
     return done("max_iterations", f"reached max_iterations={max_iterations} before the convergence tests passed", int(max_iterations), active)
+
+
+def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
+    """Damping for which the scaled step ``||diag(s/(s^2+lam)) U^T r||`` meets the trust radius.
+
+    Moré's lmpar on the singular values: 0 when the Gauss-Newton step is inside
+    the radius, else the root of ``phi(lam) = ||q(lam)|| - delta`` (decreasing
+    and convex) by Newton's method on ``1/||q||`` safeguarded by bisection,
+    to 10 % of the radius as MINPACK.
+    """
+    sutr = s * utr
+    s2 = s * s
+    if np.all(s > 0):
+        gn = _norm(utr / s)
+        if gn <= 1.1 * delta:
+            return 0.0
+    lo, hi = 0.0, _norm(sutr) / delta  # ||q(hi)|| <= delta
+    lam = min(max(lam0, lo), hi) if lam0 > 0 else hi * 1e-3
+    for _ in range(30):
+        q = sutr / (s2 + lam)
+        qn = _norm(q)
+        phi = qn - delta
+        if abs(phi) <= 0.1 * delta:
+            return lam
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        # d||q||/dlam = -sum(q^2 / (s^2 + lam)) / ||q||; Newton on 1/||q|| - 1/delta (Hebden).
+        dq = -float(np.sum(q * q / (s2 + lam))) / qn if qn > 0 else 0.0
+        new = lam - (phi / delta) * (qn * qn / dq) / qn * 1.0 if dq != 0 else 0.5 * (lo + hi)
+        lam = new if lo < new < hi else 0.5 * (lo + hi) if hi > lo else hi
+    return lam
 
 
 # ---------------------------------------------------------------- IPOPT (Gauss-Newton)
@@ -537,6 +645,34 @@ def solve_ipopt_gauss_newton(
 
 # ---------------------------------------------------------------- uncertainty
 
+def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Singular values and the full (n x n) right singular vectors of an (m x n) matrix.
+
+    Never forms anything m x m (nor m x n besides the one working copy): a tall
+    matrix is reduced to its n x n triangular factor first, whose singular values
+    and right vectors are those of J. With m in the hundreds of thousands a full
+    SVD's U would be m x m (80 000 residuals: 47.7 GiB). ``overwrite`` lets the
+    factorisation work in J itself (a scratch copy of the caller).
+    """
+    m, n = J.shape
+    if m <= 8 * n:
+        # Small: the thin SVD of J itself (U is only m x n), LAPACK called directly.
+        _, s, VT, info = _gesdd(J, full_matrices=int(m < n))
+        if info != 0:
+            raise np.linalg.LinAlgError("gesdd did not converge")
+        return s, VT
+    if m > n:
+        # "raw": the Householder form in place; its top n rows hold R (mode "r" would copy m x n).
+        qr, _tau = scipy.linalg.qr(J, mode="raw", overwrite_a=overwrite, check_finite=False)[0]
+        R = np.triu(qr[:n])
+        del qr
+        _, s, VT = np.linalg.svd(R, full_matrices=False)
+    else:
+        # Wide (m <= n) is small: at most n x n; full VT gives the null-space directions too.
+        _, s, VT = np.linalg.svd(J, full_matrices=True)
+    return s, VT
+
+
 def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | None = None, absolute_sigma: bool = False) -> np.ndarray:
     """Parameter covariance from the Gauss-Newton matrix at the optimum.
 
@@ -567,7 +703,7 @@ def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | No
     cov = np.full((n, n), np.inf)
     if not np.all(np.isfinite(J)) or n == 0:
         return cov
-    _, s, VT = np.linalg.svd(J, full_matrices=False)
+    s, VT = _singular_values_and_vectors(J)
     if s.size == 0 or s[0] == 0:
         return cov
     keep = s > _EPS * max(J.shape) * s[0]
@@ -697,11 +833,12 @@ class Identifiability:
         Returns
         -------
         dict
-            ``names``, ``singular_values``, ``condition_number``,
-            ``column_scale``, ``combinations``, ``rtol``.
+            ``names``, ``singular_values``, ``condition_number`` (None
+            when infinite), ``column_scale``, ``combinations``, ``rtol``.
         """
         return {"names": list(self.names), "singular_values": [float(v) for v in self.singular_values],
-                "condition_number": float(self.condition_number), "column_scale": [float(v) for v in self.column_scale],
+                # Strict JSON: an infinite condition number (rank deficient) is written as null.
+                "condition_number": float(self.condition_number) if math.isfinite(self.condition_number) else None, "column_scale": [float(v) for v in self.column_scale],
                 "combinations": [c.to_dict() for c in self.combinations], "rtol": float(self.rtol)}
 
 
@@ -737,9 +874,13 @@ def identifiability(jacobian: np.ndarray, names: Sequence[str] | None = None, rt
         raise InputError("jacobian contains non-finite values; identifiability needs a finite Jacobian")
     if not rtol > 0:
         raise InputError(f"rtol = {rtol!r} must be > 0")
-    scale = np.linalg.norm(J, axis=0)
-    Js = J / np.where(scale > 0, scale, 1.0)
-    _, s, VT = np.linalg.svd(Js, full_matrices=True)
+    scale = _colnorms(J)
+    # One scaled copy, in LAPACK's (Fortran) order so the factorisation overwrites it
+    # instead of making a second copy.
+    Js = np.empty(J.shape, order="F")
+    np.divide(J, np.where(scale > 0, scale, 1.0), out=Js)
+    s, VT = _singular_values_and_vectors(Js, overwrite=True)
+    del Js
     sv = np.zeros(n)
     sv[: s.size] = s
     smax = sv[0] if sv.size else 0.0

@@ -9,14 +9,15 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.optimize
+import scipy.special
 
 import ipmc_opt
 from identification import curve_fit
 from identification.curve_fit import CurveFitWarning, model_function
 from identification.nist import MODELS, load_problems, lre, min_lre, read_problem
 
-NIST = Path(__file__).resolve().parents[1] / "data" / "nist"  # NIST StRD, public domain (data/nist/README.md)
-needs_nist = pytest.mark.skipif(not NIST.is_dir(), reason=f"NIST StRD data not found at {NIST}")
+#: The 27 NIST StRD problems, shipped with the tests (see tests/data/nist/README.md).
+NIST = Path(__file__).resolve().parent / "data" / "nist"
 
 
 def f_ca(x, a, b, c):
@@ -111,6 +112,11 @@ def test_multidimensional_xdata_and_vector_mode():
     ({"xdata": np.ones(7)}, "points"),
     ({"ydata": np.r_[np.nan, np.zeros(49)]}, "non-finite"),
     ({"bogus": 1}, "unknown keyword"),
+    ({"bounds": ([0, 0, 0.6], [10, 10, 1])}, r"p0\[2\] = 0.0 is outside its bounds"),
+    ({"bounds": (2.0, np.inf)}, r"p0\[0\] = 1.0 is outside"),
+    ({"ydata": np.ones(50) + 1j}, "ydata is complex"),
+    ({"xdata": np.linspace(0, 4, 50) * (1 + 0j)}, "xdata is complex"),
+    ({"sigma": np.ones(50, dtype=complex)}, "sigma is complex"),
 ])
 def test_bad_input(kwargs, words):
     x, y = _data()
@@ -118,6 +124,20 @@ def test_bad_input(kwargs, words):
     args.update({k: kwargs.pop(k) for k in list(kwargs) if k in args})
     with pytest.raises(ipmc_opt.InputError, match=words):
         curve_fit(f_ca, args["xdata"], args["ydata"], p0=[1, 1, 0], **kwargs)
+
+
+def test_p0_outside_bounds_is_refused_like_scipy_and_complex_p0_too():
+    x, y = _data()
+    bounds = ([0, 0, 0.6], [10, 10, 1])
+    with pytest.raises(ValueError):  # scipy's own behaviour, for comparison
+        scipy.optimize.curve_fit(f_np, x, y, p0=[1, 1, 0], bounds=bounds)
+    with pytest.raises(ValueError, match="outside its bounds"):  # InputError is a ValueError
+        curve_fit(f_ca, x, y, p0=[1, 1, 0], bounds=bounds)
+    with pytest.raises(ipmc_opt.InputError, match="p0 is complex"):
+        curve_fit(f_ca, x, y, p0=[1 + 1j, 1, 0])
+    # On the bound is inside.
+    popt, _ = curve_fit(f_ca, x, y, p0=[1, 1, 0.6], bounds=bounds)
+    assert popt[2] == 0.6
 
 
 def test_not_casadi_compatible_model():
@@ -150,7 +170,6 @@ def test_lre():
 
 # ---------------------------------------------------------------- NIST StRD
 
-@needs_nist
 def test_reader_parses_mgh17_and_nelson():
     p = read_problem(NIST / "MGH17.dat")
     assert p.name == "MGH17" and p.n_parameters == 5 and p.n_observations == 33 == p.y.size
@@ -173,7 +192,6 @@ def test_reader_rejects_other_files(tmp_path):
         read_problem(path)
 
 
-@needs_nist
 def test_certified_values_are_a_stationary_point_of_our_model():
     # Checks each hand-written formula: the certified residual sum of squares is reproduced.
     for p in load_problems(NIST):
@@ -184,30 +202,65 @@ def test_certified_values_are_a_stationary_point_of_our_model():
 
 
 def _nist_cases():
-    if not NIST.is_dir():
-        return [pytest.param("missing", 0, marks=needs_nist)]
     return [(p.stem, s) for p in sorted(NIST.glob("*.dat")) if p.stem in MODELS for s in (0, 1)]
 
 
 @pytest.mark.parametrize("name,start", _nist_cases())
-def test_nist_digits_at_least_where_scipy_reaches_six(name, start):
+def test_nist_nine_digits_wherever_minpack_reaches_seven_and_never_a_failure_where_it_succeeds(name, start):
+    # All 27 StRD problems (8 of higher difficulty) from both certified starts.
     p = read_problem(NIST / f"{name}.dat")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        popt, _ = curve_fit(p.model(), p.x, p.response, p.starts[start])
         try:
             ref, _ = scipy.optimize.curve_fit(p.model("numpy"), p.x, p.response, p.starts[start], method="lm")
             scipy_digits = min_lre(ref, p.certified)
         except RuntimeError:
-            scipy_digits = 0.0
+            scipy_digits = None  # MINPACK gave up
+        popt, _ = curve_fit(p.model(), p.x, p.response, p.starts[start])  # a RuntimeError here fails the test
     ours = min_lre(popt, p.certified)
-    if scipy_digits >= 6:
-        assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits, scipy {scipy_digits:.2f}"
-    # Stronger than the target: with exact derivatives every shared problem reaches 6 digits.
-    assert ours >= 6, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits:.2f})"
+    if scipy_digits is not None and scipy_digits >= 7:
+        assert ours >= 9, f"{name} start {start + 1}: ours {ours:.2f} digits, scipy {scipy_digits:.2f}"
+    # Stronger than the target: the exact Jacobian, the restarts and the end game give 9 digits everywhere.
+    assert ours >= 9, f"{name} start {start + 1}: ours {ours:.2f} digits (scipy {scipy_digits})"
 
 
-@needs_nist
+def test_restarts_reach_what_one_strategy_misses():
+    # MGH10 from start 1 (Nielsen damping alone runs out of iterations; Moré's trust
+    # region gets there) and BoxBOD from start 1 (the trust region runs the rate off to a
+    # plateau, b2 -> inf; the heavily damped restart does not).
+    from identification.least_squares import levenberg_marquardt
+
+    for name, lost in (("MGH10", "nielsen"), ("BoxBOD", "trust-region")):
+        p = read_problem(NIST / f"{name}.dat")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            popt, _, info, _, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], full_output=True)
+            assert min_lre(popt, p.certified) >= 9, name
+            fun = model_function(p.model(), p.n_parameters, 1, p.y.size)
+            X = p.x.reshape(1, -1)
+
+            def rj(b):
+                y, J = fun(X, b)
+                return np.asarray(y).ravel() - p.response, np.asarray(J)
+
+            one = levenberg_marquardt(rj, p.starts[0], strategy=lost, max_iterations=800, ftol=0, xtol=1e-15, gtol=1e-15)
+        assert not (one.success and min_lre(one.x, p.certified) >= 9), f"{name}: {lost} alone already succeeds; the test lost its point"
+
+
+def test_trace_cache_is_keyed_by_structure_not_identity():
+    x, y = _data()
+    seen = set()
+    for _ in range(3):
+        popt, _ = curve_fit(lambda x, a, b, c: a * ca.exp(-b * x) + c, x, y, p0=[1, 1, 0])  # a new lambda each time
+        seen.add(id(model_function(lambda x, a, b, c: a * ca.exp(-b * x) + c, 3, 1, 50)))
+    assert len(seen) == 1  # one trace for the three (same code, same closure)
+    k = 2.0
+    f1 = (lambda k: lambda x, a: a * ca.exp(-k * x))(k)
+    f2 = (lambda k: lambda x, a: a * ca.exp(-k * x))(3.0)
+    assert model_function(f1, 1, 1, 50) is not model_function(f2, 1, 1, 50)  # another closure value, another trace
+    np.testing.assert_allclose(curve_fit(f2, x, 2.0 * np.exp(-3.0 * x), p0=[1.0])[0], [2.0], rtol=1e-12)
+
+
 def test_nist_end_game_runs_to_machine_precision():
     # With the cost test off (curve_fit's default) the gradient-judged end game
     # reaches >= 9 digits everywhere; stopping on ftol=1e-10 leaves digits behind.
@@ -222,7 +275,6 @@ def test_nist_end_game_runs_to_machine_precision():
     assert worst >= 9
 
 
-@needs_nist
 def test_ipopt_stalled_at_the_optimum_counts_as_converged_and_divergence_fails():
     p = read_problem(NIST / "Gauss1.dat")
     popt, _, info, mesg, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], method="ipopt", tol=1e-14, full_output=True)
@@ -233,3 +285,24 @@ def test_ipopt_stalled_at_the_optimum_counts_as_converged_and_divergence_fails()
     with pytest.raises(RuntimeError, match="Optimal parameters not found"):
         curve_fit(n.model(), n.x, n.response, n.starts[0], method="ipopt")
     assert min_lre(curve_fit(n.model(), n.x, n.response, n.starts[0])[0], n.certified) >= 9
+
+
+def test_numpy_replay_of_the_traced_model_matches_casadi_and_falls_back_when_it_cannot():
+    from identification.curve_fit import _traced
+
+    x = np.linspace(0.1, 3.0, 40)
+    many = lambda x, a, b, c: (ca.sqrt(a * x) + ca.tanh(b * x) * ca.fmax(x, c) - ca.atan2(x, a) + ca.log1p(x) ** b  # noqa: E731
+                               + ca.if_else(x > c, a, b) + ca.fabs(ca.sin(x) - c) / ca.cosh(b))
+    t = _traced(many, 3, 1, x.size)
+    assert t.evaluator is not None
+    p = np.array([1.3, 0.7, 1.1])
+    y_ref, J_ref = (np.asarray(v) for v in t.fun(x.reshape(1, -1), p))
+    y, J = np.empty(x.size), np.zeros((x.size, 3))
+    t.evaluator(x.reshape(1, -1), p, y, J)
+    np.testing.assert_allclose(y, y_ref.ravel(), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(J, J_ref, rtol=1e-13, atol=1e-15)
+    # erf has no numpy counterpart in the table: the CasADi Function does the work, same answer.
+    with_erf = lambda x, a, b: a * ca.erf(b * x)  # noqa: E731
+    assert _traced(with_erf, 2, 1, x.size).evaluator is None
+    popt, _ = curve_fit(with_erf, x, 2.0 * scipy.special.erf(0.8 * x), p0=[1.0, 1.0])
+    np.testing.assert_allclose(popt, [2.0, 0.8], rtol=1e-10)
