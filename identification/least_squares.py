@@ -669,7 +669,7 @@ def _singular_values_and_vectors(J: np.ndarray, overwrite: bool = False) -> tupl
         _, s, VT = np.linalg.svd(R, full_matrices=False)
     else:
         # Wide (m <= n) is small: at most n x n; full VT gives the null-space directions too.
-        _, s, VT = np.linalg.svd(J, full_matrices=True)
+        _, s, VT = np.linalg.svd(J, full_matrices=(m <= n))  # here m <= n: VT is n x n
     return s, VT
 
 

@@ -6,14 +6,14 @@ import re
 
 from conftest import REPO
 
-NIST = REPO / "data" / "nist"
+NIST = REPO / "tests" / "data" / "nist"
 # Paths that climb out of the repository (the former layout kept data and specifications there).
 OUTSIDE = re.compile(r"\.\./shared|shared/(docs|data)|parents\[1\]\.parent|parents\[2\]")
 
 
 def test_nist_reference_data_ship_with_the_repository():
     files = sorted(NIST.glob("*.dat"))
-    assert len(files) == 19, [f.name for f in files]
+    assert len(files) == 27, [f.name for f in files]
     for f in files:
         head = f.read_text(encoding="ascii", errors="replace").splitlines()[0]
         assert head.startswith("NIST/ITL StRD"), f.name
