@@ -73,12 +73,14 @@ def unpack(p, g, n: int) -> Segments:
 # ---------------------------------------------------------------------------------
 # Circuit
 # ---------------------------------------------------------------------------------
-def solve_ladder(V, G: list, J: list, links: list):
+def solve_ladder(V, G: list, J: list, links: list, open_end: bool = False):
     """Solve the linear ladder network exactly (a Thomas sweep).
 
     Branch k draws ``G[k] e_k + J[k]`` from node k; link k (resistance
     ``links[k]``, k = 0 from the source) feeds node k. Works for zero link
     resistances (no division by R), which the rho_s = 0 checks need.
+    ``open_end=True`` leaves the terminals open (the sensing model's open
+    circuit): no current in link 0, exactly, and ``V`` is ignored.
 
     Returns
     -------
@@ -96,10 +98,11 @@ def solve_ladder(V, G: list, J: list, links: list):
         Y[k - 1] = G[k - 1] + Y[k] / d
         S[k - 1] = J[k - 1] + S[k] / d
     e = [None] * n
-    e_prev = V
+    # open terminals: node 1 takes the voltage at which the ladder draws nothing
+    e_prev = -S[0] / Y[0] if open_end else V
     current = None
     for k in range(n):
-        i_k = (Y[k] * e_prev + S[k]) / (1 + links[k] * Y[k])
+        i_k = 0 if open_end and k == 0 else (Y[k] * e_prev + S[k]) / (1 + links[k] * Y[k])
         if k == 0:
             current = i_k
         e[k] = e_prev - links[k] * i_k
@@ -107,14 +110,15 @@ def solve_ladder(V, G: list, J: list, links: list):
     return e, current
 
 
-def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterations: int):
+def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterations: int, open_end: bool = False):
     """Newton solve of the node voltages of the ladder.
 
     Branch k draws ``g_ion (e_k - v_known_k) + g_p e_k + A j_0 sinh(e_k / V_0)``.
     At a sample instant ``g_ion = g_c`` and ``v_known`` are the capacitor
     voltages; inside an implicit stage the capacitor voltage is eliminated,
     ``v_k = (v_known_k + c e_k)/(1 + c)``, which gives ``g_ion = g_c/(1 + c)``;
-    in steady state ``g_ion = 0`` (no charging current).
+    in steady state ``g_ion = 0`` (no charging current). ``open_end`` as in
+    `solve_ladder`.
 
     Returns ``(e, current, last_update)``; ``last_update`` is the max-norm of
     the final Newton correction [V], a convergence diagnostic.
@@ -131,7 +135,7 @@ def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterati
             G_k = g_ion + seg.g_p + seg.i_f * (ex + inv) / (2 * seg.V_0)
             G.append(G_k)
             J.append(i_b - G_k * e[k])
-        e_new, current = solve_ladder(V, G, J, seg.links)
+        e_new, current = solve_ladder(V, G, J, seg.links, open_end)
         update = ca.mmax(ca.fabs(ca.vertcat(*e_new) - ca.vertcat(*e)))
         e = e_new
     return e, current, update

@@ -295,6 +295,46 @@ class IPMCModel:
         V = _check_voltage(voltage)
         return _linearize(self.n, as_parameter_vector(params), (geometry or self.geometry).vector(), V)
 
+    def simulate_sensing(self, t: Sequence[float] | np.ndarray, displacement: Sequence[float] | np.ndarray | None = None,
+                         force: Sequence[float] | np.ndarray | None = None, load: str | float = "short",
+                         drive: Sequence[float] | np.ndarray | None = None,
+                         params: Parameters | Mapping[str, float] | None = None, *, gamma_s: float | None = None,
+                         geometry: Geometry | None = None):
+        """Simulate the strip as a sensor (the reciprocal model of `ipmc_opt.sensing`).
+
+        Parameters
+        ----------
+        t : array_like
+            Uniform, increasing sample times [s].
+        displacement : array_like, optional
+            Imposed displacement at s_d = ``geometry.force_position`` [m],
+            linear between samples.
+        force : array_like, optional
+            Imposed force at s_d [N] instead (the probe's force on the strip).
+        load : str or float
+            "short" (transimpedance amplifier), "open" (I = 0 exactly) or a
+            series resistance in ohms (voltage amplifier, sense resistor).
+        drive : array_like, optional
+            Source voltage behind the load [V], held between samples
+            (self-sensing actuation); default none.
+        params : Parameters or mapping, optional
+            Strip parameters (default: the reference strip); a mapping may hold
+            ``gamma_s``.
+        gamma_s : float, optional
+            Sensing coupling [V]; default alpha_0 (the reciprocal value).
+        geometry : Geometry, optional
+            Another strip size (default: the model's).
+
+        Returns
+        -------
+        ipmc_opt.sensing.SensingResult
+            ``.current`` [A], ``.voltage`` (terminal) [V], ``.charge`` [C],
+            ``.force`` (probe on strip) [N], ``.displacement`` [m].
+        """
+        from .sensing import simulate_sensing
+
+        return simulate_sensing(self, t, displacement, force, load, drive, params, gamma_s, geometry)
+
     # ---- numeric front end ---------------------------------------------------------
     def simulate(
         self,
