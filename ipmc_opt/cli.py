@@ -17,8 +17,9 @@ from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_wavef
 from .geometry import Geometry
 from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
+from . import sensing_cli
 
-WAVEFORMS = ("step", "sine", "square", "csv")
+WAVEFORMS = ("step", "sine", "square", "csv", "sense")
 #: Above this a real strip electrolyses and dries out (ipmc-model.md).
 SAFE_VOLTAGE = 3.0
 
@@ -29,8 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate", help="simulate the strip for a voltage waveform",
         description="Simulate an IPMC strip driven by a step, sine, square wave or a CSV of voltages; "
                     "write time, voltage, current, displacement and blocked force as CSV.")
-    p.add_argument("waveform", choices=WAVEFORMS, help="input waveform")
-    p.add_argument("--amplitude", type=float, default=1.0, help="amplitude [V] (step height for 'step'; default 1)")
+    p.add_argument("waveform", choices=WAVEFORMS, help="input waveform ('sense': the strip as a sensor, see --displacement)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="amplitude [V] (step height for 'step'; default 1; for 'sense' in metres)")
     p.add_argument("--offset", type=float, default=0.0, help="offset added to the waveform [V] (default 0)")
     p.add_argument("--frequency", type=float, default=0.5, help="frequency of sine/square [Hz] (default 0.5)")
     p.add_argument("--duration", type=float, default=10.0, help="duration [s] (default 10)")
@@ -49,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="FIG.png", help="also write a figure of voltage, current and displacement")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--allow-high-voltage", action="store_true", help=f"allow drives above +-{SAFE_VOLTAGE:g} V")
+    sensing_cli.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -132,6 +135,8 @@ def plot_simulation(path: str | Path, result: SimulationResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc simulate``; returns the exit status."""
+    if args.waveform == "sense":
+        return sensing_cli.run(args)
     plan = OutputPlan(args.force)
     plan.add(args.out, "--out", CSV_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
@@ -143,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
         t, v = read_waveform_csv(args.input)
         check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
     else:
-        t, v = waveform(args.waveform, args.amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+        amplitude = 1.0 if args.amplitude is None else args.amplitude
+        t, v = waveform(args.waveform, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
     peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")
     if not peak <= MAX_DRIVE_VOLTAGE:
         raise InputError(f"the drive reaches {peak:g} V; the model accepts at most +-{MAX_DRIVE_VOLTAGE:g} V even with "

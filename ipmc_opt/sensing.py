@@ -446,6 +446,8 @@ def parse_load(load) -> float:
             value = float(key)
         except ValueError:
             raise InputError(f"load = {load!r} is not known; use 'short', 'open' or a resistance in ohms") from None
+    elif isinstance(load, (float, np.floating)) and load == math.inf:
+        return math.inf  # an open circuit given as a number (parse_load's own result)
     else:
         value = check_real("load", load, "Ohm")
     if math.isnan(value) or value < 0:

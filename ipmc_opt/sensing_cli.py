@@ -1,0 +1,180 @@
+"""``ipmc simulate sense``: bend the strip with a probe and write what its terminals deliver.
+
+Output: a sensing record in the measured-data CSV layout (``# mode: sensing``,
+``# load_ohm:``, ``# load_position_m:``; columns ``time_s``,
+``imposed_displacement_m``, ``current_A``, ``terminal_voltage_V``,
+``reaction_force_N``), labelled ``simulated``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .errors import (MAX_SEGMENTS, InputError, as_real_array, check_finite_result, check_integer, check_sampling,
+                     parse_number)
+from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, parse_column, write_text_atomic
+from .geometry import Geometry
+from .model import IPMCModel
+from .sensing import SensingResult, parse_load
+
+#: Imposed-displacement waveforms of ``ipmc simulate sense``.
+DISPLACEMENT_WAVEFORMS = ("sine", "step", "csv")
+#: Input column of a sensing record and its accepted units.
+DISPLACEMENT_COLUMN = "imposed_displacement"
+#: Amplitude when --amplitude is not given for 'sense' [m].
+DEFAULT_AMPLITUDE = 0.5e-3
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the options of the ``sense`` waveform to the ``simulate`` parser."""
+    p.add_argument("--displacement", choices=DISPLACEMENT_WAVEFORMS, default="sine",
+                   help="for 'sense': imposed displacement at --force-position (default sine; --amplitude in metres, "
+                        f"default {DEFAULT_AMPLITUDE:g}; 'csv' reads time_s and imposed_displacement_m from --input)")
+    p.add_argument("--load", default="short", metavar="short|open|OHMS",
+                   help="for 'sense': terminals shorted (current), open (voltage) or through OHMS (default short)")
+
+
+def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``time_*`` and ``imposed_displacement_*`` columns (other columns ignored) from a CSV file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (measured-data layout: ``#`` comment lines, one header row).
+
+    Returns
+    -------
+    (t [s], displacement [m]) : tuple of ndarray
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise InputError(f"{path}: file does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot be read as UTF-8 text ({exc})") from None
+    body = [(k + 1, ln) for k, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not body:
+        raise InputError(f"{path}: file is empty (no header row)")
+    header_line, header = body[0]
+    names = [h.strip() for h in header.split(",")]
+    cols: dict[str, tuple[int, float]] = {}
+    for j, name in enumerate(names):
+        base, _, unit = name.rpartition("_")
+        if base.lower() == DISPLACEMENT_COLUMN:
+            # the unit of a displacement column, checked by the shared column parser
+            cols["displacement"] = (j, parse_column(f"displacement_{unit}")[2])
+        elif base.lower() == "time" or name.lower() == "time":
+            cols["time"] = (j, parse_column(name)[2])
+    for need, column in (("time", "time_s"), ("displacement", "imposed_displacement_m")):
+        if need not in cols:
+            raise InputError(f"{path}, line {header_line}: missing column {column!r}")
+    values: dict[str, list[float]] = {"time": [], "displacement": []}
+    for line_no, ln in body[1:]:
+        cells = ln.split(",")
+        if len(cells) != len(names):
+            raise InputError(f"{path}, line {line_no}: {len(cells)} values for {len(names)} columns")
+        for key, (j, factor) in cols.items():
+            values[key].append(parse_number(cells[j], names[j], f"{path}, line {line_no}") * factor)
+    if len(values["time"]) < 2:
+        raise InputError(f"{path}: needs at least 2 samples, found {len(values['time'])}")
+    return np.array(values["time"]), np.array(values["displacement"])
+
+
+def _load_text(R_L: float) -> str:
+    return "inf" if math.isinf(R_L) else repr(float(R_L))
+
+
+def write_sensing_csv(path: str | Path, result: SensingResult, geometry: Geometry) -> None:
+    """Write a sensing simulation as a sensing record (atomically)."""
+    columns = {"time_s": result.t, "imposed_displacement_m": result.displacement, "current_A": result.current,
+               "terminal_voltage_V": result.voltage, "reaction_force_N": result.force}
+    meta = [("mode", "sensing"), ("load_ohm", _load_text(result.load_ohm)),
+            ("load_position_m", float(geometry.force_position)),
+            ("sample", f"simulated by ipmc-opt (gamma_s = {result.gamma_s:g} V)")]
+    meta += list(geometry.to_dict().items())
+    write_text_atomic(path, csv_table_text(columns, meta))
+
+
+def plot_sensing(path: str | Path, result: SensingResult) -> None:
+    """Figure of imposed displacement, the electrical output and the reaction force against time."""
+    from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
+
+    fig = Figure(figsize=(7, 6.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    axes[0].plot(result.t, 1e3 * result.displacement, color="k")
+    axes[0].set_ylabel("displacement [mm]")
+    if math.isinf(result.load_ohm):
+        axes[1].plot(result.t, 1e6 * result.voltage, color="tab:blue")
+        axes[1].set_ylabel("terminal voltage [uV]")
+    else:
+        axes[1].plot(result.t, 1e6 * result.current, color="tab:blue")
+        axes[1].set_ylabel("current [uA]")
+    axes[2].plot(result.t, 1e3 * result.force, color="tab:red")
+    axes[2].set_ylabel("reaction force [mN]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle("IPMC strip as a sensor (ipmc-opt)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``ipmc simulate sense``; returns the exit status."""
+    from .cli import _parameters, waveform  # the actuation command's waveforms and parameter options
+
+    plan = OutputPlan(args.force)
+    plan.add(args.out, "--out", CSV_SUFFIXES)
+    plan.add(args.plot, "--plot", FIGURE)
+    plan.check(inputs=[args.input, args.params])
+    n_segments = check_integer("--n-segments", args.n_segments, 1, MAX_SEGMENTS)
+    R_L = parse_load(args.load)
+    gamma_s = None
+    rest = []
+    for item in args.set:  # gamma_s is the sensing coupling, not one of the 13 strip parameters
+        name, sep, value = item.partition("=")
+        if name == "gamma_s" and sep:
+            gamma_s = parse_number(value, name, f"--set {item!r}")
+        else:
+            rest.append(item)
+    args.set = rest
+    if args.displacement == "csv":
+        if not args.input:
+            raise InputError("--displacement csv needs --input FILE.csv with time_s and imposed_displacement_m columns")
+        t, d = read_displacement_csv(args.input)
+        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
+    else:
+        amplitude = DEFAULT_AMPLITUDE if args.amplitude is None else args.amplitude
+        t, d = waveform(args.displacement, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+        if args.displacement == "step" and args.delay == 0:
+            print("warning: the step starts at t = 0, so the record starts loaded and the strip starts at its DC "
+                  "equilibrium (no transient); give --delay to see the response to the step", file=sys.stderr)
+    d = as_real_array("imposed displacement", d)
+    geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
+    params = _parameters(args)
+    model = IPMCModel(geometry, n_segments=n_segments)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        result = model.simulate_sensing(t, displacement=d, load=R_L, params=params, gamma_s=gamma_s)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    check_finite_result("simulated sensing response", {"current": result.current, "voltage": result.voltage,
+                                                       "force": result.force},
+                        cause="the solver diverged for these parameters and this load; check the parameters")
+    plan.write(args.out, lambda tmp: write_sensing_csv(tmp, result, geometry))
+    if args.plot:
+        plan.write(args.plot, lambda tmp: plot_sensing(tmp, result))
+    plan.commit()
+    output = (f"peak terminal voltage {1e6 * np.max(np.abs(result.voltage)):.3g} uV" if math.isinf(R_L) else
+              f"peak current {1e6 * np.max(np.abs(result.current)):.3g} uA, "
+              f"peak terminal voltage {1e6 * np.max(np.abs(result.voltage)):.3g} uV")
+    print(f"sensed {t.size} samples ({t[-1] - t[0]:g} s, load {args.load}): {output}, "
+          f"peak reaction force {1e3 * np.max(np.abs(result.force)):.3g} mN -> {args.out}")
+    return 0
