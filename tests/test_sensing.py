@@ -335,3 +335,86 @@ def test_bad_input(model):
         model.simulate_sensing(tt, displacement=1e-4 * np.sin(2 * np.pi * 5 * tt))
     assert parse_load("short") == 0 and parse_load("open") == math.inf and parse_load("1e7") == 1e7
     assert SENSING_OUTPUTS[:5] == ("current", "voltage", "charge", "force", "displacement")
+
+
+# ---------------------------------------------------------------------------------
+# ipmc simulate sense
+# ---------------------------------------------------------------------------------
+SENSE = ["simulate", "sense", "--duration", "2", "--rate", "100", "--n-segments", "6"]
+
+
+def _cli(argv, capsys):
+    import ipmc_cli
+
+    status = ipmc_cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+def _read_record(path):
+    lines = path.read_text().splitlines()
+    meta = dict(ln[2:].split(": ", 1) for ln in lines if ln.startswith("# "))
+    body = [ln for ln in lines if not ln.startswith("#")]
+    header = body[0].split(",")
+    table = np.array([[float(x) for x in ln.split(",")] for ln in body[1:]])
+    return meta, {name: table[:, j] for j, name in enumerate(header)}
+
+
+def test_cli_sense_writes_a_sensing_record_matching_the_api(tmp_path, capsys):
+    out = tmp_path / "sense.csv"
+    status, text, err = _cli(SENSE + ["--displacement", "sine", "--amplitude", "4e-4", "--load", "open",
+                                      "--out", out], capsys)
+    assert status == 0, err
+    assert "peak terminal voltage" in text and "uV" in text
+    meta, cols = _read_record(out)
+    assert meta["mode"] == "sensing" and meta["load_ohm"] == "inf" and float(meta["load_position_m"]) == 0.03
+    assert list(cols) == ["time_s", "imposed_displacement_m", "current_A", "terminal_voltage_V", "reaction_force_N"]
+    t = np.arange(201) / 100.0
+    d = 4e-4 * np.sin(2 * np.pi * 0.5 * t)
+    api = IPMCModel(n_segments=6).simulate_sensing(t, displacement=d, load="open")
+    np.testing.assert_allclose(cols["terminal_voltage_V"], api.voltage, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(cols["current_A"], 0.0)
+    # the record feeds back in as a displacement input, with a load in ohms and gamma_s set
+    again = tmp_path / "again.csv"
+    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", out, "--load", "1e7", "--set", "gamma_s=0.26",
+                                   "--out", again], capsys)
+    assert status == 0, err
+    meta2, cols2 = _read_record(again)
+    assert float(meta2["load_ohm"]) == 1e7 and "gamma_s = 0.26" in meta2["sample"]
+    api2 = IPMCModel(n_segments=6).simulate_sensing(t, displacement=d, load=1e7, gamma_s=0.26)
+    np.testing.assert_allclose(cols2["current_A"], api2.current, rtol=1e-9, atol=1e-30)
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--load", "shrt"], "load = 'shrt' is not known"),
+    (["--load", "-1"], ">= 0 Ohm"),
+    (["--amplitude", "0.02"], "small-deflection"),
+    (["--displacement", "csv"], "needs --input"),
+    (["--set", "gamma_s=-2"], "gamma_s"),
+    (["--set", "gamma=1"], "--set"),
+])
+def test_cli_sense_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, words):
+    out = tmp_path / "sense.csv"
+    status, _, err = _cli(SENSE + extra + ["--out", out], capsys)
+    assert status == 2
+    assert words in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_sense_csv_input_errors(tmp_path, capsys):
+    bad = tmp_path / "in.csv"
+    bad.write_text("time_s,voltage_V\n0,0\n0.01,1\n")
+    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
+    assert status == 2 and "missing column 'imposed_displacement_m'" in err
+    bad.write_text("time_s,imposed_displacement_mm\n0,0\n0.01,x\n")
+    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
+    assert status == 2 and "line 3" in err
+    bad.write_text("time_s,imposed_displacement_furlong\n0,0\n0.01,1\n")
+    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
+    assert status == 2 and "unknown unit" in err
+
+
+def test_cli_sense_warns_with_the_number(tmp_path, capsys):
+    status, _, err = _cli(SENSE + ["--amplitude", "4.5e-3", "--out", tmp_path / "o.csv"], capsys)
+    assert status == 0
+    assert "warning: the imposed displacement reaches 4.5 mm, 15 %" in err
