@@ -115,20 +115,22 @@ def write_simulation_csv(path: str | Path, result: SimulationResult, geometry: G
 
 def plot_simulation(path: str | Path, result: SimulationResult) -> None:
     """Figure of voltage, current and displacement against time."""
+    plot_rows(path, result.t, [(result.voltage, "voltage [V]"), (1e3 * result.current, "current [mA]"),
+                               (1e3 * result.displacement, "displacement [mm]")], "IPMC strip simulation (ipmc-opt)")
+
+
+def plot_rows(path: str | Path, t: np.ndarray, rows: list, title: str) -> None:
+    """Figure of three channels against time [s]: ``rows`` = [(values, label)] in black, blue and red."""
     from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
 
     fig = Figure(figsize=(7, 6.5))
-    axes = fig.subplots(3, 1, sharex=True)
-    axes[0].plot(result.t, result.voltage, color="k")
-    axes[0].set_ylabel("voltage [V]")
-    axes[1].plot(result.t, 1e3 * result.current, color="tab:blue")
-    axes[1].set_ylabel("current [mA]")
-    axes[2].plot(result.t, 1e3 * result.displacement, color="tab:red")
-    axes[2].set_ylabel("displacement [mm]")
-    axes[2].set_xlabel("time [s]")
-    for ax in axes:
+    axes = fig.subplots(len(rows), 1, sharex=True)
+    for ax, (values, label), color in zip(axes, rows, ("k", "tab:blue", "tab:red")):
+        ax.plot(t, values, color=color)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    fig.suptitle("IPMC strip simulation (ipmc-opt)")
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

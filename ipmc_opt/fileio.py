@@ -72,11 +72,19 @@ def parse_column(name: str) -> tuple[str, str, float]:
     return quantity, unit, UNITS[quantity][unit]
 
 
-def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a drive waveform (``time_*`` and ``voltage_*`` columns) from a CSV file.
+def csv_header_and_rows(path: str | os.PathLike) -> tuple[int, list[str], list[tuple[int, str]]]:
+    """Header and data lines of a CSV in the measured-data layout (``#`` lines and blank lines skipped).
 
-    The file is in the measured-data layout; other columns are ignored.
-    Returns ``(t [s], voltage [V])``. Errors name the file and line.
+    Parameters
+    ----------
+    path : str or PathLike
+        The file.
+
+    Returns
+    -------
+    (header_line, names, body) : tuple
+        Line number of the header row, its stripped column names, and
+        ``(line number, text)`` of every line after it, header included first.
     """
     path = Path(path)
     try:
@@ -89,7 +97,17 @@ def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if not body:
         raise InputError(f"{path}: file is empty (no header row)")
     header_line, header = body[0]
-    names = [h.strip() for h in header.split(",")]
+    return header_line, [h.strip() for h in header.split(",")], body
+
+
+def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a drive waveform (``time_*`` and ``voltage_*`` columns) from a CSV file.
+
+    The file is in the measured-data layout; other columns are ignored.
+    Returns ``(t [s], voltage [V])``. Errors name the file and line.
+    """
+    path = Path(path)
+    header_line, names, body = csv_header_and_rows(path)
     found = {}
     for j, name in enumerate(names):
         try:

@@ -18,7 +18,8 @@ import numpy as np
 
 from .errors import (MAX_SEGMENTS, InputError, as_real_array, check_finite_result, check_integer, check_sampling,
                      parse_number)
-from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, parse_column, write_text_atomic
+from .fileio import (CSV_SUFFIXES, FIGURE, OutputPlan, csv_header_and_rows, csv_table_text, parse_column,
+                     write_text_atomic)
 from .geometry import Geometry
 from .model import IPMCModel
 from .sensing import SensingResult, parse_load
@@ -53,17 +54,7 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     (t [s], displacement [m]) : tuple of ndarray
     """
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot be read as UTF-8 text ({exc})") from None
-    body = [(k + 1, ln) for k, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
-    if not body:
-        raise InputError(f"{path}: file is empty (no header row)")
-    header_line, header = body[0]
-    names = [h.strip() for h in header.split(",")]
+    header_line, names, body = csv_header_and_rows(path)
     cols: dict[str, tuple[int, float]] = {}
     for j, name in enumerate(names):
         base, _, unit = name.rpartition("_")
@@ -104,26 +95,12 @@ def write_sensing_csv(path: str | Path, result: SensingResult, geometry: Geometr
 
 def plot_sensing(path: str | Path, result: SensingResult) -> None:
     """Figure of imposed displacement, the electrical output and the reaction force against time."""
-    from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
+    from .cli import plot_rows
 
-    fig = Figure(figsize=(7, 6.5))
-    axes = fig.subplots(3, 1, sharex=True)
-    axes[0].plot(result.t, 1e3 * result.displacement, color="k")
-    axes[0].set_ylabel("displacement [mm]")
-    if math.isinf(result.load_ohm):
-        axes[1].plot(result.t, 1e6 * result.voltage, color="tab:blue")
-        axes[1].set_ylabel("terminal voltage [uV]")
-    else:
-        axes[1].plot(result.t, 1e6 * result.current, color="tab:blue")
-        axes[1].set_ylabel("current [uA]")
-    axes[2].plot(result.t, 1e3 * result.force, color="tab:red")
-    axes[2].set_ylabel("reaction force [mN]")
-    axes[2].set_xlabel("time [s]")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.suptitle("IPMC strip as a sensor (ipmc-opt)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    electrical = ((1e6 * result.voltage, "terminal voltage [uV]") if math.isinf(result.load_ohm)
+                  else (1e6 * result.current, "current [uA]"))
+    plot_rows(path, result.t, [(1e3 * result.displacement, "displacement [mm]"), electrical,
+                               (1e3 * result.force, "reaction force [mN]")], "IPMC strip as a sensor (ipmc-opt)")
 
 
 def run(args: argparse.Namespace) -> int:
