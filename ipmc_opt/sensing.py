@@ -320,7 +320,7 @@ def _step_expressions(carry, u, d0, d1, p, g, sp, dt, n: int, iterations: int, m
 
 @lru_cache(maxsize=None)
 def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool, substeps: int = 1,
-                          sweeps: int = 2) -> ca.Function:
+                          sweeps: int = 2, jit: bool = False) -> ca.Function:
     """CasADi function of one sampling interval of the sensing model.
 
     ``(carry[4n + 5], u[3], p[13], g[5], sp[2], dt) -> (carry_next, y[6])`` with
@@ -342,11 +342,15 @@ def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool
         SDIRK2 steps per sampling interval.
     sweeps : int
         Fixed-point sweeps for the emf in each stage.
+    jit : bool
+        Compile the step to machine code, as `IPMCModel` does with ``jit=True``.
 
     Returns
     -------
     casadi.Function
     """
+    from .model import _jit_options
+
     if mode not in LOAD_KINDS:
         raise InputError(f"load kind {mode!r}; choose one of {', '.join(LOAD_KINDS)}")
     carry = ca.SX.sym("carry", _carry_size(n))
@@ -358,7 +362,7 @@ def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool
     nxt, y = _step_expressions(carry, u[0], u[1], u[2], p, g, sp, dt, n, iterations, mode, open_circuit,
                                substeps, sweeps)
     return ca.Function("ipmc_sense_step", [carry, u, p, g, sp, dt], [nxt, ca.vertcat(*y)],
-                       ["carry", "u", "p", "g", "sp", "dt"], ["carry_next", "y"])
+                       ["carry", "u", "p", "g", "sp", "dt"], ["carry_next", "y"], _jit_options(jit))
 
 
 @lru_cache(maxsize=None)
@@ -394,7 +398,7 @@ def _initial_carry(n: int, mode: str, open_circuit: bool) -> ca.Function:
 
 @lru_cache(maxsize=None)
 def sensing_simulator(n: int, iterations: int, n_samples: int, mode: str, open_circuit: bool, substeps: int = 1,
-                      sweeps: int = 2) -> ca.Function:
+                      sweeps: int = 2, jit: bool = False) -> ca.Function:
     """CasADi function of a whole sensing record.
 
     ``(U[3 x N], p[13], g[5], sp[2], dt) -> y[6 x N]``, rows of ``U`` and ``y``
@@ -403,7 +407,7 @@ def sensing_simulator(n: int, iterations: int, n_samples: int, mode: str, open_c
 
     Parameters
     ----------
-    n, iterations, mode, open_circuit, substeps, sweeps
+    n, iterations, mode, open_circuit, substeps, sweeps, jit
         As in `sensing_step_function`.
     n_samples : int
         Samples N of the record.
@@ -412,7 +416,7 @@ def sensing_simulator(n: int, iterations: int, n_samples: int, mode: str, open_c
     -------
     casadi.Function
     """
-    step = sensing_step_function(n, iterations, mode, open_circuit, substeps, sweeps)
+    step = sensing_step_function(n, iterations, mode, open_circuit, substeps, sweeps, jit)
     acc = step.mapaccum("ipmc_sense_record", n_samples)
     U = ca.MX.sym("U", 3, n_samples)
     p, g = ca.MX.sym("p", len(PARAM_NAMES)), ca.MX.sym("g", 5)
@@ -574,7 +578,8 @@ def simulate_sensing(model, t, displacement=None, force=None, load="short", driv
                           f"{QUASI_STATIC_FRACTION:g} f_1 = {QUASI_STATIC_FRACTION * f1:.3g} Hz; the quasi-static "
                           "reaction force is off by about (f/f_1)^2 there", RuntimeWarning, stacklevel=3)
     U = np.vstack([u, x, np.append(x[1:], x[-1])])
-    sim = sensing_simulator(model.n, model.newton_iterations, t.size, mode, open_circuit, model.substeps)
+    sim = sensing_simulator(model.n, model.newton_iterations, t.size, mode, open_circuit, model.substeps,
+                            jit=model.jit)
     y = np.asarray(sim(U, p, g, [gs, 0.0 if open_circuit else R_L], dt))
     rows = {name: y[i] for i, name in enumerate(SENSING_OUTPUTS)}
     if not np.all(np.isfinite(y[:5])):

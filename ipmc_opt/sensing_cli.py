@@ -42,7 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read ``time_*`` and ``imposed_displacement_*`` columns (other columns ignored) from a CSV file.
+    """Read ``time_*`` and ``imposed_displacement_*`` columns (other columns ignored) from a sensing record.
+
+    The file must say ``# mode: sensing`` (sensing-record layout).
 
     Parameters
     ----------
@@ -55,6 +57,11 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     header_line, names, body = csv_header_and_rows(path)
+    mode = _metadata(path).get("mode")
+    if mode is None:
+        raise InputError(f"{path}: a sensing record needs a '# mode: sensing' line before the header")
+    if mode != "sensing":
+        raise InputError(f"{path}: '# mode: {mode}' is not a sensing record; expected '# mode: sensing'")
     cols: dict[str, tuple[int, float]] = {}
     for j, name in enumerate(names):
         base, _, unit = name.rpartition("_")
@@ -76,6 +83,18 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if len(values["time"]) < 2:
         raise InputError(f"{path}: needs at least 2 samples, found {len(values['time'])}")
     return np.array(values["time"]), np.array(values["displacement"])
+
+
+def _metadata(path: Path) -> dict[str, str]:
+    """``# key: value`` lines before the header row (keys lower case, values stripped)."""
+    meta = {}
+    for ln in path.read_text(encoding="utf-8").splitlines():
+        if ln.strip() and not ln.lstrip().startswith("#"):
+            break
+        key, sep, value = ln.lstrip("# ").partition(":")
+        if sep:
+            meta[key.strip().lower()] = value.strip()
+    return meta
 
 
 def _load_text(R_L: float) -> str:
