@@ -57,7 +57,7 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     header_line, names, body = csv_header_and_rows(path)
-    mode = _metadata(path).get("mode")
+    mode = read_metadata(path).get("mode")
     if mode is None:
         raise InputError(f"{path}: a sensing record needs a '# mode: sensing' line before the header")
     if mode != "sensing":
@@ -85,8 +85,18 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(values["time"]), np.array(values["displacement"])
 
 
-def _metadata(path: Path) -> dict[str, str]:
-    """``# key: value`` lines before the header row (keys lower case, values stripped)."""
+def read_metadata(path: Path) -> dict[str, str]:
+    """``# key: value`` lines before the header row of a CSV (keys lower case, values stripped).
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+
+    Returns
+    -------
+    dict
+    """
     meta = {}
     for ln in path.read_text(encoding="utf-8").splitlines():
         if ln.strip() and not ln.lstrip().startswith("#"):
@@ -105,6 +115,11 @@ def write_sensing_csv(path: str | Path, result: SensingResult, geometry: Geometr
     """Write a sensing simulation as a sensing record (atomically)."""
     columns = {"time_s": result.t, "imposed_displacement_m": result.displacement, "current_A": result.current,
                "terminal_voltage_V": result.voltage, "reaction_force_N": result.force}
+    # what the terminals cannot deliver is not a measurement: no current when open, no voltage when shorted
+    if math.isinf(result.load_ohm):
+        del columns["current_A"]
+    elif result.load_ohm == 0:
+        del columns["terminal_voltage_V"]
     meta = [("mode", "sensing"), ("load_ohm", _load_text(result.load_ohm)),
             ("load_position_m", float(geometry.force_position)),
             ("sample", f"simulated by ipmc-opt (gamma_s = {result.gamma_s:g} V)")]

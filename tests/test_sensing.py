@@ -368,12 +368,11 @@ def test_cli_sense_writes_a_sensing_record_matching_the_api(tmp_path, capsys):
     assert "peak terminal voltage" in text and "uV" in text
     meta, cols = _read_record(out)
     assert meta["mode"] == "sensing" and meta["load_ohm"] == "inf" and float(meta["load_position_m"]) == 0.03
-    assert list(cols) == ["time_s", "imposed_displacement_m", "current_A", "terminal_voltage_V", "reaction_force_N"]
+    assert list(cols) == ["time_s", "imposed_displacement_m", "terminal_voltage_V", "reaction_force_N"]
     t = np.arange(201) / 100.0
     d = 4e-4 * np.sin(2 * np.pi * 0.5 * t)
     api = IPMCModel(n_segments=6).simulate_sensing(t, displacement=d, load="open")
     np.testing.assert_allclose(cols["terminal_voltage_V"], api.voltage, rtol=1e-12, atol=0)
-    np.testing.assert_array_equal(cols["current_A"], 0.0)
     # the record feeds back in as a displacement input, with a load in ohms and gamma_s set
     again = tmp_path / "again.csv"
     status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", out, "--load", "1e7", "--set", "gamma_s=0.26",
