@@ -14,26 +14,16 @@ Usage: ``python benchmarks/sensing.py [--duration 20] [--jit]``
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-import ipmc_opt
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simulate import best_of, nrmse  # noqa: E402  (the actuation benchmark's timing and error measures)
 
-
-def best_of(fn, repeat: int = 3) -> float:
-    """Fastest wall time of ``repeat`` calls [s]."""
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
-def nrmse(a: np.ndarray, b: np.ndarray) -> float:
-    """Root-mean-square error of ``a`` against ``b``, relative to the range of ``b``."""
-    return float(np.sqrt(np.mean((a - b) ** 2)) / np.ptp(b))
+import ipmc_opt  # noqa: E402
 
 
 def main() -> None:

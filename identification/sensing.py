@@ -28,18 +28,16 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt.errors import InputError, parse_number
-from ipmc_opt.fileio import csv_header_and_rows, parse_column
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import IPMCModel, check_time_and_input
 from ipmc_opt.parameters import PARAM_NAMES, Parameters
 from ipmc_opt.sensing import SENSING_OUTPUTS, parse_load, sensing_simulator
-from ipmc_opt.sensing_cli import read_metadata
+from ipmc_opt.sensing_cli import read_sensing_table
 
 from .least_squares import covariance_from_jacobian, identifiability, levenberg_marquardt
 
-#: Measured channels of a sensing record: column -> (quantity for the unit, simulator output).
-SENSING_CHANNELS = {"current_A": ("current", "current"), "terminal_voltage_V": ("voltage", "voltage"),
-                    "reaction_force_N": ("force", "force")}
+#: Measured channels of a sensing record: column -> simulator output.
+SENSING_CHANNELS = {"current_A": "current", "terminal_voltage_V": "voltage", "reaction_force_N": "force"}
 #: Parameters a sensing fit may free: the 13 strip parameters and gamma_s.
 FIT_NAMES = PARAM_NAMES + ("gamma_s",)
 
@@ -89,11 +87,7 @@ def read_sensing_record(path: str | Path) -> SensingRecord:
         rows of the wrong length, non-numbers: naming the file and line.
     """
     path = Path(path)
-    header_line, names, body = csv_header_and_rows(path)
-    meta = read_metadata(path)
-    if meta.get("mode") != "sensing":
-        found = "no '# mode:' line" if "mode" not in meta else f"'# mode: {meta['mode']}'"
-        raise InputError(f"{path}: {found}; a sensing record needs '# mode: sensing' before the header")
+    meta, header_line, cols = read_sensing_table(path, strict=True)
     load = parse_load(meta.get("load_ohm", "short").replace("inf", "open"))
     geo = {k: parse_number(meta[k], k, str(path)) for k in ("length_m", "width_m", "thickness_m") if k in meta}
     if "load_position_m" in meta:
@@ -102,29 +96,11 @@ def read_sensing_record(path: str | Path) -> SensingRecord:
         geometry = Geometry.from_dict(geo)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
-    cols: dict[str, tuple[int, float]] = {}
-    for j, name in enumerate(names):
-        base, _, unit = name.rpartition("_")
-        key = base.lower()
-        if key == "imposed_displacement":
-            cols["displacement"] = (j, parse_column(f"displacement_{unit}")[2])
-        elif key == "time":
-            cols["time"] = (j, parse_column(name)[2])
-        elif key in ("current", "terminal_voltage", "reaction_force"):
-            quantity = {"current": "current", "terminal_voltage": "voltage", "reaction_force": "force"}[key]
-            canon = {"current": "current_A", "voltage": "terminal_voltage_V", "force": "reaction_force_N"}[quantity]
-            try:
-                cols[canon] = (j, parse_column(f"{quantity}_{unit}")[2])
-            except InputError as exc:
-                raise InputError(f"{path}, line {header_line}: {exc}") from None
-        elif key == "imposed_force":
-            raise InputError(f"{path}, line {header_line}: records with imposed_force are not fitted yet; "
-                             "give imposed_displacement_m")
-        else:
-            raise InputError(f"{path}, line {header_line}: unknown column {name!r} in a sensing record; allowed "
-                             "time_s, imposed_displacement_m, current_A, terminal_voltage_V, reaction_force_N")
-    for need, column in (("time", "time_s"), ("displacement", "imposed_displacement_m")):
-        if need not in cols:
+    if "imposed_force_N" in cols:
+        raise InputError(f"{path}, line {header_line}: records with imposed_force are not fitted yet; "
+                         "give imposed_displacement_m")
+    for column in ("time_s", "imposed_displacement_m"):
+        if column not in cols:
             raise InputError(f"{path}, line {header_line}: missing column {column!r}")
     outputs = [c for c in SENSING_CHANNELS if c in cols]
     if not outputs:
@@ -132,18 +108,9 @@ def read_sensing_record(path: str | Path) -> SensingRecord:
                          "reaction_force_N")
     if math.isinf(load) and "current_A" in outputs:
         raise InputError(f"{path}: an open-circuit record (load_ohm: inf) cannot have a current_A column")
-    values: dict[str, list[float]] = {k: [] for k in cols}
-    for line_no, ln in body[1:]:
-        cells = ln.split(",")
-        if len(cells) != len(names):
-            raise InputError(f"{path}, line {line_no}: {len(cells)} values for {len(names)} columns")
-        for key, (j, factor) in cols.items():
-            values[key].append(parse_number(cells[j], names[j], f"{path}, line {line_no}") * factor)
-    t = np.array(values["time"])
-    t, _, _ = check_time_and_input(t, np.zeros_like(t))
-    return SensingRecord(t=t, displacement=np.array(values["displacement"]),
-                         channels={c: np.array(values[c]) for c in outputs}, load_ohm=load, geometry=geometry,
-                         source=str(path))
+    t, _, _ = check_time_and_input(cols["time_s"], np.zeros_like(cols["time_s"]))
+    return SensingRecord(t=t, displacement=cols["imposed_displacement_m"], channels={c: cols[c] for c in outputs},
+                         load_ohm=load, geometry=geometry, source=str(path))
 
 
 @dataclass
@@ -188,7 +155,7 @@ def _record_function(record: SensingRecord, n: int) -> tuple[ca.Function, list[s
     w = ca.MX.sym("w", len(FIT_NAMES))
     Y = sim(U, w[:13], record.geometry.vector(), ca.vertcat(w[13], 0.0 if open_circuit else record.load_ohm), dt)
     chans = list(record.channels)
-    rows = ca.vertcat(*[Y[SENSING_OUTPUTS.index(SENSING_CHANNELS[c][1]), :].T for c in chans])
+    rows = ca.vertcat(*[Y[SENSING_OUTPUTS.index(SENSING_CHANNELS[c]), :].T for c in chans])
     return ca.Function("sense_fit", [w], [rows, ca.jacobian(rows, w)]), chans
 
 
@@ -284,4 +251,4 @@ def simulate_record(record: SensingRecord, params: Parameters, gamma_s: float, n
     """
     res = IPMCModel(record.geometry, n_segments=n_segments).simulate_sensing(
         record.t, displacement=record.displacement, load=record.load_ohm, params=params, gamma_s=gamma_s)
-    return {c: getattr(res, SENSING_CHANNELS[c][1]) for c in record.channels}
+    return {c: getattr(res, SENSING_CHANNELS[c]) for c in record.channels}

@@ -26,8 +26,6 @@ from .sensing import SensingResult, parse_load
 
 #: Imposed-displacement waveforms of ``ipmc simulate sense``.
 DISPLACEMENT_WAVEFORMS = ("sine", "step", "csv")
-#: Input column of a sensing record and its accepted units.
-DISPLACEMENT_COLUMN = "imposed_displacement"
 #: Amplitude when --amplitude is not given for 'sense' [m].
 DEFAULT_AMPLITUDE = 0.5e-3
 
@@ -41,23 +39,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="for 'sense': terminals shorted (current), open (voltage) or through OHMS (default short)")
 
 
-def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read ``time_*`` and ``imposed_displacement_*`` columns (other columns ignored) from a sensing record.
+#: Columns of a sensing record: name before the unit -> (quantity of the unit, canonical SI name).
+SENSING_COLUMNS = {"time": ("time", "time_s"), "imposed_displacement": ("displacement", "imposed_displacement_m"),
+                   "imposed_force": ("force", "imposed_force_N"), "current": ("current", "current_A"),
+                   "terminal_voltage": ("voltage", "terminal_voltage_V"),
+                   "reaction_force": ("force", "reaction_force_N"), "voltage": ("voltage", "voltage_V")}
 
-    The file must say ``# mode: sensing`` (sensing-record layout).
+
+def read_sensing_table(path: str | Path, strict: bool = False) -> tuple[dict[str, str], int, dict[str, np.ndarray]]:
+    """Read a sensing record (``# mode: sensing`` required) into SI columns.
 
     Parameters
     ----------
     path : str or Path
         The file (measured-data layout: ``#`` comment lines, one header row).
+    strict : bool
+        Refuse columns a sensing record does not have (default: ignore them).
 
     Returns
     -------
-    (t [s], displacement [m]) : tuple of ndarray
+    (metadata, header_line, columns) : tuple
+        ``# key: value`` metadata, the header's line number, and canonical
+        column name (`SENSING_COLUMNS`) -> samples [SI].
     """
     path = Path(path)
     header_line, names, body = csv_header_and_rows(path)
-    mode = read_metadata(path).get("mode")
+    meta = read_metadata(path)
+    mode = meta.get("mode")
     if mode is None:
         raise InputError(f"{path}: a sensing record needs a '# mode: sensing' line before the header")
     if mode != "sensing":
@@ -65,24 +73,47 @@ def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     cols: dict[str, tuple[int, float]] = {}
     for j, name in enumerate(names):
         base, _, unit = name.rpartition("_")
-        if base.lower() == DISPLACEMENT_COLUMN:
-            # the unit of a displacement column, checked by the shared column parser
-            cols["displacement"] = (j, parse_column(f"displacement_{unit}")[2])
-        elif base.lower() == "time" or name.lower() == "time":
-            cols["time"] = (j, parse_column(name)[2])
-    for need, column in (("time", "time_s"), ("displacement", "imposed_displacement_m")):
-        if need not in cols:
-            raise InputError(f"{path}, line {header_line}: missing column {column!r}")
-    values: dict[str, list[float]] = {"time": [], "displacement": []}
+        key = base.lower() if base else name.lower()
+        if key not in SENSING_COLUMNS:
+            if strict:
+                raise InputError(f"{path}, line {header_line}: unknown column {name!r} in a sensing record; allowed "
+                                 f"{', '.join(c for _, c in SENSING_COLUMNS.values())}")
+            continue
+        quantity, canon = SENSING_COLUMNS[key]
+        try:  # the unit, checked by the shared column parser
+            factor = parse_column(f"{quantity}_{unit}")[2]
+        except InputError as exc:
+            raise InputError(f"{path}, line {header_line}: {exc}") from None
+        cols[canon] = (j, factor)
+    values: dict[str, list[float]] = {k: [] for k in cols}
     for line_no, ln in body[1:]:
         cells = ln.split(",")
         if len(cells) != len(names):
             raise InputError(f"{path}, line {line_no}: {len(cells)} values for {len(names)} columns")
         for key, (j, factor) in cols.items():
             values[key].append(parse_number(cells[j], names[j], f"{path}, line {line_no}") * factor)
-    if len(values["time"]) < 2:
-        raise InputError(f"{path}: needs at least 2 samples, found {len(values['time'])}")
-    return np.array(values["time"]), np.array(values["displacement"])
+    if len(body) < 3:
+        raise InputError(f"{path}: needs at least 2 samples, found {len(body) - 1}")
+    return meta, header_line, {k: np.array(v) for k, v in values.items()}
+
+
+def read_displacement_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``time_*`` and ``imposed_displacement_*`` columns (other columns ignored) from a sensing record.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file; it must say ``# mode: sensing``.
+
+    Returns
+    -------
+    (t [s], displacement [m]) : tuple of ndarray
+    """
+    _, header_line, cols = read_sensing_table(path)
+    for column in ("time_s", "imposed_displacement_m"):
+        if column not in cols:
+            raise InputError(f"{path}, line {header_line}: missing column {column!r}")
+    return cols["time_s"], cols["imposed_displacement_m"]
 
 
 def read_metadata(path: Path) -> dict[str, str]:

@@ -60,8 +60,8 @@ def test_sensing_alone_cannot_separate_gamma_s_from_c_a(tmp_path):
 def test_bad_sensing_files(tmp_path):
     geo = "# length_m: 0.03\n# width_m: 0.005\n# thickness_m: 0.0002\n"
     cases = [
-        (geo + "time_s,imposed_displacement_m,current_A\n0,0,0\n0.01,1e-4,1e-9\n", "needs '# mode: sensing'"),
-        ("# mode: actuation\n" + geo + "time_s,imposed_displacement_m,current_A\n0,0,0\n0.01,1e-4,0\n", "mode: actuation"),
+        (geo + "time_s,imposed_displacement_m,current_A\n0,0,0\n0.01,1e-4,1e-9\n", "needs a '# mode: sensing' line"),
+        ("# mode: actuation\n" + geo + "time_s,imposed_displacement_m,current_A\n0,0,0\n0.01,1e-4,0\n", "'# mode: actuation' is not a sensing record"),
         ("# mode: sensing\n" + geo + "time_s,imposed_displacement_m,current_A\n0,0,0\n0.01,1e-4\n", "line 7: 2 values"),
         ("# mode: sensing\n" + geo + "time_s,imposed_displacement_m\n0,0\n0.01,1e-4\n", "no measured output"),
         ("# mode: sensing\n" + geo + "time_s,current_A\n0,0\n0.01,1e-9\n", "imposed_displacement_m"),

@@ -400,26 +400,20 @@ def test_cli_sense_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra,
     assert not out.exists()
 
 
-def test_cli_sense_csv_input_errors(tmp_path, capsys):
+@pytest.mark.parametrize("text, words", [
+    ("time_s,imposed_displacement_m\n0,0\n0.01,1e-4\n", "needs a '# mode: sensing' line"),
+    ("# mode: actuation\ntime_s,imposed_displacement_m\n0,0\n0.01,1e-4\n", "is not a sensing record"),
+    ("# mode: sensing\ntime_s,imposed_displacement_m\n0,0\n0.01\n", "line 4: 1 values for 2 columns"),
+    ("# mode: sensing\ntime_s,voltage_V\n0,0\n0.01,1\n", "missing column 'imposed_displacement_m'"),
+    ("# mode: sensing\ntime_s,imposed_displacement_mm\n0,0\n0.01,x\n", "line 4"),
+    ("# mode: sensing\ntime_s,imposed_displacement_furlong\n0,0\n0.01,1\n", "unknown unit"),
+])
+def test_cli_sense_csv_input_errors(tmp_path, capsys, text, words):
     bad = tmp_path / "in.csv"
-    bad.write_text("time_s,imposed_displacement_m\n0,0\n0.01,1e-4\n")
+    bad.write_text(text)
     status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "needs a '# mode: sensing' line" in err
-    bad.write_text("# mode: actuation\ntime_s,imposed_displacement_m\n0,0\n0.01,1e-4\n")
-    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "is not a sensing record" in err
-    bad.write_text("# mode: sensing\ntime_s,imposed_displacement_m\n0,0\n0.01\n")
-    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "line 4: 1 values for 2 columns" in err
-    bad.write_text("# mode: sensing\ntime_s,voltage_V\n0,0\n0.01,1\n")
-    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "missing column 'imposed_displacement_m'" in err
-    bad.write_text("# mode: sensing\ntime_s,imposed_displacement_mm\n0,0\n0.01,x\n")
-    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "line 4" in err
-    bad.write_text("# mode: sensing\ntime_s,imposed_displacement_furlong\n0,0\n0.01,1\n")
-    status, _, err = _cli(SENSE + ["--displacement", "csv", "--input", bad, "--out", tmp_path / "o.csv"], capsys)
-    assert status == 2 and "unknown unit" in err
+    assert status == 2 and words in err
+    assert not (tmp_path / "o.csv").exists()
 
 
 def test_cli_sense_warns_with_the_number(tmp_path, capsys):
