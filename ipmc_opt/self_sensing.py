@@ -122,7 +122,7 @@ class SelfSensingEstimator:
         voltage, current : array_like
             Samples at the estimator's ``dt`` (voltage held between samples).
         x0 : ndarray, optional
-            Initial state (deviation from the operating point; default rest).
+            Initial (augmented) state (deviation from the operating point; default rest).
 
         Returns
         -------
@@ -133,15 +133,24 @@ class SelfSensingEstimator:
         if V.shape != I.shape or not (np.all(np.isfinite(V)) and np.all(np.isfinite(I))):
             raise InputError(f"voltage and current must be finite and of one length; got {V.shape} and {I.shape}")
         x = np.zeros(self.Ad.shape[0]) if x0 is None else np.asarray(x0, dtype=float).copy()
-        K = self.gain[:, 0]
-        Ci, Cy = self.C_i[0], self.C_y[0]
-        Bd = self.Bd[:, 0]
         out = np.empty_like(V)
         for k in range(V.size):
-            x = x + K * (I[k] - Ci @ x - self.D_i * V[k])      # measurement update at t_k
-            out[k] = Cy @ x + self.D_y * V[k]
-            x = self.Ad @ x + Bd * V[k]                          # prediction to t_k+1, voltage held
+            x = self.update(x, V[k], I[k])
+            out[k] = self.deflection(x, V[k])
+            x = self.predict(x, V[k])
         return out
+
+    def update(self, x: np.ndarray, voltage: float, current: float) -> np.ndarray:
+        """Measurement update of the state ``x`` with the current [A] measured under ``voltage`` [V]."""
+        return x + self.gain[:, 0] * (current - self.C_i[0] @ x - self.D_i * voltage)
+
+    def predict(self, x: np.ndarray, voltage: float) -> np.ndarray:
+        """State one sample later with ``voltage`` [V] held."""
+        return self.Ad @ x + self.Bd[:, 0] * voltage
+
+    def deflection(self, x: np.ndarray, voltage: float = 0.0) -> float:
+        """Deflection [m] of state ``x``; a predicted state gives a causal feedback signal."""
+        return float(self.C_y[0] @ x + self.D_y * voltage)
 
     def predict_open_loop(self, voltage) -> np.ndarray:
         """Deflection [m] of the linear model driven by the voltage alone (no current): the baseline.
