@@ -93,6 +93,24 @@ def waveform(kind: str, amplitude: float, frequency: float, duration: float, rat
     return t, v + offset
 
 
+def input_record(args: argparse.Namespace, kind: str, reader, what: str, columns: str,
+                 default_amplitude: float) -> tuple[np.ndarray, np.ndarray]:
+    """Time grid and input samples of ``ipmc simulate``: read by ``reader`` from --input, or a waveform.
+
+    ``what`` and ``columns`` name the option and the columns in the message
+    when --input is missing; ``default_amplitude`` applies when --amplitude
+    is not given (its unit depends on the input: V or m).
+    """
+    if kind == "csv":
+        if not args.input:
+            raise InputError(f"{what} needs --input FILE.csv with {columns} columns")
+        t, x = reader(args.input)
+        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
+        return t, x
+    amplitude = default_amplitude if args.amplitude is None else args.amplitude
+    return waveform(kind, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+
+
 def _parameters(args: argparse.Namespace) -> Parameters:
     params = Parameters.from_json(args.params) if args.params else Parameters.reference()
     changes = {}
@@ -144,14 +162,7 @@ def run(args: argparse.Namespace) -> int:
     plan.add(args.plot, "--plot", FIGURE)
     plan.check(inputs=[args.input, args.params])
     n_segments = check_integer("--n-segments", args.n_segments, 1, MAX_SEGMENTS)
-    if args.waveform == "csv":
-        if not args.input:
-            raise InputError("waveform 'csv' needs --input FILE.csv with time_s and voltage_V columns")
-        t, v = read_waveform_csv(args.input)
-        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
-    else:
-        amplitude = 1.0 if args.amplitude is None else args.amplitude
-        t, v = waveform(args.waveform, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+    t, v = input_record(args, args.waveform, read_waveform_csv, "waveform 'csv'", "time_s and voltage_V", 1.0)
     peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")
     if not peak <= MAX_DRIVE_VOLTAGE:
         raise InputError(f"the drive reaches {peak:g} V; the model accepts at most +-{MAX_DRIVE_VOLTAGE:g} V even with "

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import (MAX_SEGMENTS, InputError, as_real_array, check_finite_result, check_integer, check_sampling,
+from .errors import (MAX_SEGMENTS, InputError, as_real_array, check_finite_result, check_integer,
                      parse_number)
 from .fileio import (CSV_SUFFIXES, FIGURE, OutputPlan, csv_header_and_rows, csv_table_text, parse_column,
                      write_text_atomic)
@@ -170,7 +170,7 @@ def plot_sensing(path: str | Path, result: SensingResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc simulate sense``; returns the exit status."""
-    from .cli import _parameters, waveform  # the actuation command's waveforms and parameter options
+    from .cli import _parameters, input_record  # the actuation command's inputs and parameter options
 
     plan = OutputPlan(args.force)
     plan.add(args.out, "--out", CSV_SUFFIXES)
@@ -187,17 +187,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             rest.append(item)
     args.set = rest
-    if args.displacement == "csv":
-        if not args.input:
-            raise InputError("--displacement csv needs --input FILE.csv with time_s and imposed_displacement_m columns")
-        t, d = read_displacement_csv(args.input)
-        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
-    else:
-        amplitude = DEFAULT_AMPLITUDE if args.amplitude is None else args.amplitude
-        t, d = waveform(args.displacement, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
-        if args.displacement == "step" and args.delay == 0:
-            print("warning: the step starts at t = 0, so the record starts loaded and the strip starts at its DC "
-                  "equilibrium (no transient); give --delay to see the response to the step", file=sys.stderr)
+    t, d = input_record(args, args.displacement, read_displacement_csv, "--displacement csv",
+                        "time_s and imposed_displacement_m", DEFAULT_AMPLITUDE)
+    if args.displacement == "step" and args.delay == 0:
+        print("warning: the step starts at t = 0, so the record starts loaded and the strip starts at its DC "
+              "equilibrium (no transient); give --delay to see the response to the step", file=sys.stderr)
     d = as_real_array("imposed displacement", d)
     geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
     params = _parameters(args)
