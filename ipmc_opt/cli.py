@@ -17,8 +17,9 @@ from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_wavef
 from .geometry import Geometry
 from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
+from . import sensing_cli
 
-WAVEFORMS = ("step", "sine", "square", "csv")
+WAVEFORMS = ("step", "sine", "square", "csv", "sense")
 #: Above this a real strip electrolyses and dries out (ipmc-model.md).
 SAFE_VOLTAGE = 3.0
 
@@ -29,8 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate", help="simulate the strip for a voltage waveform",
         description="Simulate an IPMC strip driven by a step, sine, square wave or a CSV of voltages; "
                     "write time, voltage, current, displacement and blocked force as CSV.")
-    p.add_argument("waveform", choices=WAVEFORMS, help="input waveform")
-    p.add_argument("--amplitude", type=float, default=1.0, help="amplitude [V] (step height for 'step'; default 1)")
+    p.add_argument("waveform", choices=WAVEFORMS, help="input waveform ('sense': the strip as a sensor, see --displacement)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="amplitude [V] (step height for 'step'; default 1; for 'sense' in metres)")
     p.add_argument("--offset", type=float, default=0.0, help="offset added to the waveform [V] (default 0)")
     p.add_argument("--frequency", type=float, default=0.5, help="frequency of sine/square [Hz] (default 0.5)")
     p.add_argument("--duration", type=float, default=10.0, help="duration [s] (default 10)")
@@ -49,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="FIG.png", help="also write a figure of voltage, current and displacement")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--allow-high-voltage", action="store_true", help=f"allow drives above +-{SAFE_VOLTAGE:g} V")
+    sensing_cli.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -90,6 +93,24 @@ def waveform(kind: str, amplitude: float, frequency: float, duration: float, rat
     return t, v + offset
 
 
+def input_record(args: argparse.Namespace, kind: str, reader, what: str, columns: str,
+                 default_amplitude: float) -> tuple[np.ndarray, np.ndarray]:
+    """Time grid and input samples of ``ipmc simulate``: read by ``reader`` from --input, or a waveform.
+
+    ``what`` and ``columns`` name the option and the columns in the message
+    when --input is missing; ``default_amplitude`` applies when --amplitude
+    is not given (its unit depends on the input: V or m).
+    """
+    if kind == "csv":
+        if not args.input:
+            raise InputError(f"{what} needs --input FILE.csv with {columns} columns")
+        t, x = reader(args.input)
+        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
+        return t, x
+    amplitude = default_amplitude if args.amplitude is None else args.amplitude
+    return waveform(kind, amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+
+
 def _parameters(args: argparse.Namespace) -> Parameters:
     params = Parameters.from_json(args.params) if args.params else Parameters.reference()
     changes = {}
@@ -112,38 +133,36 @@ def write_simulation_csv(path: str | Path, result: SimulationResult, geometry: G
 
 def plot_simulation(path: str | Path, result: SimulationResult) -> None:
     """Figure of voltage, current and displacement against time."""
+    plot_rows(path, result.t, [(result.voltage, "voltage [V]"), (1e3 * result.current, "current [mA]"),
+                               (1e3 * result.displacement, "displacement [mm]")], "IPMC strip simulation (ipmc-opt)")
+
+
+def plot_rows(path: str | Path, t: np.ndarray, rows: list, title: str) -> None:
+    """Figure of three channels against time [s]: ``rows`` = [(values, label)] in black, blue and red."""
     from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
 
     fig = Figure(figsize=(7, 6.5))
-    axes = fig.subplots(3, 1, sharex=True)
-    axes[0].plot(result.t, result.voltage, color="k")
-    axes[0].set_ylabel("voltage [V]")
-    axes[1].plot(result.t, 1e3 * result.current, color="tab:blue")
-    axes[1].set_ylabel("current [mA]")
-    axes[2].plot(result.t, 1e3 * result.displacement, color="tab:red")
-    axes[2].set_ylabel("displacement [mm]")
-    axes[2].set_xlabel("time [s]")
-    for ax in axes:
+    axes = fig.subplots(len(rows), 1, sharex=True)
+    for ax, (values, label), color in zip(axes, rows, ("k", "tab:blue", "tab:red")):
+        ax.plot(t, values, color=color)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    fig.suptitle("IPMC strip simulation (ipmc-opt)")
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc simulate``; returns the exit status."""
+    if args.waveform == "sense":
+        return sensing_cli.run(args)
     plan = OutputPlan(args.force)
     plan.add(args.out, "--out", CSV_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
     plan.check(inputs=[args.input, args.params])
     n_segments = check_integer("--n-segments", args.n_segments, 1, MAX_SEGMENTS)
-    if args.waveform == "csv":
-        if not args.input:
-            raise InputError("waveform 'csv' needs --input FILE.csv with time_s and voltage_V columns")
-        t, v = read_waveform_csv(args.input)
-        check_sampling(float(t[-1] - t[0]) / (t.size - 1), t.size, where=args.input)
-    else:
-        t, v = waveform(args.waveform, args.amplitude, args.frequency, args.duration, args.rate, args.offset, args.delay)
+    t, v = input_record(args, args.waveform, read_waveform_csv, "waveform 'csv'", "time_s and voltage_V", 1.0)
     peak = float(np.max(np.abs(v))) if np.all(np.isfinite(v)) else float("nan")
     if not peak <= MAX_DRIVE_VOLTAGE:
         raise InputError(f"the drive reaches {peak:g} V; the model accepts at most +-{MAX_DRIVE_VOLTAGE:g} V even with "
