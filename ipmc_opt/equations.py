@@ -107,7 +107,7 @@ def solve_ladder(V, G: list, J: list, links: list):
     return e, current
 
 
-def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterations: int):
+def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterations: int, frozen=None):
     """Newton solve of the node voltages of the ladder.
 
     Branch k draws ``g_ion (e_k - v_known_k) + g_p e_k + A j_0 sinh(e_k / V_0)``.
@@ -116,11 +116,19 @@ def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterati
     ``v_k = (v_known_k + c e_k)/(1 + c)``, which gives ``g_ion = g_c/(1 + c)``;
     in steady state ``g_ion = 0`` (no charging current).
 
+    ``frozen = (g_ion_c, seg_c)`` computes the branch conductances (the
+    Newton Jacobian) from these instead, for the sensitivity pass: with
+    ``seg_c`` built from copies of the parameter symbols that the tangent does
+    not differentiate, one Newton step from the converged node voltages has
+    the implicit-function derivative ``-F_e^-1 F_w`` without the derivative
+    of the factorisation, which multiplies the (zero) residual.
+
     Returns ``(e, current, last_update)``; ``last_update`` is the max-norm of
     the final Newton correction [V], a convergence diagnostic.
     """
     e = list(e_guess)
     update = 0
+    g_ion_G, seg_G = frozen if frozen is not None else (g_ion, seg)
     for _ in range(iterations):
         G, J = [], []
         for k in range(seg.n):
@@ -128,7 +136,11 @@ def solve_circuit(V, g_ion, v_known: list, seg: Segments, e_guess: list, iterati
             ex = ca.exp(e[k] / seg.V_0)
             inv = 1 / ex
             i_b = g_ion * (e[k] - v_known[k]) + seg.g_p * e[k] + seg.i_f * (ex - inv) / 2
-            G_k = g_ion + seg.g_p + seg.i_f * (ex + inv) / (2 * seg.V_0)
+            if frozen is None:
+                G_k = g_ion + seg.g_p + seg.i_f * (ex + inv) / (2 * seg.V_0)
+            else:
+                ex_c = ca.exp(e[k] / seg_G.V_0)
+                G_k = g_ion_G + seg_G.g_p + seg_G.i_f * (ex_c + 1 / ex_c) / (2 * seg_G.V_0)
             G.append(G_k)
             J.append(i_b - G_k * e[k])
         e_new, current = solve_ladder(V, G, J, seg.links)

@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from . import equations as eq
+from .compile import JitMode, check_jit, compiled
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
 from .errors import InputError, check_positive
@@ -103,10 +104,14 @@ class IPMCModel:
         instant, which absorbs input jumps, takes four more). Warm-started, Newton
         converges quadratically: the ``newton_update`` diagnostic is the last
         correction, and the remaining error is of the order of its square.
-    jit : bool, optional
-        Compile the per-sample step to machine code with the system C compiler
-        (CasADi's JIT; about 1-2 s of compilation per graph, then several times
-        faster than CasADi's virtual machine). Default False: no compiler needed.
+    jit : {"auto", True, False}, optional
+        ``"auto"`` (default): compile the per-sample step (and the sensitivity
+        step) to machine code with the system C compiler, once per graph and
+        machine, into the per-user cache of `ipmc_opt.compile` (1-3 s the
+        first time, milliseconds in every later process; about three times
+        faster than CasADi's virtual machine). Without a compiler it falls back
+        to the virtual machine with one line on stderr. False: the virtual
+        machine, no compiler needed.
     substeps : int, optional
         Integration steps per sampling interval, voltage held (default 1).
         Use more when the record is sampled coarsely against the first mode:
@@ -115,7 +120,7 @@ class IPMCModel:
     """
 
     def __init__(self, geometry: Geometry | None = None, n_segments: int = 20, newton_iterations: int = 2,
-                 jit: bool = False, substeps: int = 1) -> None:
+                 jit: JitMode = "auto", substeps: int = 1) -> None:
         if geometry is None:
             geometry = Geometry.reference()
         if not isinstance(geometry, Geometry):
@@ -127,7 +132,7 @@ class IPMCModel:
         self.geometry = geometry
         self.n = int(n_segments)
         self.newton_iterations = int(newton_iterations)
-        self.jit = bool(jit)
+        self.jit = check_jit(jit)
         if not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise InputError(f"substeps = {substeps!r} is out of range; it must be an integer >= 1")
         self.substeps = int(substeps)
@@ -441,24 +446,40 @@ def _modes_sdirk(m: list, y_qs0: list, y_qs1: list, h, omega, zeta) -> list:
     return out
 
 
-def _stage(v_known: list, r_known: list, u, seg: eq.Segments, hg, e_guess, iterations):
+def _stage(v_known: list, r_known: list, u, seg: eq.Segments, hg, e_guess, iterations, seg_frozen=None):
     """One implicit SDIRK stage of the circuit and the relaxation states."""
     n = seg.n
     c = hg * seg.g_c / seg.cap
-    e, _, update = eq.solve_circuit(u, seg.g_c / (1 + c), v_known, seg, e_guess, iterations)
+    frozen = None
+    if seg_frozen is not None:
+        frozen = (seg_frozen.g_c / (1 + hg * seg_frozen.g_c / seg_frozen.cap), seg_frozen)
+    e, _, update = eq.solve_circuit(u, seg.g_c / (1 + c), v_known, seg, e_guess, iterations, frozen)
     v = [(v_known[k] + c * e[k]) / (1 + c) for k in range(n)]
     a = hg / seg.tau
     r = [(r_known[k] + a * seg.c_A * v[k]) / (1 + a) for k in range(n)]
     return v, r, e, update
 
 
-def _beam(v: list, r: list, seg: eq.Segments, laser_at_tip: bool):
-    """Curvatures and quasi-static [y(s_m), L - x_L, y_L, theta_L] for capacitor voltages v."""
+def _beam(v: list, r: list, seg: eq.Segments, laser_at_tip: bool, kappa_fixed=None):
+    """Curvatures and quasi-static [y(s_m), L - x_L, y_L, theta_L] for capacitor voltages v.
+
+    With ``kappa_fixed`` (symbols that will hold the same curvatures) the
+    arc chain is replaced by its linearisation about them: same value, and a
+    forward derivative that costs one 4 x n matrix product per direction
+    instead of a tangent walk of the chain (the sensitivity pass w.r.t. ``p``,
+    on which the chain depends only through the curvatures).
+    """
     kappa = eq.curvature([seg.c_A * vk for vk in v], r, seg)
-    return kappa, eq.quasi_static_outputs(kappa, seg, laser_at_tip)
+    if kappa_fixed is None:
+        return kappa, eq.quasi_static_outputs(kappa, seg, laser_at_tip)
+    kc = ca.vertcat(*kappa_fixed)
+    y_c = ca.vertcat(*eq.quasi_static_outputs(list(kappa_fixed), seg, laser_at_tip))
+    y_lin = y_c + ca.mtimes(ca.jacobian(y_c, kc), ca.vertcat(*kappa) - kc)
+    return kappa, [y_lin[i] for i in range(y_lin.numel())]
 
 
-def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip: bool, e_fixed=None, substeps: int = 1):
+def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip: bool, e_fixed=None, substeps: int = 1,
+                      frozen_pg=None, kappa_fixed=None):
     """Symbolic sampling interval: ``(carry_next, outputs, diagnostics, kappa, q, e_solves)``.
 
     The interval is integrated in ``substeps`` equal SDIRK2 steps with the
@@ -472,6 +493,12 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
     zero derivative at its root, differentiating that single step (with
     ``e_fixed`` held constant) gives the exact implicit-function derivative:
     the sensitivity pass uses this to skip the tangents of the iterations.
+    ``frozen_pg = (p_c, g_c)`` (with ``e_fixed``) takes the Newton Jacobian
+    of those steps from these copies of ``p`` and ``g`` (see
+    `equations.solve_circuit`), so a tangent w.r.t. ``p``/``g`` does not
+    differentiate the ladder factorisation. ``kappa_fixed`` (one symbol list
+    per sub-step, holding the primal curvatures of that sub-step's beam walk)
+    linearises the arc chain about them (see `_beam`).
     """
     lay = _carry_layout(n)
     nx = 2 * n + 8
@@ -493,7 +520,9 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
         counts = [1] * n_solves
 
     # Outputs at the sample instant, with the new voltage applied (right limit).
-    e, current, update = eq.solve_circuit(u, seg.g_c, v, seg, guesses[0], counts[0])
+    seg_c = eq.unpack(frozen_pg[0], frozen_pg[1], n) if frozen_pg is not None else None
+    e, current, update = eq.solve_circuit(u, seg.g_c, v, seg, guesses[0], counts[0],
+                                          (seg_c.g_c, seg_c) if seg_c is not None else None)
     solves = [e]
     q = [seg.c_A * vk for vk in v]
     kappa = eq.curvature(q, r, seg)
@@ -503,45 +532,39 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
     # k_i = (X_i - known_i)/(gamma h); the second stage is the new state (stiffly accurate).
     h = dt / substeps
     hg = _GAMMA * h
+    kappas = []
     w = (1 - _GAMMA) / _GAMMA
     for j in range(substeps):
-        v1, r1, e, upd1 = _stage(v, r, u, seg, hg, guesses[1 + 2 * j] or e, counts[1 + 2 * j])
+        v1, r1, e, upd1 = _stage(v, r, u, seg, hg, guesses[1 + 2 * j] or e, counts[1 + 2 * j], seg_c)
         v2k = [v[k] + w * (v1[k] - v[k]) for k in range(n)]
         r2k = [r[k] + w * (r1[k] - r[k]) for k in range(n)]
         solves.append(e)
-        v, r, e, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2 + 2 * j] or e, counts[2 + 2 * j])
+        v, r, e, upd2 = _stage(v2k, r2k, u, seg, hg, guesses[2 + 2 * j] or e, counts[2 + 2 * j], seg_c)
         solves.append(e)
-        kappa2, y_qs1 = _beam(v, r, seg, laser_at_tip)
+        kappa2, y_qs1 = _beam(v, r, seg, laser_at_tip, kappa_fixed[j] if kappa_fixed is not None else None)
+        kappas.append(kappa2)
         m = _modes_sdirk(m, y_qs, y_qs1, h, seg.omega_1, seg.zeta)
         y_qs = y_qs1
         update = ca.fmax(update, ca.fmax(upd1, upd2))
 
     diagnostics = [update, eq.max_segment_angle(kappa2, seg)]
     carry_next = ca.vertcat(*v, *r, *m, *e, u, *y_qs)
-    return carry_next, outputs, diagnostics, kappa, q, solves
+    return carry_next, outputs, diagnostics, kappa, q, solves, kappas
 
 
 @lru_cache(maxsize=None)
-def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: bool = False,
+def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: JitMode = "auto",
                    substeps: int = 1) -> ca.Function:
     carry = ca.SX.sym("carry", _carry_size(n))
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(PARAM_NAMES))
     g = ca.SX.sym("g", 5)
     dt = ca.SX.sym("dt")
-    carry_next, outputs, diagnostics, kappa, q, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
+    carry_next, outputs, diagnostics, kappa, q, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
                                                                       substeps=substeps)
     y = outputs + diagnostics + (q + kappa if segments else [])
-    return ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
-                       ["carry", "u", "p", "g", "dt"], ["carry_next", "y"], _jit_options(jit))
-
-
-def _jit_options(jit: bool) -> dict:
-    """CasADi options compiling a function with the system C compiler (IEEE-safe flags)."""
-    if not jit:
-        return {}
-    return {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
-            "jit_options": {"flags": ["-O2"], "verbose": False}}
+    return compiled(ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
+                                ["carry", "u", "p", "g", "dt"], ["carry_next", "y"]), jit)
 
 
 @lru_cache(maxsize=None)
@@ -556,7 +579,7 @@ def _initial_carry(n: int, laser_at_tip: bool) -> ca.Function:
                        ["x0", "p", "g"], ["carry"])
 
 
-def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: bool,
+def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at_tip: bool, jit: JitMode,
                substeps: int = 1) -> ca.Function:
     step = _step_function(n, iterations, segments, laser_at_tip, jit, substeps)
     nx = 2 * n + 8
@@ -572,7 +595,7 @@ def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at
 
 
 def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, rows: tuple, laser_at_tip: bool,
-                           jit: bool, substeps: int = 1) -> ca.Function:
+                           jit: JitMode, substeps: int = 1) -> ca.Function:
     nc = _carry_size(n)
     nw = len(PARAM_NAMES) if wrt == "p" else 5
     carry = ca.SX.sym("carry", nc)
@@ -584,13 +607,21 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
     w = p if wrt == "p" else g
 
     # Primal step with its full Newton iterations ...
-    carry_next, outputs, _, _, _, e_star = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
-                                                             substeps=substeps)
+    carry_next, outputs, _, _, _, e_star, k_star = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
+                                                                     substeps=substeps)
     # ... and its tangent through single Newton steps from the converged node voltages,
     # which are constants of the tangent (see _step_expressions).
     e_syms = [ca.SX.sym(f"e{i}", n) for i in range(len(e_star))]
-    t_next, t_out, _, _, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
-                                                  e_fixed=[[es[k] for k in range(n)] for es in e_syms], substeps=substeps)
+    # The Newton Jacobian of those steps from copies of p and g that the tangent holds
+    # constant: it multiplies the zero residual, so dropping its derivative changes
+    # nothing but skips differentiating the ladder factorisation in every direction.
+    p_c, g_c = ca.SX.sym("p_c", p.numel()), ca.SX.sym("g_c", 5)
+    # The beam depends on p only through the curvatures: linearise it about the primal ones.
+    k_syms = [ca.SX.sym(f"k{i}", n) for i in range(len(k_star))] if wrt == "p" else []
+    t_next, t_out, _, _, _, _, _ = _step_expressions(
+        carry, u, p, g, dt, n, iterations, laser_at_tip, e_fixed=[[es[k] for k in range(n)] for es in e_syms],
+        substeps=substeps, frozen_pg=(p_c, g_c),
+        kappa_fixed=[[ks[k] for k in range(n)] for ks in k_syms] if k_syms else None)
     both = ca.vertcat(t_next, *[t_out[i] for i in rows])
     seed = S
     if wrt == "p":
@@ -604,11 +635,13 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
             for i in circuit_rows:
                 seed[i, j] = 0
     d_both = ca.jtimes(both, ca.vertcat(carry, w), ca.vertcat(seed, ca.SX.eye(nw)))
-    tangent = ca.Function("ipmc_tangent", [carry, S, u, p, g, dt, *e_syms], [d_both[:nc, :], d_both[nc:, :]])
-    S_next, dy = tangent(carry, S, u, p, g, dt, *[ca.vertcat(*e) for e in e_star])
+    tangent = ca.Function("ipmc_tangent", [carry, S, u, p, g, dt, p_c, g_c, *e_syms, *k_syms],
+                          [d_both[:nc, :], d_both[nc:, :]])
+    S_next, dy = tangent(carry, S, u, p, g, dt, p, g, *[ca.vertcat(*e) for e in e_star],
+                         *[ca.vertcat(*k) for k in (k_star if k_syms else [])])
     y = ca.vertcat(*[outputs[i] for i in rows])
-    sens_step = ca.Function("ipmc_sens_step", [ca.vertcat(carry, ca.vec(S)), u, p, g, dt],
-                            [ca.vertcat(carry_next, ca.vec(S_next)), ca.vertcat(y, ca.vec(dy.T))], _jit_options(jit))
+    sens_step = compiled(ca.Function("ipmc_sens_step", [ca.vertcat(carry, ca.vec(S)), u, p, g, dt],
+                                     [ca.vertcat(carry_next, ca.vec(S_next)), ca.vertcat(y, ca.vec(dy.T))]), jit)
     x0s = ca.SX.sym("x0", 2 * n + 8)
     c0 = _initial_carry(n, laser_at_tip)(x0s, p, g)
     init = ca.Function("ipmc_sens_init", [x0s, p, g], [ca.vertcat(c0, ca.vec(ca.jacobian(c0, w)))])
