@@ -1,0 +1,181 @@
+"""ipmc_opt.compile: compiled functions, the on-disk cache and the VM fallback.
+
+Every test uses its own cache folder (IPMC_CACHE_DIR), so results never depend
+on what an earlier run left in the user's cache. The graph under test is the
+real model step (n = 6, small enough to compile in about a second).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import ipmc_opt
+from ipmc_opt import compile as cmp
+from ipmc_opt import model as mdl
+
+pytestmark = pytest.mark.skipif(cmp.find_compiler() is None, reason="needs a C compiler")
+
+
+def _raw_step(n: int = 6, segments: bool = False) -> ca.Function:
+    """The model step as a plain VM function (not through the compile cache)."""
+    return mdl._step_function.__wrapped__(n, 2, segments, False, False, 1)
+
+
+def _args(n: int = 6, u: float = 1.5):
+    rng = np.random.default_rng(3)
+    carry = np.zeros(3 * n + 13)
+    carry[:n] = 0.2 * rng.standard_normal(n)
+    return [carry, u, ipmc_opt.Parameters.reference().vector(), ipmc_opt.Geometry.reference().vector(), 1e-3]
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("IPMC_CACHE_DIR", str(folder))
+    monkeypatch.delenv("IPMC_JIT", raising=False)
+    cmp._loaded.clear()
+    cmp._reported.clear()
+    yield folder
+    cmp._loaded.clear()
+    cmp._reported.clear()
+
+
+def test_compiled_equals_vm_to_rounding_and_keeps_derivatives(cache):
+    vm = _raw_step(6, segments=True)
+    fast = cmp.compiled(vm)
+    assert cmp.last_compile_stats()["route"] == "compiled"
+    assert fast.name_in() == vm.name_in() and fast.name_out() == vm.name_out()
+    for u in (-2.5, 0.0, 1.5, 3.0):
+        for a, b in zip(vm(*_args(6, u)), fast(*_args(6, u))):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.all(np.isfinite(b))
+            np.testing.assert_allclose(b, a, rtol=1e-14, atol=1e-300)
+    # Derivatives still come from the graph: forward mode through the compiled function.
+    x = ca.MX.sym("carry", vm.size1_in(0))
+    args = _args(6)
+    jv = ca.Function("jv", [x], [ca.jacobian(vm(x, *args[1:])[0], x)])(args[0])
+    jf = ca.Function("jf", [x], [ca.jacobian(fast(x, *args[1:])[0], x)])(args[0])
+    np.testing.assert_allclose(np.asarray(jf), np.asarray(jv), rtol=1e-13, atol=1e-300)
+
+
+def test_model_default_is_compiled_and_matches_vm(cache):
+    t = np.arange(400) * 1e-3
+    V = 2.0 * np.sign(np.sin(2 * np.pi * 5 * t))
+    fast = ipmc_opt.IPMCModel(n_segments=6)
+    assert fast.jit == "auto"
+    slow = ipmc_opt.IPMCModel(n_segments=6, jit=False)
+    a, b = fast.simulate(t, V), slow.simulate(t, V)
+    for k in ("current", "displacement", "blocked_force"):
+        np.testing.assert_allclose(getattr(a, k), getattr(b, k), rtol=1e-12, atol=1e-12 * np.ptp(getattr(b, k)))
+    sf = fast.sensitivity_function(t.size, "p", ("current", "displacement"), laser_at_tip=True)
+    sv = slow.sensitivity_function(t.size, "p", ("current", "displacement"), laser_at_tip=True)
+    x0 = np.zeros(fast.n_states)
+    p, g = ipmc_opt.Parameters.reference().vector(), ipmc_opt.Geometry.reference().vector()
+    for a, b in zip(sf(V[None, :], p, g, 1e-3, x0), sv(V[None, :], p, g, 1e-3, x0)):
+        a, b = np.asarray(a), np.asarray(b)
+        scale = np.max(np.abs(b), axis=1, keepdims=True) + 1e-300
+        assert np.max(np.abs(a - b) / scale) < 1e-11
+    assert any(cache.glob("ipmc_sens_step-*.casadi")) and any(cache.glob("ipmc_step-*.casadi"))
+
+
+def test_cache_hit_is_at_least_10x_faster_than_a_compile(cache):
+    vm = _raw_step(6)
+    t0 = time.perf_counter()
+    cmp.compiled(vm)
+    t_compile = time.perf_counter() - t0
+    assert cmp.last_compile_stats()["route"] == "compiled"
+    cmp._loaded.clear()  # forget the in-process copy: the next call must load from disk
+    t0 = time.perf_counter()
+    hit = cmp.compiled(vm)
+    t_hit = time.perf_counter() - t0
+    assert cmp.last_compile_stats()["route"] == "disk"
+    np.testing.assert_array_equal(np.asarray(hit(*_args())[1]), np.asarray(vm(*_args())[1]))
+    assert t_compile >= 10 * t_hit, f"compile {t_compile:.3f} s, cache hit {t_hit:.3f} s"
+
+
+def test_second_process_loads_from_the_cache(cache):
+    code = textwrap.dedent("""
+        import ipmc_opt.model as m
+        from ipmc_opt.compile import compiled, last_compile_stats
+        compiled(m._step_function.__wrapped__(6, 2, False, False, False, 1))
+        print(last_compile_stats()["route"])
+    """)
+    env = dict(os.environ, IPMC_CACHE_DIR=str(cache))
+    routes = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+              for _ in range(2)]
+    assert routes == [["compiled"], ["disk"]]
+
+
+def test_corrupt_cache_entry_is_rebuilt(cache):
+    vm = _raw_step(6)
+    cmp.compiled(vm)
+    entry = Path(cmp.last_compile_stats()["path"])
+    data = entry.read_bytes()
+    entry.write_bytes(data[: len(data) // 2])  # a truncated entry, e.g. a full disk
+    cmp._loaded.clear()
+    again = cmp.compiled(vm)
+    assert cmp.last_compile_stats()["route"] == "compiled"
+    np.testing.assert_array_equal(np.asarray(again(*_args())[0]), np.asarray(vm(*_args())[0]))
+    cmp._loaded.clear()
+    cmp.compiled(vm)
+    assert cmp.last_compile_stats()["route"] == "disk"
+
+
+def test_no_compiler_falls_back_with_one_stderr_line(tmp_path):
+    """Hide the compiler (empty PATH, CC unset): the model runs in the VM and says so once."""
+    code = textwrap.dedent("""
+        import numpy as np, ipmc_opt
+        m = ipmc_opt.IPMCModel(n_segments=6)
+        t = np.arange(200) * 1e-3
+        r = m.simulate(t, np.ones_like(t))
+        m.sensitivity_function(200, "p", ("current",))
+        print(float(r.current[-1]))
+    """)
+    env = {k: v for k, v in os.environ.items() if k not in ("CC", "IPMC_JIT")}
+    env.update(PATH=str(tmp_path / "empty"), IPMC_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "no C compiler" in lines[0] and "virtual machine" in lines[0], proc.stderr
+    ref = ipmc_opt.IPMCModel(n_segments=6, jit=False).simulate(np.arange(200) * 1e-3, np.ones(200))
+    assert float(proc.stdout) == pytest.approx(float(ref.current[-1]), rel=1e-14)
+
+
+def test_failed_compile_and_unwritable_cache_fall_back(cache, tmp_path, monkeypatch, capsys):
+    vm = _raw_step(6)
+    # A "compiler" that always fails.
+    bad = tmp_path / "badcc"
+    bad.write_text("#!/bin/sh\necho 'badcc: refusing to compile' >&2\nexit 1\n")
+    bad.chmod(0o755)
+    monkeypatch.setenv("CC", str(bad))
+    out = cmp.compiled(vm)
+    assert out is vm and cmp.last_compile_stats()["route"] == "vm"
+    err = capsys.readouterr().err
+    assert "compiling ipmc_step" in err and "virtual machine" in err
+    # A cache folder that cannot be created (its parent is a file).
+    monkeypatch.delenv("CC")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("IPMC_CACHE_DIR", str(blocker / "cache"))
+    out = cmp.compiled(vm)
+    assert out is vm and cmp.last_compile_stats()["route"] == "vm"
+    assert "cannot write the compile cache" in capsys.readouterr().err
+
+
+def test_jit_false_and_env_switch_keep_the_vm(cache, monkeypatch):
+    vm = _raw_step(6)
+    assert cmp.compiled(vm, jit=False) is vm
+    monkeypatch.setenv("IPMC_JIT", "0")
+    assert cmp.compiled(vm) is vm
+    assert not cache.exists()
+    with pytest.raises(ipmc_opt.InputError, match="jit"):
+        ipmc_opt.IPMCModel(jit="yes")
