@@ -189,7 +189,10 @@ def _jit_build(fn: ca.Function, cc: str, workdir: str) -> ca.Function:
     opts = {"jit": True, "compiler": "shell", "jit_serialize": "link", "jit_temp_suffix": True, "jit_cleanup": True,
             "jit_name": fn.name(),  # CasADi puts it in the "directory" below
             "jit_options": {"compiler": cc, "linker": cc, "flags": list(COMPILE_FLAGS), "verbose": False,
-                            "directory": workdir + os.sep, "cleanup": False}}
+                            "directory": workdir + os.sep, "cleanup": False},
+            # Derivative functions would otherwise inherit the JIT and compile (uncached)
+            # graphs many times larger in every process that differentiates.
+            "der_options": {"jit": False}}
     sym = fn.sx_in() if fn.is_a("SXFunction") else fn.mx_in()
     return ca.Function(fn.name(), sym, fn.call(sym), fn.name_in(), fn.name_out(), opts)
 
