@@ -50,6 +50,8 @@ def register(subparsers) -> None:
     p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
                    help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
     p.add_argument("--quiet", action="store_true", help="do not print the result table")
+    p.add_argument("--verbose", action="store_true",
+                   help="also print where the solver time went (graph build, simulation, Jacobian, linear algebra)")
     p.set_defaults(func=identify_main)
 
     v = subparsers.add_parser(
@@ -173,11 +175,16 @@ def identify_main(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise InputError(f"--fix {name}={value:g}: {exc}") from None
     experiments = _read_all(args.data)
+    from .residuals import reset_timings, timings
+
+    reset_timings()
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
                          n_jobs=args.jobs, max_iterations=args.max_iterations, n_segments=args.n_segments,
                          progress=args.multistart > 1 and sys.stderr.isatty())
     est.fit(experiments)
     result = est.result_
+    if getattr(args, "verbose", False):
+        _print_time_split(timings(), float(result.solver.get("seconds", float("nan"))))
     result.to_json(args.out)
     if args.plot:
         plot_fit(experiments, est.predict(experiments), args.plot, title=f"ipmc identify: {result.solver['status']}")
@@ -189,6 +196,15 @@ def identify_main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     return 0
+
+
+def _print_time_split(t: dict, total: float) -> None:
+    """The ``--verbose`` report: solver wall time by phase (this process; workers not counted)."""
+    rest = total - t["build_s"] - t["simulation_s"] - t["jacobian_s"]
+    print(f"time split of the {total:.2f} s solver time: build/load graphs {t['build_s']:.2f} s, "
+          f"simulation {t['simulation_s']:.2f} s ({t['simulations']} calls), "
+          f"Jacobian {t['jacobian_s']:.2f} s ({t['jacobians']} calls), "
+          f"linear algebra and the rest {rest:.2f} s")
 
 
 def validate_main(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ are inputs, never constants in the graph.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping, Sequence
@@ -34,6 +35,8 @@ __all__ = [
     "InternalCoordinates",
     "ResidualProblem",
     "nrmse",
+    "reset_timings",
+    "timings",
 ]
 
 #: Measured channel -> row of the simulator output (``ipmc_opt.OUTPUTS``).
@@ -183,6 +186,38 @@ def _model(n_segments: int, substeps: int = 1) -> ipmc_opt.IPMCModel:
 
 #: Measured channel -> name in ``ipmc_opt.OUTPUTS``.
 _OUTPUT_NAME = {c: ipmc_opt.OUTPUTS[r] for c, r in CHANNEL_ROWS.items()}
+#: Outputs of every sensitivity graph built for a fit (all fittable channels).
+_SENS_OUTPUTS = tuple(_OUTPUT_NAME[c] for c in CHANNEL_ROWS)
+
+#: Time spent since `reset_timings` [s] and call counts, for ``ipmc identify --verbose``.
+_TIMINGS = {"build_s": 0.0, "simulation_s": 0.0, "jacobian_s": 0.0, "simulations": 0, "jacobians": 0}
+
+
+def reset_timings() -> None:
+    """Zero the evaluation timers read by `timings`."""
+    for k in _TIMINGS:
+        _TIMINGS[k] = type(_TIMINGS[k])(0)
+
+
+def timings() -> dict[str, float]:
+    """Wall time spent building graphs, simulating and in Jacobians since `reset_timings`.
+
+    Returns
+    -------
+    dict
+        ``build_s`` (building or loading the residual and Jacobian graphs,
+        compiling on a cache miss), ``simulation_s`` and ``jacobian_s`` [s]
+        (evaluations), and the call counts ``simulations``, ``jacobians``.
+    """
+    return dict(_TIMINGS)
+
+
+def _timed_graph(factory, key: tuple):
+    """``factory(*key)``, counting the time of a first (uncached) build as build time."""
+    t0 = time.perf_counter()
+    fn = factory(*key)
+    _TIMINGS["build_s"] += time.perf_counter() - t0
+    return fn
 
 
 def _inputs(n_samples: int, n_free: int, n_channels: int) -> list:
@@ -253,17 +288,22 @@ def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     nw = len(PARAM_NAMES)
     z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
-    sens = model.sensitivity_function(n_samples, "p", tuple(_OUTPUT_NAME[c] for c in channels), laser_at_tip=laser_at_tip)
+    # Always the sensitivities of every fittable channel: one compiled step per (segments,
+    # sub-steps, laser) serves all experiments, whatever they measured (the extra rows cost
+    # little next to building and compiling one more graph).
+    sens = model.sensitivity_function(n_samples, "p", _SENS_OUTPUTS, laser_at_tip=laser_at_tip)
     y, dy = sens(u, p, g, dt, ca.DM.zeros(model.n_states))
+    rows = [_SENS_OUTPUTS.index(_OUTPUT_NAME[c]) for c in channels]
     chain = ca.vertcat(*[p[i] if log_mask[k] else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
-    y_sel = ca.vertcat(*[y[i, :].T for i in range(len(channels))])
+    y_sel = ca.vertcat(*[y[i, :].T for i in rows])
     blocks = []
-    for i in range(len(channels)):
+    for i in rows:
         d = dy[i * nw:(i + 1) * nw, :].T  # N x 13
         blocks.append(ca.horzcat(*[d[:, j] for j in free_idx]) if free_idx else ca.MX(n_samples, 0))
     J = ca.vertcat(*blocks)
     if free_idx:
-        J = ca.diag(w) @ J @ ca.diag(chain)
+        # Row and column scaling elementwise (no m x m diagonal matrix).
+        J = ca.repmat(w, 1, len(free_idx)) * J * ca.repmat(chain.T, J.size1(), 1)
     return ca.Function("ipmc_fit_jacobian", args, [w * (y_sel - y_data), J], _IN_NAMES, ["r", "J"])
 
 
@@ -423,19 +463,28 @@ class ResidualProblem:
         """Stacked weighted residual at internal point ``z`` (model simulation only)."""
         p_fixed = self.params.vector()
         z = np.asarray(z, dtype=float)
-        out = [np.asarray(residual_function(*self._key(b))(*self._args(b, z, p_fixed))[0]).ravel() for b in self.blocks]
+        fns = [_timed_graph(residual_function, self._key(b)) for b in self.blocks]
+        t0 = time.perf_counter()
+        out = [np.asarray(f(*self._args(b, z, p_fixed))[0]).ravel() for f, b in zip(fns, self.blocks)]
+        _TIMINGS["simulation_s"] += time.perf_counter() - t0
+        _TIMINGS["simulations"] += 1
         return np.concatenate(out)
 
     def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked weighted residual and its exact Jacobian w.r.t. the internal coordinates."""
         p_fixed = self.params.vector()
         z = np.asarray(z, dtype=float)
+        fns = [_timed_graph(jacobian_function, self._key(b)) for b in self.blocks]
+        t0 = time.perf_counter()
         rs, Js = [], []
-        for b in self.blocks:
-            r, J = jacobian_function(*self._key(b))(*self._args(b, z, p_fixed))
+        for f, b in zip(fns, self.blocks):
+            r, J = f(*self._args(b, z, p_fixed))
             rs.append(np.asarray(r).ravel())
             Js.append(np.asarray(ca.densify(J)))
-        return np.concatenate(rs), np.vstack(Js)
+        out = np.concatenate(rs), np.vstack(Js)
+        _TIMINGS["jacobian_s"] += time.perf_counter() - t0
+        _TIMINGS["jacobians"] += 1
+        return out
 
     __call__ = residual_and_jacobian
 

@@ -43,11 +43,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Literal, Union
+from typing import Callable, Iterable, Literal, Union
 
 import casadi as ca
 
-__all__ = ["compiled", "cache_dir", "find_compiler", "JitMode", "COMPILE_FLAGS", "check_jit", "last_compile_stats"]
+__all__ = ["compiled", "compiled_recipe", "cache_dir", "find_compiler", "JitMode", "COMPILE_FLAGS", "check_jit",
+           "last_compile_stats"]
 
 #: Accepted values of every ``jit`` argument.
 JitMode = Union[bool, Literal["auto"]]
@@ -61,6 +62,10 @@ _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}
 #: Reasons already reported on stderr (one line per reason and process).
 _reported: set[str] = set()
+#: Functions found by recipe in this process, by recipe key.
+_by_recipe: dict[str, ca.Function] = {}
+#: SHA-256 of source files named in recipes (read once per process).
+_file_hashes: dict[str, str] = {}
 #: Timing of the most recent `compiled` call (for benchmarks and tests).
 _stats: dict[str, float | str] = {}
 
@@ -223,7 +228,7 @@ def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
     t0 = time.perf_counter()
     _stats.clear()
     _stats.update(route="vm", codegen_s=0.0, compile_s=0.0, load_s=0.0, path="")
-    if jit is False or os.environ.get("IPMC_JIT", "").strip().lower() in ("0", "false", "no", "off"):
+    if _disabled(jit):
         return fn
     name = fn.name()
     try:
@@ -289,3 +294,87 @@ def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
     with _lock:
         _loaded[key] = fast
     return fast
+
+
+def _disabled(jit: JitMode) -> bool:
+    return jit is False or os.environ.get("IPMC_JIT", "").strip().lower() in ("0", "false", "no", "off")
+
+
+def compiled_recipe(recipe: Iterable[object], build: Callable[[], ca.Function], jit: JitMode = "auto",
+                    sources: Iterable[str | os.PathLike] = ()) -> ca.Function:
+    """`compiled` for a graph named by how it is built, skipping the build on a cache hit.
+
+    Building a large SX graph in Python (and generating its C code, which
+    `compiled` hashes) takes about a second per graph, which a process that
+    finds the library in the cache should not pay. ``recipe`` (the builder's
+    arguments) together with the SHA-256 of the ``sources`` files that build
+    the graph, the CasADi version, compiler and flags names an alias file in
+    the cache that points at the entry `compiled` wrote; when both exist the
+    function is loaded without calling ``build``. Editing any source file
+    changes the key, so a stale graph is never loaded.
+
+    Parameters
+    ----------
+    recipe : iterable
+        Values whose ``repr`` identifies the graph (name and builder arguments).
+    build : callable
+        Returns the VM function; called only on a cache miss.
+    jit : {"auto", True, False}, optional
+        As in `compiled`; False calls ``build`` and returns its result.
+    sources : iterable of path-like, optional
+        Python files whose contents determine the graph.
+
+    Returns
+    -------
+    casadi.Function
+        The compiled function (or the VM one on any fallback).
+    """
+    jit = check_jit(jit)
+    if _disabled(jit):
+        _stats.clear()
+        _stats.update(route="vm", codegen_s=0.0, compile_s=0.0, load_s=0.0, path="")
+        return build()
+    parts = [repr(tuple(recipe)), ca.__version__, " ".join(COMPILE_FLAGS), str(find_compiler()), platform.machine(),
+             sys.platform]
+    for src in sources:
+        src = str(src)
+        if src not in _file_hashes:
+            try:
+                _file_hashes[src] = hashlib.sha256(Path(src).read_bytes()).hexdigest()
+            except OSError:
+                _file_hashes[src] = "unreadable"
+        parts.append(_file_hashes[src])
+    rkey = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+    with _lock:
+        hit = _by_recipe.get(rkey)
+    if hit is not None:
+        _stats.update(route="memory", codegen_s=0.0, compile_s=0.0, load_s=0.0, path="")
+        return hit
+    alias = cache_dir() / f"recipe-{rkey}.txt"
+    t0 = time.perf_counter()
+    try:
+        target = alias.read_text(encoding="utf-8").strip()
+    except OSError:
+        target = ""
+    if target and "/" not in target and "\\" not in target:
+        fn = _read_entry(alias.parent / target)
+        if fn is not None:
+            _stats.update(route="disk", codegen_s=0.0, compile_s=0.0, load_s=time.perf_counter() - t0,
+                          path=str(alias.parent / target))
+            with _lock:
+                _by_recipe[rkey] = fn
+            return fn
+    out = compiled(build(), jit)
+    stats = dict(_stats)
+    if stats.get("path"):
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=".recipe-", dir=alias.parent)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(Path(str(stats["path"])).name + "\n")
+            os.replace(tmp, alias)
+        except OSError:
+            pass  # without the alias the next process rebuilds the graph, then hits the entry
+    if stats.get("route") != "vm":
+        with _lock:
+            _by_recipe[rkey] = out
+    return out

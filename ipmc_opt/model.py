@@ -18,13 +18,14 @@ import math
 import warnings
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Mapping, Sequence
 
 import casadi as ca
 import numpy as np
 
 from . import equations as eq
-from .compile import JitMode, check_jit, compiled
+from .compile import JitMode, check_jit, compiled_recipe
 from .linear import LinearModel, linearize as _linearize
 from .statics import SteadyState, steady_state as _steady_state
 from .errors import InputError, check_positive
@@ -552,19 +553,26 @@ def _step_expressions(carry, u, p, g, dt, n: int, iterations: int, laser_at_tip:
     return carry_next, outputs, diagnostics, kappa, q, solves, kappas
 
 
+#: Files whose contents determine the step graphs (part of their compile-cache key).
+_GRAPH_SOURCES = tuple(str(Path(__file__).with_name(f)) for f in ("model.py", "equations.py", "parameters.py"))
+
+
 @lru_cache(maxsize=None)
 def _step_function(n: int, iterations: int, segments: bool, laser_at_tip: bool = False, jit: JitMode = "auto",
                    substeps: int = 1) -> ca.Function:
-    carry = ca.SX.sym("carry", _carry_size(n))
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", len(PARAM_NAMES))
-    g = ca.SX.sym("g", 5)
-    dt = ca.SX.sym("dt")
-    carry_next, outputs, diagnostics, kappa, q, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations, laser_at_tip,
-                                                                      substeps=substeps)
-    y = outputs + diagnostics + (q + kappa if segments else [])
-    return compiled(ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
-                                ["carry", "u", "p", "g", "dt"], ["carry_next", "y"]), jit)
+    def build() -> ca.Function:
+        carry = ca.SX.sym("carry", _carry_size(n))
+        u = ca.SX.sym("u")
+        p = ca.SX.sym("p", len(PARAM_NAMES))
+        g = ca.SX.sym("g", 5)
+        dt = ca.SX.sym("dt")
+        carry_next, outputs, diagnostics, kappa, q, _, _ = _step_expressions(carry, u, p, g, dt, n, iterations,
+                                                                             laser_at_tip, substeps=substeps)
+        y = outputs + diagnostics + (q + kappa if segments else [])
+        return ca.Function("ipmc_step", [carry, u, p, g, dt], [carry_next, ca.vertcat(*y)],
+                           ["carry", "u", "p", "g", "dt"], ["carry_next", "y"])
+
+    return compiled_recipe(("ipmc_step", n, iterations, segments, laser_at_tip, substeps), build, jit, _GRAPH_SOURCES)
 
 
 @lru_cache(maxsize=None)
@@ -583,19 +591,26 @@ def _simulator(n: int, iterations: int, n_samples: int, segments: bool, laser_at
                substeps: int = 1) -> ca.Function:
     step = _step_function(n, iterations, segments, laser_at_tip, jit, substeps)
     nx = 2 * n + 8
-    # CasADi's default base (10): base 100 evaluates no faster and takes ~10x longer to build.
-    acc = step.mapaccum("ipmc_record", n_samples)
     u = ca.MX.sym("u", 1, n_samples)
     p = ca.MX.sym("p", len(PARAM_NAMES))
     g = ca.MX.sym("g", 5)
     dt = ca.MX.sym("dt")
     x0 = ca.MX.sym("x0", nx)
-    X, Y = acc(_initial_carry(n, laser_at_tip)(x0, p, g), u, p, g, dt)
-    return ca.Function("ipmc_sim", [u, p, g, dt, x0], [Y, X[:nx, -1]], ["u", "p", "g", "dt", "x0"], ["y", "x_final"])
+    X, Y = _blocked_record(step, n_samples, _initial_carry(n, laser_at_tip)(x0, p, g), u, p, g, dt)
+    return ca.Function("ipmc_sim", [u, p, g, dt, x0], [Y, X[:nx]], ["u", "p", "g", "dt", "x0"], ["y", "x_final"])
 
 
-def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, rows: tuple, laser_at_tip: bool,
-                           jit: JitMode, substeps: int = 1) -> ca.Function:
+@lru_cache(maxsize=None)
+def _sensitivity_step(n: int, iterations: int, wrt: str, rows: tuple, laser_at_tip: bool, jit: JitMode,
+                      substeps: int = 1) -> ca.Function:
+    """``(carry ++ vec(S), u, p, g, dt) -> (carry_next ++ vec(S_next), y_rows ++ vec(dy_rows^T))``."""
+    return compiled_recipe(("ipmc_sens_step", n, iterations, wrt, rows, laser_at_tip, substeps),
+                           lambda: _build_sensitivity_step(n, iterations, wrt, rows, laser_at_tip, substeps), jit,
+                           _GRAPH_SOURCES)
+
+
+def _build_sensitivity_step(n: int, iterations: int, wrt: str, rows: tuple, laser_at_tip: bool,
+                            substeps: int) -> ca.Function:
     nc = _carry_size(n)
     nw = len(PARAM_NAMES) if wrt == "p" else 5
     carry = ca.SX.sym("carry", nc)
@@ -640,8 +655,16 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
     S_next, dy = tangent(carry, S, u, p, g, dt, p, g, *[ca.vertcat(*e) for e in e_star],
                          *[ca.vertcat(*k) for k in (k_star if k_syms else [])])
     y = ca.vertcat(*[outputs[i] for i in rows])
-    sens_step = compiled(ca.Function("ipmc_sens_step", [ca.vertcat(carry, ca.vec(S)), u, p, g, dt],
-                                     [ca.vertcat(carry_next, ca.vec(S_next)), ca.vertcat(y, ca.vec(dy.T))]), jit)
+    return ca.Function("ipmc_sens_step", [ca.vertcat(carry, ca.vec(S)), u, p, g, dt],
+                       [ca.vertcat(carry_next, ca.vec(S_next)), ca.vertcat(y, ca.vec(dy.T))])
+
+
+def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, rows: tuple, laser_at_tip: bool,
+                           jit: JitMode, substeps: int = 1) -> ca.Function:
+    sens_step = _sensitivity_step(n, iterations, wrt, rows, laser_at_tip, jit, substeps)
+    p = ca.SX.sym("p", len(PARAM_NAMES))
+    g = ca.SX.sym("g", 5)
+    w = p if wrt == "p" else g
     x0s = ca.SX.sym("x0", 2 * n + 8)
     c0 = _initial_carry(n, laser_at_tip)(x0s, p, g)
     init = ca.Function("ipmc_sens_init", [x0s, p, g], [ca.vertcat(c0, ca.vec(ca.jacobian(c0, w)))])
@@ -651,7 +674,7 @@ def _sensitivity_simulator(n: int, iterations: int, n_samples: int, wrt: str, ro
     gM = ca.MX.sym("g", 5)
     dtM = ca.MX.sym("dt")
     x0M = ca.MX.sym("x0", 2 * n + 8)
-    Y = _blocked_record(sens_step, n_samples, init(x0M, pM, gM), uM, pM, gM, dtM)
+    _, Y = _blocked_record(sens_step, n_samples, init(x0M, pM, gM), uM, pM, gM, dtM)
     n_out = len(rows)
     return ca.Function("ipmc_sensitivity", [uM, pM, gM, dtM, x0M], [Y[:n_out, :], Y[n_out:, :]],
                        ["u", "p", "g", "dt", "x0"], ["y", "dy"])
@@ -662,22 +685,36 @@ _BLOCK = 64
 
 
 def _blocked_record(step: ca.Function, n_samples: int, carry0, u, p, g, dt):
-    """Outputs of ``step`` repeated over the record, keeping only block-end carries.
+    """Outputs of ``step`` repeated over the record, and the last carry.
 
     ``mapaccum`` stacks the carried vector of every step; for the sensitivity
     pass that vector holds the whole state-sensitivity matrix, so the record
-    is cut into blocks of `_BLOCK` steps and only block ends are stacked. The
-    input is padded with its last value to whole blocks; padded outputs are
-    dropped.
+    is cut into blocks of `_BLOCK` steps and only block ends are stacked. A
+    two-level loop also builds in a few milliseconds where one ``mapaccum``
+    over the record takes about 0.1 ms per sample to build (2 s for 20 000
+    samples) and evaluates no faster. The samples after the last whole block
+    run in a short ``mapaccum`` of their own, so the last carry is exact.
+
+    Returns
+    -------
+    (carry_final, Y)
+        MX expressions: the carry after ``n_samples`` steps and the outputs
+        ``[rows x n_samples]``.
     """
-    blocks = -(-n_samples // _BLOCK)
-    pad = blocks * _BLOCK - n_samples
-    inner = step.mapaccum("ipmc_block", _BLOCK)
-    c = ca.MX.sym("c", step.size1_in(0))
-    ub = ca.MX.sym("ub", 1, _BLOCK)
-    ps, gs, dts = ca.MX.sym("p", step.size1_in(2)), ca.MX.sym("g", 5), ca.MX.sym("dt")
-    X, Yb = inner(c, ub, ps, gs, dts)
-    block = ca.Function("ipmc_block_end", [c, ub, ps, gs, dts], [X[:, -1], Yb])
-    u_pad = ca.horzcat(u, ca.repmat(u[:, -1], 1, pad)) if pad else u
-    _, Y = block.mapaccum("ipmc_blocks", blocks)(carry0, u_pad, p, g, dt)
-    return Y[:, :n_samples]
+    blocks, rest = divmod(n_samples, _BLOCK)
+    parts, carry = [], carry0
+    if blocks:
+        inner = step.mapaccum("ipmc_block", _BLOCK)
+        c = ca.MX.sym("c", step.size1_in(0))
+        ub = ca.MX.sym("ub", 1, _BLOCK)
+        ps, gs, dts = ca.MX.sym("p", step.size1_in(2)), ca.MX.sym("g", 5), ca.MX.sym("dt")
+        X, Yb = inner(c, ub, ps, gs, dts)
+        block = ca.Function("ipmc_block_end", [c, ub, ps, gs, dts], [X[:, -1], Yb])
+        Xb, Y = block.mapaccum("ipmc_blocks", blocks)(carry, u[:, :blocks * _BLOCK], p, g, dt)
+        parts.append(Y)
+        carry = Xb[:, -1]
+    if rest:
+        Xr, Yr = step.mapaccum("ipmc_rest", rest)(carry, u[:, blocks * _BLOCK:], p, g, dt)
+        parts.append(Yr)
+        carry = Xr[:, -1]
+    return carry, ca.horzcat(*parts)

@@ -42,11 +42,17 @@ def cache(tmp_path, monkeypatch):
     folder = tmp_path / "cache"
     monkeypatch.setenv("IPMC_CACHE_DIR", str(folder))
     monkeypatch.delenv("IPMC_JIT", raising=False)
-    cmp._loaded.clear()
-    cmp._reported.clear()
+    _forget()
     yield folder
-    cmp._loaded.clear()
-    cmp._reported.clear()
+    _forget()
+
+
+def _forget() -> None:
+    """Drop every in-process copy, so each test sees only its own cache folder."""
+    for memo in (cmp._loaded, cmp._reported, cmp._by_recipe):
+        memo.clear()
+    mdl._step_function.cache_clear()
+    mdl._sensitivity_step.cache_clear()
 
 
 def test_compiled_equals_vm_to_rounding_and_keeps_derivatives(cache):
@@ -169,6 +175,24 @@ def test_failed_compile_and_unwritable_cache_fall_back(cache, tmp_path, monkeypa
     out = cmp.compiled(vm)
     assert out is vm and cmp.last_compile_stats()["route"] == "vm"
     assert "cannot write the compile cache" in capsys.readouterr().err
+
+
+def test_recipe_hit_skips_the_graph_build(cache):
+    calls = []
+
+    def build():
+        calls.append(1)
+        return _raw_step(6)
+
+    first = cmp.compiled_recipe(("test-step", 6), build, "auto", [mdl.__file__])
+    assert cmp.last_compile_stats()["route"] == "compiled" and len(calls) == 1
+    _forget()
+    again = cmp.compiled_recipe(("test-step", 6), build, "auto", [mdl.__file__])
+    assert cmp.last_compile_stats()["route"] == "disk" and len(calls) == 1
+    np.testing.assert_array_equal(np.asarray(again(*_args())[0]), np.asarray(first(*_args())[0]))
+    # Another recipe (or an edited source file) is another key: built again.
+    cmp.compiled_recipe(("test-step", 6, "other"), build, "auto", [mdl.__file__])
+    assert len(calls) == 2
 
 
 def test_jit_false_and_env_switch_keep_the_vm(cache, monkeypatch):
