@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError, check_positive
 from .fileio import csv_table_text, read_waveform_csv, write_text_atomic
 from .geometry import Geometry
-from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
+
+if TYPE_CHECKING:  # the model (CasADi) is imported by the handler, not by ``ipmc --help``
+    from .model import SimulationResult
 
 WAVEFORMS = ("step", "sine", "square", "csv")
 #: Above this a real strip electrolyses and dries out (ipmc-model.md).
@@ -143,6 +146,8 @@ def run(args: argparse.Namespace) -> int:
                          "(use --allow-high-voltage to simulate it anyway)")
     geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
     params = _parameters(args)
+    from .model import IPMCModel
+
     model = IPMCModel(geometry, n_segments=args.n_segments)
     result = model.simulate(t, v, params)
     write_simulation_csv(args.out, result, geometry)

@@ -55,7 +55,10 @@ JitMode = Union[bool, Literal["auto"]]
 
 #: Compiler flags. No -ffast-math or FMA contraction, so the compiled function rounds
 #: exactly as CasADi's virtual machine does (the tests compare the two to rounding).
-COMPILE_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+#: -O1: measured on the n = 10, 4-sub-step sensitivity step (60 000 instructions of
+#: straight-line code), -O2 compiles 4.5x longer (72 s against 16 s on the loaded
+#: 2-core machine) for 5 % faster evaluation; -O0 evaluates 2.3x slower.
+COMPILE_FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
 
 _lock = threading.Lock()
 #: Libraries loaded in this process, by cache key.
