@@ -1,6 +1,6 @@
 """``ipmc design``: optimise the micromanipulator or the micropump from a specification.
 
-``ipmc design manipulator|pump [--spec FILE] --out RESULT.json [--plot FIG.png] [--no-derivative-free]``
+``ipmc design manipulator|pump [--spec FILE] --out RESULT.json [--plot FIG.png] [--compare-derivative-free]``
 
 The result JSON holds ``objective {name, value, unit, sense}``, ``variables``,
 ``constraints`` (list of {name, value, bound, active, multiplier, ...}),
@@ -29,8 +29,10 @@ def register(subparsers) -> None:
                    "(design/specs/manipulator.toml or pump.toml)")
     p.add_argument("--out", metavar="RESULT.json", required=True, help="result file (JSON)")
     p.add_argument("--plot", metavar="FIG.png", help="figure of the optimum (range/workspace or flow curves)")
-    p.add_argument("--no-derivative-free", action="store_true",
-                   help="skip the differential-evolution comparison (it takes ~100x longer)")
+    p.add_argument("--compare-derivative-free", action="store_true",
+                   help="also solve the problem by differential evolution for comparison (about 100x more model "
+                        "evaluations, a minute or more; progress on stderr)")
+    p.add_argument("--no-derivative-free", action="store_true", help=argparse.SUPPRESS)  # the old default; now a no-op
     p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search (default 0)")
     p.set_defaults(func=run)
 
@@ -41,7 +43,18 @@ def run(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise FileNotFoundError(f"--out {args.out}: folder {out.parent} does not exist")
     spec = load_spec(args.device, args.spec)
-    result, device = design(spec, derivative_free=not args.no_derivative_free, seed=args.seed)
+    if args.no_derivative_free:
+        print("ipmc design: --no-derivative-free is the default now and will be removed; "
+              "use --compare-derivative-free to run the comparison", file=sys.stderr)
+    import importlib
+
+    _opt = importlib.import_module(".optimize", __package__)  # the module (design.optimize is the function)
+
+    _opt.PROGRESS["derivative_free"] = bool(args.compare_derivative_free)
+    try:
+        result, device = design(spec, derivative_free=bool(args.compare_derivative_free), seed=args.seed)
+    finally:
+        _opt.PROGRESS["derivative_free"] = False
     data = result.to_dict()
     data["device"] = args.device
     data["spec"] = {"sources": spec.sources, "values": spec.to_dict()}
@@ -69,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def design(spec, *, derivative_free: bool = True, seed: int = 0):
+def design(spec, *, derivative_free: bool = False, seed: int = 0):
     """Optimise the device of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
@@ -525,8 +526,14 @@ def verify_design(problem: DesignProblem, x: np.ndarray, objective: float) -> Ve
 # ---------------------------------------------------------------------------------
 # Derivative-free solve
 # ---------------------------------------------------------------------------------
+#: Whether `solve_derivative_free` reports progress on stderr when not told (``ipmc design
+#: --compare-derivative-free`` switches it on around the device's optimize call).
+PROGRESS = {"derivative_free": False}
+
+
 def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int = 15, maxiter: int = 1000,
-                          tol: float = 1e-6, polish: bool = True, vectorized: bool = True) -> DerivativeFreeResult:
+                          tol: float = 1e-6, polish: bool = True, vectorized: bool = True,
+                          progress: bool | None = None) -> DerivativeFreeResult:
     """Solve ``problem`` with `scipy.optimize.differential_evolution` (no exact derivatives).
 
     Same Function, same scaling; constraints as a ``NonlinearConstraint``
@@ -534,7 +541,9 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
     differences). ``evaluations`` counts distinct model evaluations (each
     yields the objective and every constraint), polish included. With
     ``vectorized`` a whole population is evaluated in one mapped call of the
-    Function (DE then updates the population generation-wise).
+    Function (DE then updates the population generation-wise). ``progress``
+    prints the generation, evaluations and time on stderr about once a second
+    (default: ``PROGRESS["derivative_free"]``).
     """
     from scipy.optimize import NonlinearConstraint, differential_evolution
 
@@ -579,11 +588,27 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
         return c if np.ndim(Z) > 1 else c[:, 0]
 
     t0 = time.perf_counter()
+    show = PROGRESS["derivative_free"] if progress is None else bool(progress)
+    generation, shown = [0], [t0]
+
+    def report(xk, convergence=None):
+        # A minute or more with nothing printed looks like a hang; one line per second does not.
+        generation[0] += 1
+        now = time.perf_counter()
+        if now - shown[0] >= 1.0:
+            shown[0] = now
+            print(f"derivative-free comparison: generation {generation[0]}/{maxiter}, {count[0]} model evaluations, "
+                  f"{now - t0:.0f} s", file=sys.stderr, flush=True)
+
     res = differential_evolution(objective, bounds=[(0.0, 1.0)] * nv,
                                  constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=seed,
                                  popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol",
-                                 vectorized=vectorized, updating="deferred" if vectorized else "immediate")
+                                 vectorized=vectorized, updating="deferred" if vectorized else "immediate",
+                                 callback=report if show else None)
     seconds = time.perf_counter() - t0
+    if show:
+        print(f"derivative-free comparison: done after {generation[0]} generations, {count[0]} model evaluations, "
+              f"{seconds:.1f} s", file=sys.stderr, flush=True)
     z = np.clip(res.x, 0, 1)
     xv = problem.to_x(z)
     objv, gv = problem.evaluate(xv)

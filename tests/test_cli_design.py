@@ -17,8 +17,8 @@ def _run(argv, capsys):
 
 def test_design_manipulator_writes_result_and_plot(tmp_path, capsys):
     out, fig = tmp_path / "r.json", tmp_path / "f.png"
-    rc, stdout, err = _run(["design", "manipulator", "--out", str(out), "--plot", str(fig), "--no-derivative-free"],
-                           capsys)
+    # Gradient-based only by default: no derivative-free comparison unless asked for.
+    rc, stdout, err = _run(["design", "manipulator", "--out", str(out), "--plot", str(fig)], capsys)
     assert rc == 0, err
     d = json.loads(out.read_text())
     assert d["feasible"] is True and d["device"] == "manipulator"
@@ -58,10 +58,22 @@ def test_infeasible_spec_exits_1_naming_conflicts(tmp_path, capsys):
     spec = tmp_path / "hard.toml"
     spec.write_text('[requirements]\nresolution = "0.5 um"\n')
     out = tmp_path / "r.json"
+    # The old flag (now the default) still works, with a notice.
     rc, stdout, err = _run(["design", "manipulator", "--spec", str(spec), "--out", str(out),
                             "--no-derivative-free"], capsys)
+    assert "--no-derivative-free is the default now" in err
     assert rc == 1
     assert "infeasible" in err and "resolution" in err
     d = json.loads(out.read_text())
     assert d["feasible"] is False and "resolution" in d["conflicting"]
     assert "INFEASIBLE" in stdout
+
+
+def test_derivative_free_comparison_reports_progress(capsys):
+    from design import micromanipulator as mm
+    from design.optimize import solve_derivative_free
+
+    res = solve_derivative_free(mm.Micromanipulator().design_problem(), maxiter=4, polish=False, progress=True)
+    err = capsys.readouterr().err
+    assert res.evaluations > 0
+    assert f"derivative-free comparison: done after" in err and f"{res.evaluations} model evaluations" in err
