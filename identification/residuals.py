@@ -17,7 +17,9 @@ are inputs, never constants in the graph.
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping, Sequence
@@ -347,6 +349,9 @@ class ResidualProblem:
         Noise standard deviation per channel name (SI), overriding the
         estimate from the data: one mapping ``{channel: sigma}`` for every
         experiment, or one mapping per experiment (None entries: estimate).
+    threads : int, optional
+        Experiments evaluated side by side (default: the number of cores;
+        1 evaluates them one after the other). Same results either way.
 
     Attributes
     ----------
@@ -363,6 +368,7 @@ class ResidualProblem:
     free_names: Sequence[str]
     n_segments: int = 10
     sigma: Mapping | None = None
+    threads: int | None = None
     coordinates: InternalCoordinates = field(init=False)
     blocks: list = field(init=False)
     n_data: int = field(init=False)
@@ -370,6 +376,8 @@ class ResidualProblem:
     def __post_init__(self) -> None:
         if not isinstance(self.params, Parameters):
             raise InputError(f"params must be an ipmc_opt.Parameters; got {type(self.params).__name__}")
+        if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
+            raise InputError(f"threads = {self.threads!r} must be an integer >= 1 (or None: one per core)")
         unknown = [n for n in self.free_names if n not in PARAM_NAMES]
         if unknown:
             raise InputError(f"unknown parameter {', '.join(map(repr, unknown))} in free names; known: {', '.join(PARAM_NAMES)}")
@@ -465,7 +473,7 @@ class ResidualProblem:
         z = np.asarray(z, dtype=float)
         fns = [_timed_graph(residual_function, self._key(b)) for b in self.blocks]
         t0 = time.perf_counter()
-        out = [np.asarray(f(*self._args(b, z, p_fixed))[0]).ravel() for f, b in zip(fns, self.blocks)]
+        out = [np.asarray(r[0]).ravel() for r in self._map(fns, z, p_fixed)]
         _TIMINGS["simulation_s"] += time.perf_counter() - t0
         _TIMINGS["simulations"] += 1
         return np.concatenate(out)
@@ -477,8 +485,7 @@ class ResidualProblem:
         fns = [_timed_graph(jacobian_function, self._key(b)) for b in self.blocks]
         t0 = time.perf_counter()
         rs, Js = [], []
-        for f, b in zip(fns, self.blocks):
-            r, J = f(*self._args(b, z, p_fixed))
+        for r, J in self._map(fns, z, p_fixed):
             rs.append(np.asarray(r).ravel())
             Js.append(np.asarray(ca.densify(J)))
         out = np.concatenate(rs), np.vstack(Js)
@@ -487,6 +494,23 @@ class ResidualProblem:
         return out
 
     __call__ = residual_and_jacobian
+
+    def _map(self, fns: list, z: np.ndarray, p_fixed: np.ndarray) -> list:
+        """``fns[i]`` evaluated on experiment i, the experiments side by side in threads.
+
+        CasADi releases the GIL while a Function evaluates (measured: a Python
+        thread keeps running during a call), and the experiments are
+        independent, so on k cores up to k of them run at once; each call has
+        its own work memory, so the results equal the serial ones bit for bit
+        (tested). ``threads`` (default: the number of cores, at most the
+        number of experiments; 1 = serial) sets the pool size.
+        """
+        calls = [(f, self._args(b, z, p_fixed)) for f, b in zip(fns, self.blocks)]
+        workers = min(len(calls), self.threads if self.threads is not None else (os.cpu_count() or 1))
+        if workers <= 1:
+            return [f(*a) for f, a in calls]
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ipmc-residual") as pool:
+            return list(pool.map(lambda fa: fa[0](*fa[1]), calls))
 
     def predictions(self, z: np.ndarray) -> list[dict[str, np.ndarray]]:
         """Model output per experiment and measured channel at internal point ``z`` [SI]."""
