@@ -32,6 +32,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import equations as eq
+from ipmc_opt.compile import compiled
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import as_parameter_vector
@@ -343,9 +344,10 @@ def _dynamic_step(n: int, iterations: int) -> ca.Function:
     x_next, y = step(x, u, p, g, dt)
     k_b = eq.unpack(p, g, n).stiffness_force
     y_free = y[OUTPUTS.index("blocked_force")] / k_b
-    return ca.Function("strip_dynamic_step", [x, u, p, g, dt],
-                       [x_next, y_free, y[OUTPUTS.index("tip_y")], y[OUTPUTS.index("current")]],
-                       ["x", "u", "p", "g", "dt"], ["x_next", "y_free", "tip_y", "current"])
+    # Compiled and cached like the model's own step (ipmc_opt.compile); still differentiable.
+    return compiled(ca.Function("strip_dynamic_step", [x, u, p, g, dt],
+                                [x_next, y_free, y[OUTPUTS.index("tip_y")], y[OUTPUTS.index("current")]],
+                                ["x", "u", "p", "g", "dt"], ["x_next", "y_free", "tip_y", "current"]))
 
 
 def smooth_positive(x, width):

@@ -205,6 +205,12 @@ def _jit_build(fn: ca.Function, cc: str, workdir: str) -> ca.Function:
     return ca.Function(fn.name(), sym, fn.call(sym), fn.name_in(), fn.name_out(), opts)
 
 
+#: Below this many instructions ``jit="auto"`` keeps the virtual machine: a compile costs
+#: about a second, and small graphs (an LTI plant and its controller) already evaluate in
+#: microseconds there.
+MIN_INSTRUCTIONS = 2000
+
+
 def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
     """Return ``fn`` backed by a compiled, cached shared library.
 
@@ -217,7 +223,9 @@ def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
         ``"auto"`` (default) and True compile when a C compiler is found and
         fall back to ``fn`` with one line on stderr otherwise; False returns
         ``fn`` unchanged (CasADi's virtual machine). ``IPMC_JIT=0`` in the
-        environment makes every call behave as False.
+        environment makes every call behave as False. With ``"auto"``, SX
+        functions of fewer than `MIN_INSTRUCTIONS` instructions stay in the
+        virtual machine (True compiles them too).
 
     Returns
     -------
@@ -232,6 +240,8 @@ def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
     _stats.clear()
     _stats.update(route="vm", codegen_s=0.0, compile_s=0.0, load_s=0.0, path="")
     if _disabled(jit):
+        return fn
+    if jit == "auto" and fn.is_a("SXFunction") and fn.n_instructions() < MIN_INSTRUCTIONS:
         return fn
     name = fn.name()
     try:

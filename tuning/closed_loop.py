@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt import InputError
+from ipmc_opt.compile import compiled
 
 from .controllers import Controller
 from .plants import PlantModel, check_reference
@@ -65,7 +66,9 @@ def _build(pm: PlantModel, ctrl: Controller, n: int):
     if pm.input_limit is not None:
         ua = ca.fmin(ca.fmax(u, -pm.input_limit), pm.input_limit)
     xp_next = pm.step(xp, ua + w[2], th)
-    f = ca.Function("cl_step", [X, w, rho, th], [ca.vertcat(xp_next, xc_next), ca.vertcat(y, u)])
+    # Compiled (cached per structure) when it is large enough to pay, e.g. an IPMC plant;
+    # its derivatives (the algorithmic gradient) still come from the graph.
+    f = compiled(ca.Function("cl_step", [X, w, rho, th], [ca.vertcat(xp_next, xc_next), ca.vertcat(y, u)]))
     acc = f.mapaccum("cl_record", n)
     Wm = ca.MX.sym("W", 3, n)
     rm = ca.MX.sym("rho", nrho)
