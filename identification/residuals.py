@@ -517,7 +517,8 @@ class ResidualProblem:
         p_fixed = self.params.vector()
         out = []
         for b in self.blocks:
-            y = np.asarray(residual_function(*self._key(b))(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
+            f = _timed_graph(residual_function, self._key(b))
+            y = np.asarray(f(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
             N = b.n_samples
             out.append({c: y[i * N:(i + 1) * N] for i, c in enumerate(b.channels)})
         return out
