@@ -1,6 +1,6 @@
 """``ipmc design``: design one of the six devices from a specification.
 
-``ipmc design DEVICE [--spec FILE] --out DESIGN.json [--plot FIG.png] [--no-derivative-free] [--strips N]``
+``ipmc design DEVICE [--spec FILE] --out DESIGN.json [--plot FIG.png] [--compare-derivative-free] [--strips N]``
 
 DEVICE is one of stepper, finger, pump, gripper, manipulator, surgical; each
 has a shipped default specification with units (design/spec_files/DEVICE.toml)
@@ -37,8 +37,10 @@ def register(subparsers) -> None:
                    "(design/spec_files/DEVICE.toml)")
     p.add_argument("--out", metavar="RESULT.json", required=True, help="result file (JSON)")
     p.add_argument("--plot", metavar="FIG.png", help="figure of the optimum (range/workspace or flow curves)")
-    p.add_argument("--no-derivative-free", action="store_true",
-                   help="skip the differential-evolution comparison (it takes ~100x longer)")
+    p.add_argument("--compare-derivative-free", action="store_true",
+                   help="also solve the problem by differential evolution for comparison (about 100x more model "
+                        "evaluations, a minute or more; progress on stderr)")
+    p.add_argument("--no-derivative-free", action="store_true", help=argparse.SUPPRESS)  # the old default; now a no-op
     p.add_argument("--seed", type=int, default=0, help="seed of the derivative-free search and the yield draws (default 0)")
     p.add_argument("--strips", type=int, default=None, metavar="N",
                    help="stepper: number of strips n_a (default: the spec's mechanism.n_strips)")
@@ -85,8 +87,19 @@ def run(args: argparse.Namespace) -> int:
         nominal = nominal_parameters(args.yield_source)
         print(f"ipmc design: designing for the median strip of {args.yield_source} "
               f"({', '.join(f'{k} = {v:.4g}' for k, v in nominal.items())}; others: reference strip)")
-    record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free, seed=args.seed,
-                                   strips=args.strips, params=nominal)
+    if args.no_derivative_free:
+        print("ipmc design: --no-derivative-free is the default now and will be removed; "
+              "use --compare-derivative-free to run the comparison", file=sys.stderr)
+    import importlib
+
+    _opt = importlib.import_module(".optimize", __package__)  # the module (design.optimize is the function)
+
+    _opt.PROGRESS["derivative_free"] = bool(args.compare_derivative_free)
+    try:
+        record, native = design_device(args.device, spec, derivative_free=bool(args.compare_derivative_free),
+                                       seed=args.seed, strips=args.strips, params=nominal)
+    finally:
+        _opt.PROGRESS["derivative_free"] = False
     status, message, study = 0, "", None
     if args.device in ("manipulator", "pump"):
         result, device = native
@@ -136,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def design(spec, *, derivative_free: bool = True, seed: int = 0, params=None):
+def design(spec, *, derivative_free: bool = False, seed: int = 0, params=None):
     """Optimise the manipulator or pump of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the

@@ -44,6 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing result file")
     p.add_argument("--jobs", type=_positive_int, default=None, metavar="N", help="deprecated: use --workers")
     p.add_argument("--quiet", action="store_true", help="do not print the result table")
+    p.add_argument("--verbose", action="store_true",
+                   help="also print where the solver time went (graph build, simulation, Jacobian, linear algebra)")
     from ipmc_opt import parallel
 
     parallel.add_arguments(p)  # where the --multistart starts run (a LocalCluster by default)
@@ -189,11 +191,16 @@ def identify_main(args: argparse.Namespace) -> int:
     free, fixed, sigma, base = fit_settings(args)
     runner = _multistart_runner(args)
     experiments = _read_all(args.data)
+    from .residuals import reset_timings, timings
+
+    reset_timings()
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
                          max_iterations=args.max_iterations, n_segments=args.n_segments,
                          progress=args.multistart > 1 and not args.quiet, scheduler=runner.scheduler, workers=runner.workers)
     est.fit(experiments)
     result = est.result_
+    if getattr(args, "verbose", False):
+        _print_time_split(timings(), float(result.solver.get("seconds", float("nan"))))
     # strict JSON: a NaN anywhere in the result is a NumericalError (exit 1), never a written token
     plan.write_json(args.out, result.to_dict())
     if args.plot:
@@ -226,6 +233,15 @@ def _multistart_runner(args: argparse.Namespace):
         if args.jobs == 1 and args.scheduler is None:
             args.scheduler = "none"
     return parallel.runner_from_args(args, "ipmc identify")
+
+
+def _print_time_split(t: dict, total: float) -> None:
+    """The ``--verbose`` report: solver wall time by phase (this process; workers not counted)."""
+    rest = total - t["build_s"] - t["simulation_s"] - t["jacobian_s"]
+    print(f"time split of the {total:.2f} s solver time: build/load graphs {t['build_s']:.2f} s, "
+          f"simulation {t['simulation_s']:.2f} s ({t['simulations']} calls), "
+          f"Jacobian {t['jacobian_s']:.2f} s ({t['jacobians']} calls), "
+          f"linear algebra and the rest {rest:.2f} s")
 
 
 def validate_main(args: argparse.Namespace) -> int:

@@ -17,6 +17,9 @@ are inputs, never constants in the graph.
 
 from __future__ import annotations
 
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Mapping, Sequence
@@ -34,6 +37,8 @@ __all__ = [
     "InternalCoordinates",
     "ResidualProblem",
     "nrmse",
+    "reset_timings",
+    "timings",
 ]
 
 #: Measured channel -> row of the simulator output (``ipmc_opt.OUTPUTS``).
@@ -183,6 +188,38 @@ def _model(n_segments: int, substeps: int = 1) -> ipmc_opt.IPMCModel:
 
 #: Measured channel -> name in ``ipmc_opt.OUTPUTS``.
 _OUTPUT_NAME = {c: ipmc_opt.OUTPUTS[r] for c, r in CHANNEL_ROWS.items()}
+#: Outputs of every sensitivity graph built for a fit (all fittable channels).
+_SENS_OUTPUTS = tuple(_OUTPUT_NAME[c] for c in CHANNEL_ROWS)
+
+#: Time spent since `reset_timings` [s] and call counts, for ``ipmc identify --verbose``.
+_TIMINGS = {"build_s": 0.0, "simulation_s": 0.0, "jacobian_s": 0.0, "simulations": 0, "jacobians": 0}
+
+
+def reset_timings() -> None:
+    """Zero the evaluation timers read by `timings`."""
+    for k in _TIMINGS:
+        _TIMINGS[k] = type(_TIMINGS[k])(0)
+
+
+def timings() -> dict[str, float]:
+    """Wall time spent building graphs, simulating and in Jacobians since `reset_timings`.
+
+    Returns
+    -------
+    dict
+        ``build_s`` (building or loading the residual and Jacobian graphs,
+        compiling on a cache miss), ``simulation_s`` and ``jacobian_s`` [s]
+        (evaluations), and the call counts ``simulations``, ``jacobians``.
+    """
+    return dict(_TIMINGS)
+
+
+def _timed_graph(factory, key: tuple):
+    """``factory(*key)``, counting the time of a first (uncached) build as build time."""
+    t0 = time.perf_counter()
+    fn = factory(*key)
+    _TIMINGS["build_s"] += time.perf_counter() - t0
+    return fn
 
 
 def _inputs(n_samples: int, n_free: int, n_channels: int) -> list:
@@ -253,17 +290,22 @@ def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     nw = len(PARAM_NAMES)
     z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
-    sens = model.sensitivity_function(n_samples, "p", tuple(_OUTPUT_NAME[c] for c in channels), laser_at_tip=laser_at_tip)
+    # Always the sensitivities of every fittable channel: one compiled step per (segments,
+    # sub-steps, laser) serves all experiments, whatever they measured (the extra rows cost
+    # little next to building and compiling one more graph).
+    sens = model.sensitivity_function(n_samples, "p", _SENS_OUTPUTS, laser_at_tip=laser_at_tip)
     y, dy = sens(u, p, g, dt, ca.DM.zeros(model.n_states))
+    rows = [_SENS_OUTPUTS.index(_OUTPUT_NAME[c]) for c in channels]
     chain = ca.vertcat(*[p[i] if log_mask[k] else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
-    y_sel = ca.vertcat(*[y[i, :].T for i in range(len(channels))])
+    y_sel = ca.vertcat(*[y[i, :].T for i in rows])
     blocks = []
-    for i in range(len(channels)):
+    for i in rows:
         d = dy[i * nw:(i + 1) * nw, :].T  # N x 13
         blocks.append(ca.horzcat(*[d[:, j] for j in free_idx]) if free_idx else ca.MX(n_samples, 0))
     J = ca.vertcat(*blocks)
     if free_idx:
-        J = ca.diag(w) @ J @ ca.diag(chain)
+        # Row and column scaling elementwise (no m x m diagonal matrix).
+        J = ca.repmat(w, 1, len(free_idx)) * J * ca.repmat(chain.T, J.size1(), 1)
     return ca.Function("ipmc_fit_jacobian", args, [w * (y_sel - y_data), J], _IN_NAMES, ["r", "J"])
 
 
@@ -307,6 +349,9 @@ class ResidualProblem:
         Noise standard deviation per channel name (SI), overriding the
         estimate from the data: one mapping ``{channel: sigma}`` for every
         experiment, or one mapping per experiment (None entries: estimate).
+    threads : int, optional
+        Experiments evaluated side by side (default: the number of cores;
+        1 evaluates them one after the other). Same results either way.
 
     Attributes
     ----------
@@ -323,6 +368,7 @@ class ResidualProblem:
     free_names: Sequence[str]
     n_segments: int = 10
     sigma: Mapping | None = None
+    threads: int | None = None
     coordinates: InternalCoordinates = field(init=False)
     blocks: list = field(init=False)
     n_data: int = field(init=False)
@@ -330,6 +376,8 @@ class ResidualProblem:
     def __post_init__(self) -> None:
         if not isinstance(self.params, Parameters):
             raise InputError(f"params must be an ipmc_opt.Parameters; got {type(self.params).__name__}")
+        if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
+            raise InputError(f"threads = {self.threads!r} must be an integer >= 1 (or None: one per core)")
         unknown = [n for n in self.free_names if n not in PARAM_NAMES]
         if unknown:
             raise InputError(f"unknown parameter {', '.join(map(repr, unknown))} in free names; known: {', '.join(PARAM_NAMES)}")
@@ -423,28 +471,54 @@ class ResidualProblem:
         """Stacked weighted residual at internal point ``z`` (model simulation only)."""
         p_fixed = self.params.vector()
         z = np.asarray(z, dtype=float)
-        out = [np.asarray(residual_function(*self._key(b))(*self._args(b, z, p_fixed))[0]).ravel() for b in self.blocks]
+        fns = [_timed_graph(residual_function, self._key(b)) for b in self.blocks]
+        t0 = time.perf_counter()
+        out = [np.asarray(r[0]).ravel() for r in self._map(fns, z, p_fixed)]
+        _TIMINGS["simulation_s"] += time.perf_counter() - t0
+        _TIMINGS["simulations"] += 1
         return np.concatenate(out)
 
     def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked weighted residual and its exact Jacobian w.r.t. the internal coordinates."""
         p_fixed = self.params.vector()
         z = np.asarray(z, dtype=float)
+        fns = [_timed_graph(jacobian_function, self._key(b)) for b in self.blocks]
+        t0 = time.perf_counter()
         rs, Js = [], []
-        for b in self.blocks:
-            r, J = jacobian_function(*self._key(b))(*self._args(b, z, p_fixed))
+        for r, J in self._map(fns, z, p_fixed):
             rs.append(np.asarray(r).ravel())
             Js.append(np.asarray(ca.densify(J)))
-        return np.concatenate(rs), np.vstack(Js)
+        out = np.concatenate(rs), np.vstack(Js)
+        _TIMINGS["jacobian_s"] += time.perf_counter() - t0
+        _TIMINGS["jacobians"] += 1
+        return out
 
     __call__ = residual_and_jacobian
+
+    def _map(self, fns: list, z: np.ndarray, p_fixed: np.ndarray) -> list:
+        """``fns[i]`` evaluated on experiment i, the experiments side by side in threads.
+
+        CasADi releases the GIL while a Function evaluates (measured: a Python
+        thread keeps running during a call), and the experiments are
+        independent, so on k cores up to k of them run at once; each call has
+        its own work memory, so the results equal the serial ones bit for bit
+        (tested). ``threads`` (default: the number of cores, at most the
+        number of experiments; 1 = serial) sets the pool size.
+        """
+        calls = [(f, self._args(b, z, p_fixed)) for f, b in zip(fns, self.blocks)]
+        workers = min(len(calls), self.threads if self.threads is not None else (os.cpu_count() or 1))
+        if workers <= 1:
+            return [f(*a) for f, a in calls]
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ipmc-residual") as pool:
+            return list(pool.map(lambda fa: fa[0](*fa[1]), calls))
 
     def predictions(self, z: np.ndarray) -> list[dict[str, np.ndarray]]:
         """Model output per experiment and measured channel at internal point ``z`` [SI]."""
         p_fixed = self.params.vector()
         out = []
         for b in self.blocks:
-            y = np.asarray(residual_function(*self._key(b))(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
+            f = _timed_graph(residual_function, self._key(b))
+            y = np.asarray(f(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
             N = b.n_samples
             out.append({c: y[i * N:(i + 1) * N] for i, c in enumerate(b.channels)})
         return out

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,9 +16,11 @@ from .errors import (LIMITS, MAX_DRIVE_VOLTAGE, MAX_SAMPLES, MAX_SEGMENTS, Input
                      check_integer, check_positive, check_range, check_real, check_sampling, parse_number)
 from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_waveform_csv, write_text_atomic
 from .geometry import Geometry
-from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
 from . import sensing_cli
+
+if TYPE_CHECKING:  # the model (CasADi) is imported by the handler, not by ``ipmc --help``
+    from .model import SimulationResult
 
 WAVEFORMS = ("step", "sine", "square", "csv", "sense")
 #: Above this a real strip electrolyses and dries out (ipmc-model.md).
@@ -172,6 +175,8 @@ def run(args: argparse.Namespace) -> int:
                          "(use --allow-high-voltage to simulate it anyway)")
     geometry = Geometry(args.length, args.width, args.thickness, args.laser_position, args.force_position)
     params = _parameters(args)
+    from .model import IPMCModel
+
     model = IPMCModel(geometry, n_segments=n_segments)
     result = model.simulate(t, v, params)
     check_finite_result("simulated response", {"current": result.current, "displacement": result.displacement,
