@@ -320,7 +320,7 @@ def _step_expressions(carry, u, d0, d1, p, g, sp, dt, n: int, iterations: int, m
 
 @lru_cache(maxsize=None)
 def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool, substeps: int = 1,
-                          sweeps: int = 2, jit: bool = False) -> ca.Function:
+                          sweeps: int = 2, jit: "bool | str" = False) -> ca.Function:
     """CasADi function of one sampling interval of the sensing model.
 
     ``(carry[4n + 5], u[3], p[13], g[5], sp[2], dt) -> (carry_next, y[6])`` with
@@ -342,14 +342,14 @@ def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool
         SDIRK2 steps per sampling interval.
     sweeps : int
         Fixed-point sweeps for the emf in each stage.
-    jit : bool
-        Compile the step to machine code, as `IPMCModel` does with ``jit=True``.
+    jit : {"auto", True, False}
+        As for `ipmc_opt.compile.compiled` (the model passes its own ``jit``).
 
     Returns
     -------
     casadi.Function
     """
-    from .model import _jit_options
+    from .compile import compiled
 
     if mode not in LOAD_KINDS:
         raise InputError(f"load kind {mode!r}; choose one of {', '.join(LOAD_KINDS)}")
@@ -361,8 +361,9 @@ def sensing_step_function(n: int, iterations: int, mode: str, open_circuit: bool
     dt = ca.SX.sym("dt")
     nxt, y = _step_expressions(carry, u[0], u[1], u[2], p, g, sp, dt, n, iterations, mode, open_circuit,
                                substeps, sweeps)
-    return ca.Function("ipmc_sense_step", [carry, u, p, g, sp, dt], [nxt, ca.vertcat(*y)],
-                       ["carry", "u", "p", "g", "sp", "dt"], ["carry_next", "y"], _jit_options(jit))
+    step = ca.Function("ipmc_sense_step", [carry, u, p, g, sp, dt], [nxt, ca.vertcat(*y)],
+                       ["carry", "u", "p", "g", "sp", "dt"], ["carry_next", "y"])
+    return compiled(step, jit)
 
 
 @lru_cache(maxsize=None)
@@ -398,7 +399,7 @@ def _initial_carry(n: int, mode: str, open_circuit: bool) -> ca.Function:
 
 @lru_cache(maxsize=None)
 def sensing_simulator(n: int, iterations: int, n_samples: int, mode: str, open_circuit: bool, substeps: int = 1,
-                      sweeps: int = 2, jit: bool = False) -> ca.Function:
+                      sweeps: int = 2, jit: "bool | str" = False) -> ca.Function:
     """CasADi function of a whole sensing record.
 
     ``(U[3 x N], p[13], g[5], sp[2], dt) -> y[6 x N]``, rows of ``U`` and ``y``

@@ -171,13 +171,13 @@ def test_path_claimed_by_a_concurrent_run_is_not_overwritten(tmp_path, capsys, m
     import ipmc_opt.cli
 
     out = tmp_path / "r.csv"
-    real = ipmc_opt.cli.IPMCModel.simulate
+    real = ipmc_opt.model.IPMCModel.simulate
 
     def simulate_while_another_run_finishes(self, *a, **k):
         out.write_text("the other run's result")
         return real(self, *a, **k)
 
-    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", simulate_while_another_run_finishes)
+    monkeypatch.setattr(ipmc_opt.model.IPMCModel, "simulate", simulate_while_another_run_finishes)
     status, _, err = run(SIM + ["--out", out, "--plot", tmp_path / "f.png"], capsys)
     assert status == 2 and "appeared while this command ran" in err, err
     assert out.read_text() == "the other run's result"
@@ -272,8 +272,8 @@ def _nan_simulation(self, t, voltage, params, *a, **k):
 def test_simulate_with_a_nan_response_exits_1_without_a_file(tmp_path, capsys, monkeypatch):
     import ipmc_opt.cli
 
-    _nan_simulation.real = ipmc_opt.cli.IPMCModel.simulate
-    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", _nan_simulation)
+    _nan_simulation.real = ipmc_opt.model.IPMCModel.simulate
+    monkeypatch.setattr(ipmc_opt.model.IPMCModel, "simulate", _nan_simulation)
     out = tmp_path / "r.csv"
     status, _, err = run(SIM + ["--out", out, "--plot", tmp_path / "f.png"], capsys)
     assert status == 1 and "numerical failure" in err and "displacement" in err and "nan" in err, err
@@ -330,7 +330,7 @@ def failing(monkeypatch):
         def raise_it(*a, **k):
             raise exc
 
-        monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", raise_it)
+        monkeypatch.setattr(ipmc_opt.model.IPMCModel, "simulate", raise_it)
 
     return install
 
@@ -357,7 +357,7 @@ def test_unexpected_exceptions_become_one_line(exc, status, needles, failing, tm
 def test_real_memory_error_reports_the_size(monkeypatch, tmp_path, capsys):
     import ipmc_opt.cli
 
-    monkeypatch.setattr(ipmc_opt.cli.IPMCModel, "simulate", lambda *a, **k: np.ones((10**7, 10**7)))
+    monkeypatch.setattr(ipmc_opt.model.IPMCModel, "simulate", lambda *a, **k: np.ones((10**7, 10**7)))
     code, _, err = run(SIM + ["--out", tmp_path / "r.csv"], capsys)
     assert code == 3 and "out of memory" in err and "TiB" in err, err
 
