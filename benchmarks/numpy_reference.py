@@ -1,6 +1,6 @@
 """An independent plain-numpy implementation of the strip equations (benchmark baseline).
 
-Written from ipmc-model.md without CasADi: node voltages by Newton on the
+Written from docs/model.md without CasADi: node voltages by Newton on the
 tridiagonal KCL system (scipy.linalg.solve_banded), capacitor, relaxation and
 first-mode states as an ODE right-hand side for ``scipy.integrate.solve_ivp``.
 Used by ``benchmarks/simulate.py`` as the baseline and by the tests as an

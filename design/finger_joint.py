@@ -1,4 +1,4 @@
-"""Robotic rotary finger joint driven by an IPMC strip (devices.md (b)).
+"""Robotic rotary finger joint driven by an IPMC strip (docs/devices.md (b)).
 
 Mechanism: the strip's contact point (its force position s_f, normally the
 tip) drives a lever of arm ``r_j`` about the finger joint through a pin in a
@@ -15,7 +15,7 @@ k_j, viscous damping c_j and a fingertip force F_tip normal to the finger:
 saturates as the strip curls, otherwise the small-deflection y_free. The
 large tip motion, the lever's sin/cos and the faradaic/electrode losses make
 the voltage-to-angle gain d(phi)/dV depend on the operating point, which is
-why the finger controller is gain scheduled (tuning.md).
+why the finger controller is gain scheduled (docs/tuning.md).
 
 The static equilibrium (phi'' = phi' = 0) is solved by Newton's method inside
 the CasADi graph, so d(phi)/dV and every design derivative are exact; the

@@ -1,4 +1,4 @@
-"""Cell microgripper: two opposed IPMC strips closing on an object (devices.md (d)).
+"""Cell microgripper: two opposed IPMC strips closing on an object (docs/devices.md (d)).
 
 Two identical strips face each other across an initial gap ``g_0`` between
 their tool tips (at the contact point s_f). An object of size ``s`` centred in

@@ -1,4 +1,4 @@
-"""Two-axis IPMC micromanipulator (devices.md e): gimbal, push-pull strips, design figures.
+"""Two-axis IPMC micromanipulator (docs/devices.md e): gimbal, push-pull strips, design figures.
 
 Mechanism (lumped, documented choices; all SI):
 

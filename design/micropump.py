@@ -1,4 +1,4 @@
-"""IPMC diaphragm micropump for drug delivery (devices.md c).
+"""IPMC diaphragm micropump for drug delivery (docs/devices.md c).
 
 Mechanism (lumped, documented choices; all SI):
 

@@ -1,4 +1,4 @@
-"""Bio-inspired compliant stepper motor: IPMC strips turning a ratchet wheel (devices.md (a)).
+"""Bio-inspired compliant stepper motor: IPMC strips turning a ratchet wheel (docs/devices.md (a)).
 
 Mechanism (a standard ratchet drive; the book's exact geometry is not
 available). A toothed wheel of radius R_w with N_t teeth (pitch P = 2 pi/N_t)

@@ -3,7 +3,7 @@
 Every device in `design` sees the strip through the same small interface:
 
 * the static force-displacement law at the contact point s_f
-  (ipmc-model.md section 4): the strip held at deflection ``y`` pushes with
+  (docs/model.md, "Beam, first mode and force"): the strip held at deflection ``y`` pushes with
   ``F = k_b (y_free - y)``, where ``y_free`` is its free (unloaded)
   deflection there and ``k_b = 3 E I / s_f^3`` its tip stiffness;
 * `StripActuator.static_function`, a CasADi Function ``(V, p, g) ->

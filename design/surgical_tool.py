@@ -1,4 +1,4 @@
-"""Force-compliant surgical cutting tool with integrated force sensing (devices.md (f)).
+"""Force-compliant surgical cutting tool with integrated force sensing (docs/devices.md (f)).
 
 The strip carries a blade at its contact point s_f; the tissue surface sits a
 ``gap`` in front of the blade at rest, so the blade depth is ``z = y - gap``

@@ -2,7 +2,7 @@
 
 The files are SYNTHETIC: simulated with the toolkit's own model from the
 documented generating parameter set `TRUE_VALUES` below (every value 15-25 %
-away from the reference strip of ipmc-model.md, so a fit that merely returns
+away from the reference strip of docs/model.md, so a fit that merely returns
 its start cannot pass), plus white Gaussian sensor noise:
 
 * current: 0.2 mA standard deviation (a current probe / shunt amplifier),

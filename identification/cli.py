@@ -1,7 +1,7 @@
 """``ipmc identify`` and ``ipmc validate``: identification from measured files.
 
 ``ipmc identify DATA... --out result.json`` fits one intensive parameter set to
-every file together and writes the result file of interfaces.md (atomically;
+every file together and writes the result file of docs/data-formats.md (atomically;
 an existing file only with ``--force``). Exit status 0 when the solver
 converged, 1 when it did not (the result file then says so in
 ``solver.status``), 2 for bad input (one-line message, no result file).

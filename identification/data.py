@@ -1,6 +1,6 @@
 """Measured-data layer: one experiment per file, read from CSV, HDF5 or MATLAB.
 
-The file format is the one of interfaces.md: leading ``# key: value`` comment
+The file format is the one of docs/data-formats.md: leading ``# key: value`` comment
 lines carry the metadata (strip geometry with unit-suffixed keys such as
 ``length_m`` or ``length_mm``, a free-text ``sample``), then one header row
 whose column names carry their unit after the last underscore (``time_s``,
@@ -403,7 +403,7 @@ def _parse_block(lines: list[str], first_line: int, source: str, header: list[st
 
 
 def read_csv(path: str | os.PathLike) -> Experiment:
-    """Read one experiment from a CSV file in the interfaces.md format.
+    """Read one experiment from a CSV file in the docs/data-formats.md format.
 
     The numbers are parsed block by block straight into one preallocated
     float array (column-major), so reading needs about the data's size in
@@ -527,7 +527,7 @@ def _columns_si(experiment: Experiment) -> dict[str, np.ndarray]:
 
 
 def write_csv(experiment: Experiment, path: str | os.PathLike, precision: int = 17) -> None:
-    """Write an experiment as CSV (interfaces.md format, SI units), atomically.
+    """Write an experiment as CSV (docs/data-formats.md format, SI units), atomically.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Results of an IPMC identification: table, result file (interfaces.md) and fit plots.
+"""Results of an IPMC identification: table, result file (docs/data-formats.md) and fit plots.
 
 `IdentificationResult.to_dict` produces exactly the structure of the
 ``ipmc identify`` result file::
@@ -119,7 +119,7 @@ class IdentificationResult(JSONResultMixin):
         return p.with_only_free([n for n, e in self.parameters.items() if e.free])
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``ipmc identify`` result-file structure of interfaces.md."""
+        """The ``ipmc identify`` result-file structure of docs/data-formats.md."""
         out = {
             "parameters": {n: e.to_dict() for n, e in self.parameters.items()},
             "fit": {f: {c: {k: float(v) for k, v in d.items()} for c, d in ch.items()} for f, ch in self.fit.items()},

@@ -1,6 +1,6 @@
 """``ipmc simulate``: drive the strip model with a waveform and write the response.
 
-Output: a CSV in the measured-data layout of interfaces.md (labelled
+Output: a CSV in the measured-data layout of docs/data-formats.md (labelled
 ``simulated``), so the result can be fed straight back to ``ipmc identify``.
 """
 
@@ -23,7 +23,7 @@ if TYPE_CHECKING:  # the model (CasADi) is imported by the handler, not by ``ipm
     from .model import SimulationResult
 
 WAVEFORMS = ("step", "sine", "square", "csv", "sense")
-#: Above this a real strip electrolyses and dries out (ipmc-model.md).
+#: Above this a real strip electrolyses and dries out (docs/model.md).
 SAFE_VOLTAGE = 3.0
 
 

@@ -1,4 +1,4 @@
-"""The IPMC equations of ipmc-model.md as CasADi expressions.
+"""The IPMC equations of docs/model.md as CasADi expressions.
 
 Everything here is element-level symbolic algebra (works on SX and MX alike):
 segment quantities, the ladder-network solve of the distributed circuit, the

@@ -1,6 +1,6 @@
 """File primitives shared by every writer in the toolkit: atomic writes and the CSV table.
 
-The CSV layout is the one of interfaces.md: ``# key: value`` comment lines,
+The CSV layout is the one of docs/data-formats.md: ``# key: value`` comment lines,
 one header row whose names carry their unit after the last underscore, then
 numbers. Readers live with the data layer (``identification.data``); writing
 is here so that the model's own ``ipmc simulate`` and the data layer produce
@@ -188,7 +188,7 @@ def one_line(value: Any) -> str:
 
 def csv_table_text(columns: Mapping[str, np.ndarray], metadata: Iterable[tuple[str, Any]] = (),
                    comments: Iterable[str] = (), precision: int = 17) -> str:
-    """CSV text in the interfaces.md layout.
+    """CSV text in the docs/data-formats.md layout.
 
     Parameters
     ----------

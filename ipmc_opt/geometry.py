@@ -55,7 +55,7 @@ class Geometry:
 
     @classmethod
     def reference(cls) -> "Geometry":
-        """The reference strip of ipmc-model.md: 30 mm x 5 mm x 0.2 mm."""
+        """The reference strip of docs/model.md: 30 mm x 5 mm x 0.2 mm."""
         return cls(length=30e-3, width=5e-3, thickness=0.2e-3)
 
     @property

@@ -1,7 +1,7 @@
 """Intensive IPMC parameters with names, SI units, bounds and free/fixed flags.
 
 One `Parameters` set describes the material; it serves strips of any size
-(see ipmc-model.md). Objects are immutable: `replace`, `with_free` and
+(see docs/model.md). Objects are immutable: `replace`, `with_free` and
 friends return new sets.
 """
 
@@ -137,7 +137,7 @@ class Parameters(Mapping):
     # ---- construction -------------------------------------------------------------
     @classmethod
     def reference(cls) -> "Parameters":
-        """The reference strip of ipmc-model.md section 6 (illustrative, not measured)."""
+        """The reference strip of docs/model.md, "Parameters" (illustrative, not measured)."""
         return cls()
 
     def replace(self, **values: float) -> "Parameters":

@@ -1,4 +1,4 @@
-"""The checks of ipmc-model.md section 5, against analytic results."""
+"""The checks of docs/model.md, "Checks", against analytic results."""
 
 from __future__ import annotations
 

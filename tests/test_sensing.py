@@ -1,7 +1,7 @@
 """The strip as a sensor: checks S1-S6 of the sensing specification, gradients and bad input.
 
 The numbered checks (S1 ... S6) are those of the team's sensing specification
-(ipmc-sensing.md, section 4), restated in each test's docstring.
+(the sensing checks S1-S6 of ipmc_opt/sensing.py), restated in each test's docstring.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""IFT: the known optimum of tuning.md, gradient identities, unbiasedness, safeguards, bad input."""
+"""IFT: the known optimum of docs/tuning.md, gradient identities, unbiasedness, safeguards, bad input."""
 
 import json
 

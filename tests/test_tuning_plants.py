@@ -17,7 +17,7 @@ def test_discrete_plant_closed_loop_matches_analytic_transfer_function():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
     r = np.ones(30)
     e = plant.run(r, PI(0.18, 0.02, 1.0))
-    # C G / (1 + C G) = 0.2 / (z - 0.8) for this PI: the reference model of tuning.md.
+    # C G / (1 + C G) = 0.2 / (z - 0.8) for this PI: the reference model of docs/tuning.md.
     assert np.allclose(e.y, _dlsim([0.2], [1.0, -0.8], r))
     assert plant.experiments == 1 and e.index == 1 and not e.saturated
 

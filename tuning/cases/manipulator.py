@@ -15,7 +15,7 @@ weight are fixed loop quantities over the design's small-signal angle gain
 G = d beta / dV (`ManipulatorAxes.angle_gain`), so every design starts from
 the same loop gain.
 
-Procedure (tuning.md, micromanipulator):
+Procedure (docs/tuning.md, micromanipulator):
 
 1. **DR**: the feedback part C_y (kp, ki, kd of `PID2DOF`) by classical IFT
    for disturbance rejection: r = 0, y_d = 0, the input disturbance in the
