@@ -4,7 +4,7 @@
 by a metadata key (``# sample: strip-17``; a file without the key is its own
 sample, named after its file stem), fits each group as one task
 (`ipmc_opt.parallel.Runner`), writes each sample's result file as soon as it
-finishes and at the end ``LOT/summary.json`` and ``LOT/summary.csv``:
+finishes and at the end ``LOT/summary.json`` and ``LOT/summary.csv``::
 
     {"samples": [{"sample", "status": "converged" | "not_converged" | "error",
                   "message", "outlier": bool, "outlier_reasons": [...],
