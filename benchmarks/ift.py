@@ -73,7 +73,7 @@ def cases():
     to_num = lambda th: np.array([th[0] + th[1], -th[0]])  # noqa: E731
     sol = optimize.least_squares(lambda th: res_e(to_num(th)), [0.18, 0.02], xtol=1e-14, ftol=1e-14)
     J_e = lambda th: 0.5 * float(np.sum(res_e(to_num(th)) ** 2)) / r.size  # noqa: E731
-    out.append(("noisy PI, noise 0.05", lambda: DiscretePlant([1.0], [1.0, -0.9], 1.0, 0.05), PI(0.1, 0.01, 1.0), r,
+    out.append(("noisy PI, noise 0.05", lambda: DiscretePlant([1.0], [1.0, -0.9], 1.0, 0.05), PI(0.1, 0.01, dt=1.0), r,
                 ([0.2], [1.0, -0.8]), J_e, J_e(sol.x), 30))
     return out
 

@@ -27,9 +27,9 @@ def test_q_helpers_keep_delays():
 
 
 def test_pi_transfer_function_hand_values():
-    num, den = PI(0.18, 0.02, 1.0).transfer_function()
+    num, den = PI(0.18, 0.02, dt=1.0).transfer_function()
     assert np.allclose(num, [0.2, -0.18]) and np.allclose(den, [1.0, -1.0])
-    num, den = PI(1.0, 2.0, 0.1).transfer_function()  # kp + ki dt / (1 - q^-1)
+    num, den = PI(1.0, 2.0, dt=0.1).transfer_function()  # kp + ki dt / (1 - q^-1)
     assert np.allclose(num, [1.2, -1.0]) and np.allclose(den, [1.0, -1.0])
 
 
@@ -41,8 +41,8 @@ def test_pid_transfer_function_hand_values():
     assert np.allclose(den, [1.0, -1.0 - a, a])
     # kd = 0 reduces to the PI (same frequency response).
     w = 2 * np.pi * FREQS
-    h1 = signal.freqz(*PID(1.0, 0.5, 0.0, 0.01).transfer_function(), worN=w)[1]
-    h2 = signal.freqz(*PI(1.0, 0.5, 0.01).transfer_function(), worN=w)[1]
+    h1 = signal.freqz(*PID(1.0, 0.5, 0.0, dt=0.01).transfer_function(), worN=w)[1]
+    h2 = signal.freqz(*PI(1.0, 0.5, dt=0.01).transfer_function(), worN=w)[1]
     assert np.allclose(h1, h2)
 
 
@@ -54,7 +54,7 @@ def test_pid2dof_hand_values_and_1dof_limit():
     same = PID2DOF(2.0, 1.0, 0.3, b=1.0, c=1.0, dt=0.1)
     t2 = same.transfer_functions()
     assert np.allclose(t2["C_r"][0], t2["C_y"][0])
-    assert np.allclose(t2["C_y"][0], PID(2.0, 1.0, 0.3, 0.1).transfer_function()[0])
+    assert np.allclose(t2["C_y"][0], PID(2.0, 1.0, 0.3, dt=0.1).transfer_function()[0])
 
 
 def test_linear_controller_parameters_are_the_numerator():
@@ -65,7 +65,7 @@ def test_linear_controller_parameters_are_the_numerator():
     c2 = c.with_parameters([0.3, -0.1])
     assert np.allclose(c2.parameters, [0.3, -0.1]) and np.allclose(c.parameters, [0.2, -0.18])
     with pytest.raises(InputError, match="improper"):
-        LinearController([1, 2, 3], [1, -1], 1.0)
+        LinearController([1, 2, 3], [1, -1], dt=1.0)
 
 
 def _fd_check(ctrl, part_num="C_y", part_den="C_y", key=None):
@@ -86,9 +86,9 @@ def _fd_check(ctrl, part_num="C_y", part_den="C_y", key=None):
         assert np.allclose(got, d / den_resp, rtol=1e-6, atol=1e-8), (type(ctrl).__name__, i)
 
 
-@pytest.mark.parametrize("ctrl", [PI(0.5, 0.2, 0.1), PID(1.0, 0.5, 0.05, 0.01, tf=0.02),
-                                  LinearController([0.4, -0.3, 0.05], [1.0, -1.2, 0.2], 1.0),
-                                  LinearController([0.4], [1.0, -0.5, 0.0], 1.0)])
+@pytest.mark.parametrize("ctrl", [PI(0.5, 0.2, dt=0.1), PID(1.0, 0.5, 0.05, dt=0.01, tf=0.02),
+                                  LinearController([0.4, -0.3, 0.05], [1.0, -1.2, 0.2], dt=1.0),
+                                  LinearController([0.4], [1.0, -0.5, 0.0], dt=1.0)])
 def test_gradient_filters_match_finite_differences(ctrl):
     _fd_check(ctrl)
 
@@ -100,19 +100,19 @@ def test_2dof_gradient_filters_match_finite_differences():
 
 
 def test_minimum_phase_check():
-    assert PI(0.18, 0.02, 1.0).is_minimum_phase()
-    assert np.allclose(PI(0.18, 0.02, 1.0).zeros(), [0.9])
+    assert PI(0.18, 0.02, dt=1.0).is_minimum_phase()
+    assert np.allclose(PI(0.18, 0.02, dt=1.0).zeros(), [0.9])
     # Negative integral gain puts the zero at kp/(kp + ki dt) = 2: outside.
-    assert not PI(1.0, -0.5, 1.0).is_minimum_phase()
-    assert not LinearController([1.0, -2.0], [1.0, -1.0], 1.0).is_minimum_phase()
+    assert not PI(1.0, -0.5, dt=1.0).is_minimum_phase()
+    assert not LinearController([1.0, -2.0], [1.0, -1.0], dt=1.0).is_minimum_phase()
     # kp + ki dt = 0: the inverse filter is not causal.
-    assert not PI(1.0, -1.0, 1.0).is_minimum_phase()
-    assert PID(1.0, 0.5, 0.05, 0.01).is_minimum_phase()
+    assert not PI(1.0, -1.0, dt=1.0).is_minimum_phase()
+    assert PID(1.0, 0.5, 0.05, dt=0.01).is_minimum_phase()
 
 
-@pytest.mark.parametrize("ctrl", [PI(0.5, 0.2, 0.1), PID(1.0, 0.5, 0.05, 0.01),
+@pytest.mark.parametrize("ctrl", [PI(0.5, 0.2, dt=0.1), PID(1.0, 0.5, 0.05, dt=0.01),
                                   PID2DOF(1.0, 0.5, 0.05, b=0.6, c=0.2, dt=0.01),
-                                  LinearController([0.4, -0.3], [1.0, -1.0, 0.0], 1.0)])
+                                  LinearController([0.4, -0.3], [1.0, -1.0, 0.0], dt=1.0)])
 def test_runner_and_casadi_update_realise_the_transfer_functions(ctrl):
     rng = np.random.default_rng(1)
     r, y = rng.normal(size=40), rng.normal(size=40)
@@ -134,11 +134,11 @@ def test_bad_controller_input():
     with pytest.raises(InputError, match="dt"):
         PI(1.0, 1.0, dt=0.0)
     with pytest.raises(InputError, match="not finite"):
-        PI(float("nan"), 1.0, 1.0)
+        PI(float("nan"), 1.0, dt=1.0)
     with pytest.raises(InputError, match="parameters"):
-        PI(1.0, 1.0, 1.0).with_parameters([1.0, 2.0, 3.0])
+        PI(1.0, 1.0, dt=1.0).with_parameters([1.0, 2.0, 3.0])
     with pytest.raises(InputError, match="tf"):
-        PID(1.0, 1.0, 1.0, 0.1, tf=-1.0)
+        PID(1.0, 1.0, 1.0, dt=0.1, tf=-1.0)
 
 
 def test_to_dict_is_json_ready():

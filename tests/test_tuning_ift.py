@@ -19,7 +19,7 @@ ORACLE_MODEL = ([0.2], [1.0, -0.8])
 
 def _oracle(gradient, plant_den=ORACLE_PLANT[1], model=ORACLE_MODEL, iterations=6):
     plant = DiscretePlant(ORACLE_PLANT[0], plant_den, dt=1.0)
-    tuner = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=model, gradient=gradient,
+    tuner = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=model, gradient=gradient,
                      step_size=1.0)
     return tuner.fit(iterations)
 
@@ -48,9 +48,9 @@ def test_known_optimum_with_a_plant_delay():
 LTI = DiscretePlant([0.05, 0.04], [1.0, -1.6, 0.7, 0.0], dt=1.0)
 
 
-@pytest.mark.parametrize("ctrl", [PI(0.8, 0.15, 1.0), PID(0.8, 0.15, 0.4, 1.0, tf=0.5),
+@pytest.mark.parametrize("ctrl", [PI(0.8, 0.15, dt=1.0), PID(0.8, 0.15, 0.4, dt=1.0, tf=0.5),
                                   PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5),
-                                  LinearController([0.9, -0.75], [1.0, -1.0], 1.0)])
+                                  LinearController([0.9, -0.75], [1.0, -1.0], dt=1.0)])
 def test_ift_equals_ad_and_finite_differences_on_a_noise_free_lti_loop(ctrl):
     r = np.ones(120)
     r[60:] = 0.0
@@ -64,7 +64,7 @@ def test_ift_equals_ad_and_finite_differences_on_a_noise_free_lti_loop(ctrl):
 
 def test_ift_with_filters_and_window_equals_ad():
     from tuning import closed_loop, criterion_gradient
-    ctrl = PID(0.8, 0.15, 0.4, 1.0, tf=0.5)
+    ctrl = PID(0.8, 0.15, 0.4, dt=1.0, tf=0.5)
     r = np.ones(100)
     kw = dict(weight_u=0.05, L_y=([1.0, -0.5], [1.0, 0.0]), L_u=([0.5], [1.0, -0.5]), window=(10, 90))
     e1 = LTI.run(r, ctrl)
@@ -78,7 +78,7 @@ def test_ift_with_filters_and_window_equals_ad():
 
 def test_ift_estimate_is_unbiased_with_noise():
     noisy = DiscretePlant([0.05, 0.04], [1.0, -1.6, 0.7, 0.0], dt=1.0, noise_std=0.1)
-    ctrl = PI(0.8, 0.15, 1.0)
+    ctrl = PI(0.8, 0.15, dt=1.0)
     r = np.ones(80)
     y_d = q_filter(*q_from_z([0.1], [1.0, -0.9]), r)
     _, g_true = expected_criterion_gradient(noisy, ctrl, r, y_d, 0.0)
@@ -118,16 +118,16 @@ def test_2dof_uses_three_experiments_and_tunes_set_point_weights():
 def test_non_minimum_phase_start_is_refused_and_steps_are_rejected():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="not minimum phase"):
-        IFTTuner(plant, PI(1.0, -0.5, 1.0), np.ones(50), reference_model=ORACLE_MODEL,
+        IFTTuner(plant, PI(1.0, -0.5, dt=1.0), np.ones(50), reference_model=ORACLE_MODEL,
                  gradient_experiment="reference").fit(1)
     # gamma = 3 from (0.3, 0.005) jumps to a PI with its zero outside the unit circle: rejected, damped.
-    t = IFTTuner(plant, PI(0.3, 0.005, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0,
+    t = IFTTuner(plant, PI(0.3, 0.005, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0,
                  gradient_experiment="reference").fit(3)
     flags = [f for h in t.history_ for f in h.flags]
     assert "rejected_nonminimum_phase" in flags
-    assert all(PI(*h.parameters, 1.0).is_minimum_phase() for h in t.history_)
+    assert all(PI(*h.parameters, dt=1.0).is_minimum_phase() for h in t.history_)
     # The input-injection route (the default) needs no 1/C filter: the same start and steps are legal.
-    t = IFTTuner(plant, PI(0.3, 0.005, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0).fit(3)
+    t = IFTTuner(plant, PI(0.3, 0.005, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=3.0).fit(3)
     assert t.gradient_experiment_ == "injection"
     assert not any(f == "rejected_nonminimum_phase" for h in t.history_ for f in h.flags)
 
@@ -135,22 +135,22 @@ def test_non_minimum_phase_start_is_refused_and_steps_are_rejected():
 def test_unstable_steps_rejected_and_unstable_start_refused():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="unstable"):
-        IFTTuner(plant, PI(2.5, 0.31, 1.0), np.ones(50), reference_model=ORACLE_MODEL).fit(1)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=30.0).fit(2)
+        IFTTuner(plant, PI(2.5, 0.31, dt=1.0), np.ones(50), reference_model=ORACLE_MODEL).fit(1)
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=30.0).fit(2)
     assert "rejected_unstable" in t.history_[0].flags
-    assert all(plant.is_closed_loop_stable(PI(*h.parameters, 1.0)) for h in t.history_)
+    assert all(plant.is_closed_loop_stable(PI(*h.parameters, dt=1.0)) for h in t.history_)
 
 
 def test_backtracking_halves_gamma_when_J_increases():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=2.5).fit(6)
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=2.5).fit(6)
     bt = [h for h in t.history_ if "backtracked" in h.flags]
     assert bt
     assert t.criterion_ <= t.initial_criterion_
     # the retry after a backtrack used half the step size of the rejected step
     k = t.history_.index(bt[0])
     assert t.history_[k].gamma <= 0.5 * t.history_[k - 1].gamma + 1e-15
-    t2 = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=2.5,
+    t2 = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL, step_size=2.5,
                   backtracking=False).fit(6)
     assert not any("backtracked" in h.flags for h in t2.history_)
 
@@ -159,7 +159,7 @@ def test_saturation_is_flagged():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0, input_limit=0.05)
     # The saturated step is no better than the start: the tuner reverts and says so.
     with pytest.warns(UserWarning, match="no better than the start"):
-        t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(60), reference_model=ORACLE_MODEL).fit(1)
+        t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(60), reference_model=ORACLE_MODEL).fit(1)
     assert "saturated" in t.history_[0].flags
 
 
@@ -173,27 +173,27 @@ class _NaNPlant(DiscretePlant):
 def test_nan_in_measured_data_is_an_error():
     plant = _NaNPlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="NaN"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), reference_model=ORACLE_MODEL).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(50), reference_model=ORACLE_MODEL).fit(1)
 
 
 def test_bad_tuner_input():
     # Validation happens in fit() (the constructor only stores its arguments).
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
     with pytest.raises(InputError, match="sampling periods differ"):
-        IFTTuner(plant, PI(0.1, 0.01, 0.5), np.ones(50)).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=0.5), np.ones(50)).fit(1)
     with pytest.raises(InputError, match="gradient"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), gradient="magic").fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(50), gradient="magic").fit(1)
     with pytest.raises(InputError, match="free"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), free=["kd"]).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(50), free=["kd"]).fit(1)
     with pytest.raises(InputError, match="bounds"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(50), bounds={"kp": (0.2, 0.3)}).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(50), bounds={"kp": (0.2, 0.3)}).fit(1)
     with pytest.raises(InputError, match="reference"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), np.array([1.0, np.nan, 1.0])).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.array([1.0, np.nan, 1.0])).fit(1)
 
 
 def test_bounds_and_trust_region_constrain_the_steps():
     plant = DiscretePlant(*ORACLE_PLANT, dt=1.0)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=ORACLE_MODEL,
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=ORACLE_MODEL,
                  bounds={"kp": (0.0, 0.15)}, trust_region=0.3).fit(8)
     assert t.controller_.parameters[0] <= 0.15 + 1e-9
     assert t.controller_.parameters[0] == pytest.approx(0.15, abs=1e-6)
@@ -241,7 +241,7 @@ def test_ipmc_position_loop_is_improved_by_both_routes(ipmc_plant):
     model = ([1 - a], [1.0, -a])
     out = {}
     for gradient in ("classical", "algorithmic"):
-        t = IFTTuner(ipmc_plant, PI(60.0, 300.0, 0.01), r, reference_model=model, weight_u=1e-9,
+        t = IFTTuner(ipmc_plant, PI(60.0, 300.0, dt=0.01), r, reference_model=model, weight_u=1e-9,
                      gradient=gradient, trust_region=1.0).fit(4)
         assert t.criterion_ < 0.2 * t.initial_criterion_
         assert not any(f.startswith("rejected") for h in t.history_ for f in h.flags)

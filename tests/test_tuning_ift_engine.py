@@ -55,13 +55,13 @@ def _run(plant):
 
 
 @pytest.mark.parametrize("ctrl, free", [
-    (PI(0.8, 0.15, 1.0), None),
-    (PID(0.8, 0.15, 0.4, 1.0, tf=0.5), None),
+    (PI(0.8, 0.15, dt=1.0), None),
+    (PID(0.8, 0.15, 0.4, dt=1.0, tf=0.5), None),
     (PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5), None),
     (PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5), [3, 4]),
-    (LinearController([0.9, -0.75], [1.0, -1.0], 1.0), None),
+    (LinearController([0.9, -0.75], [1.0, -1.0], dt=1.0), None),
     # a non-minimum-phase controller (zeros of modulus 1.41): the (1/C) route cannot differentiate it
-    (LinearController([0.1, -0.05, 0.2], [1.0, -1.0, 0.0], 1.0), None),
+    (LinearController([0.1, -0.05, 0.2], [1.0, -1.0, 0.0], dt=1.0), None),
 ])
 def test_injection_gradient_equals_the_exact_ad_gradient(ctrl, free):
     r = np.ones(120)
@@ -102,7 +102,7 @@ def test_minimum_phase_twin_keeps_the_magnitude_and_moves_the_zeros_inside():
     _, h_m = signal.freqz(m, 1, worN=w)
     assert np.allclose(np.abs(h_p), np.abs(h_m), rtol=1e-10)
     assert np.all(np.abs(np.roots(m)) < 1.0)
-    assert injection_plan(PI(0.2, -0.1, 1.0), None, np.ones(5)) is not None
+    assert injection_plan(PI(0.2, -0.1, dt=1.0), None, np.ones(5)) is not None
 
 
 def test_flexible_transmission_noise_free_reaches_the_optimum():
@@ -156,7 +156,7 @@ def test_noisy_pi_reaches_the_expected_criterion_minimiser(step_size):
     hits = 0
     for seed in range(10):
         plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.05)
-        t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]),
+        t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]),
                      step_size=step_size, random_state=seed).fit(30)
         hits += bool(np.all(np.abs(t.controller_.parameters / theta - 1) < 0.05))
         # gamma follows the stochastic-approximation sequence, never collapses to ~0
@@ -176,7 +176,7 @@ class _DriftingPlant(DiscretePlant):
 
 def test_stall_is_detected_reported_and_warned():
     plant = _DriftingPlant([1.0], [1.0, -0.9], dt=1.0)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]), patience=3)
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]), patience=3)
     with pytest.warns(UserWarning, match="stalled"):
         t.fit(20)
     assert t.status_ == "stalled" and "rose after every step" in t.status_message_
@@ -190,12 +190,12 @@ def test_stall_is_detected_reported_and_warned():
 
 def test_rejected_proposals_cost_no_experiment_and_damping_turns_the_step():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]),
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), np.ones(100), reference_model=([0.2], [1.0, -0.8]),
                  step_size=30.0).fit(4)
     h0 = t.history_[0]
     assert "rejected_unstable" in h0.flags and h0.experiments_used == 2 and h0.damping > 0
     assert t.experiments_ == plant.experiments
-    assert all(plant.is_closed_loop_stable(PI(*h.parameters, 1.0)) for h in t.history_)
+    assert all(plant.is_closed_loop_stable(PI(*h.parameters, dt=1.0)) for h in t.history_)
 
 
 def test_the_issue_stall_case_no_longer_stalls_on_the_reference_route_either():
@@ -204,7 +204,7 @@ def test_the_issue_stall_case_no_longer_stalls_on_the_reference_route_either():
     t = IFTTuner(DiscretePlant(*FLEX["100"], dt=0.05), FLEX_START, R200, reference_model=FLEX_MODEL,
                  gradient_experiment="reference").fit(20)
     assert t.gradient_experiment_ == "reference"
-    assert all(LinearController(h.parameters, [1.0, -1.0, 0, 0, 0, 0], 0.05).is_minimum_phase()
+    assert all(LinearController(h.parameters, [1.0, -1.0, 0, 0, 0, 0], dt=0.05).is_minimum_phase()
                for h in t.history_)
     j = 0.5 * float(np.mean(res(t.controller_.parameters) ** 2))
     assert j < 0.5 * t.initial_criterion_
@@ -227,14 +227,14 @@ def test_tuner_input_checks(kwargs, match):
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
     args = dict(reference=np.ones(50), reference_model=([0.2], [1.0, -0.8]))
     args.update(kwargs)
-    t = IFTTuner(plant, PI(0.1, 0.01, 1.0), **args)  # the constructor only stores
+    t = IFTTuner(plant, PI(0.1, 0.01, dt=1.0), **args)  # the constructor only stores
     with pytest.raises(InputError, match=match):
         t.fit(1)
 
 
 def test_random_state_and_deprecated_aliases():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.01)
-    args = (PI(0.1, 0.01, 1.0), np.ones(50))
+    args = (PI(0.1, 0.01, dt=1.0), np.ones(50))
     kw = dict(reference_model=([0.2], [1.0, -0.8]))
     a = IFTTuner(plant, *args, random_state=3, **kw).fit(2).controller_.parameters
     b = IFTTuner(plant, *args, random_state=np.random.default_rng(3), **kw).fit(2).controller_.parameters
@@ -244,9 +244,9 @@ def test_random_state_and_deprecated_aliases():
     with pytest.raises(InputError, match="only random_state"):
         IFTTuner(plant, *args, random_state=1, seed=2, **kw).fit(1)
     with pytest.warns(DeprecationWarning):
-        on = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), seed=1).fit(1)
+        on = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, dt=1.0), np.ones(20), seed=1).fit(1)
     assert on.to_dict()["status"] == "max_iterations"
-    b2 = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, 1.0), np.ones(20), random_state=1).fit(1)
+    b2 = OnlineIFT(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, dt=1.0), np.ones(20), random_state=1).fit(1)
     assert np.array_equal(on.controller_.parameters, b2.controller_.parameters)
 
 
@@ -254,7 +254,7 @@ def test_noise_level_from_repeated_experiments():
     # y = T r + S v: the repeat estimate measures the noise as it reaches y, std(S v) = sigma ||s||_2.
     sigma = 0.05
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=sigma)
-    ctrl = PI(0.1, 0.01, 1.0)
+    ctrl = PI(0.1, 0.01, dt=1.0)
     b, a = q_from_z([1.0], [1.0, -0.9])
     num = q_mul(b, ctrl.numerators_q()[1])
     den = q_add(q_mul(a, [1.0, -1.0]), num)

@@ -16,7 +16,7 @@ def _dlsim(num, den, x):
 def test_discrete_plant_closed_loop_matches_analytic_transfer_function():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
     r = np.ones(30)
-    e = plant.run(r, PI(0.18, 0.02, 1.0))
+    e = plant.run(r, PI(0.18, 0.02, dt=1.0))
     # C G / (1 + C G) = 0.2 / (z - 0.8) for this PI: the reference model of tuning.md.
     assert np.allclose(e.y, _dlsim([0.2], [1.0, -0.8], r))
     assert plant.experiments == 1 and e.index == 1 and not e.saturated
@@ -27,19 +27,19 @@ def test_plant_with_delay_keeps_the_delay():
     assert plant.delay == 2
     k = 0.3
     r = np.ones(25)
-    e = plant.run(r, LinearController([k], [1.0], 1.0))
+    e = plant.run(r, LinearController([k], [1.0], dt=1.0))
     # k G / (1 + k G) = k / (z^2 - 0.9 z + k); the response starts two samples late.
     expected = _dlsim([k], [1.0, -0.9, k], r)
     assert np.allclose(e.y, expected)
     assert e.y[0] == 0.0 and e.y[1] == 0.0 and e.y[2] == pytest.approx(k)
-    poles = plant.closed_loop_poles(LinearController([k], [1.0], 1.0))
+    poles = plant.closed_loop_poles(LinearController([k], [1.0], dt=1.0))
     assert np.allclose(np.sort_complex(poles[np.abs(poles) > 1e-12]), np.sort_complex(np.roots([1.0, -0.9, k])))
 
 
 def test_closed_loop_poles_decide_stability():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
-    assert plant.is_closed_loop_stable(PI(0.18, 0.02, 1.0))
-    big = PI(2.5, 0.31, 1.0)
+    assert plant.is_closed_loop_stable(PI(0.18, 0.02, dt=1.0))
+    big = PI(2.5, 0.31, dt=1.0)
     assert not plant.is_closed_loop_stable(big)
     y = plant.run(np.ones(200), big).y
     assert np.max(np.abs(y[-20:])) > 1e3  # it really diverges
@@ -47,7 +47,7 @@ def test_closed_loop_poles_decide_stability():
 
 def test_noise_is_seeded_and_has_the_given_std():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.1, seed=3)
-    c = PI(0.18, 0.02, 1.0)
+    c = PI(0.18, 0.02, dt=1.0)
     e1 = plant.run(np.ones(4000), c, rng=7)
     e2 = plant.run(np.ones(4000), c, rng=7)
     assert np.array_equal(e1.y, e2.y)
@@ -56,7 +56,7 @@ def test_noise_is_seeded_and_has_the_given_std():
 
 def test_saturation_is_flagged_and_applied():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, input_limit=0.1)
-    e = plant.run(np.ones(50), PI(0.5, 0.1, 1.0))
+    e = plant.run(np.ones(50), PI(0.5, 0.1, dt=1.0))
     assert e.saturated and e.n_saturated > 0
     assert np.max(np.abs(e.u_applied)) <= 0.1 + 1e-15
     assert np.max(np.abs(e.u)) > 0.1
@@ -65,7 +65,7 @@ def test_saturation_is_flagged_and_applied():
 def test_disturbance_only_in_normal_experiments():
     d = np.ones(20)
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, disturbance=d)
-    c = PI(0.18, 0.02, 1.0)
+    c = PI(0.18, 0.02, dt=1.0)
     assert np.allclose(plant.run(np.zeros(20), c).y[0], 1.0)
     assert np.allclose(plant.run(np.zeros(20), c, experiment="gradient").y, 0.0)
 
@@ -73,20 +73,20 @@ def test_disturbance_only_in_normal_experiments():
 def test_bad_plant_input():
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
     with pytest.raises(InputError, match="sampling periods differ"):
-        plant.run(np.ones(10), PI(0.1, 0.01, 0.5))
+        plant.run(np.ones(10), PI(0.1, 0.01, dt=0.5))
     with pytest.raises(InputError, match="not finite"):
-        plant.run(np.array([0.0, np.nan, 1.0]), PI(0.1, 0.01, 1.0))
+        plant.run(np.array([0.0, np.nan, 1.0]), PI(0.1, 0.01, dt=1.0))
     with pytest.raises(InputError, match="feedthrough"):
         DiscretePlant([1.0, 0.0], [1.0, -0.9], dt=1.0)
     with pytest.raises(InputError, match="noise_std"):
         DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=-1)
     with pytest.raises(InputError, match="experiment"):
-        plant.run(np.ones(10), PI(0.1, 0.01, 1.0), experiment="other")
+        plant.run(np.ones(10), PI(0.1, 0.01, dt=1.0), experiment="other")
 
 
 def test_casadi_closed_loop_equals_sample_by_sample_loop():
     plant = DiscretePlant([0.5, 0.2], [1.0, -1.2, 0.5, 0.0], dt=1.0, input_limit=0.4)
-    c = PI(0.3, 0.1, 1.0)
+    c = PI(0.3, 0.1, dt=1.0)
     r = np.ones(60)
     e = plant.run(r, c)
     res = closed_loop(plant, c, r.size).simulate(c.parameters, r)
@@ -104,12 +104,12 @@ def ipmc():
 def test_ipmc_plant_output_is_the_model_response_to_the_applied_voltage(ipmc):
     plant = IPMCPlant(ipmc, dt=0.01, noise_std=0.0, fast=False)
     r = 1e-3 * np.ones(150)
-    e = plant.run(r, PI(100.0, 1000.0, 0.01))
+    e = plant.run(r, PI(100.0, 1000.0, dt=0.01))
     t = np.arange(r.size) * 0.01
     sim = ipmc.simulate(t, e.u_applied)
     assert np.allclose(e.y_true, sim.displacement, rtol=1e-7, atol=1e-12)
     assert abs(e.y[-1] - 1e-3) < 1e-4  # the PI tracks the 1 mm step
-    res = closed_loop(plant, PI(100.0, 1000.0, 0.01), r.size).simulate([100.0, 1000.0], r)
+    res = closed_loop(plant, PI(100.0, 1000.0, dt=0.01), r.size).simulate([100.0, 1000.0], r)
     assert np.allclose(res.y, e.y, rtol=1e-9, atol=1e-14)
 
 
@@ -119,8 +119,8 @@ def test_ipmc_fast_and_sample_by_sample_paths_agree(ipmc):
     out = []
     for fast in (True, False):
         plant = IPMCPlant(ipmc, dt=0.01, noise_std=1e-5, fast=fast, input_disturbance=0.1 * np.ones(120))
-        e = plant.run(r, PID(100.0, 1000.0, 0.5, 0.01), rng=5)
-        first = plant.run(r[:60], PID(100.0, 1000.0, 0.5, 0.01), rng=6)
+        e = plant.run(r, PID(100.0, 1000.0, 0.5, dt=0.01), rng=5)
+        first = plant.run(r[:60], PID(100.0, 1000.0, 0.5, dt=0.01), rng=6)
         assert first.final_state.shape == (plant.n_state,)
         out.append((e, first))
     (a, fa), (b, fb) = out
@@ -132,14 +132,14 @@ def test_ipmc_fast_and_sample_by_sample_paths_agree(ipmc):
 
 def test_ipmc_plant_saturates_at_three_volts(ipmc):
     plant = IPMCPlant(ipmc, dt=0.01)
-    e = plant.run(0.05 * np.ones(50), PI(100.0, 1000.0, 0.01))  # 5 cm: far beyond +-3 V
+    e = plant.run(0.05 * np.ones(50), PI(100.0, 1000.0, dt=0.01))  # 5 cm: far beyond +-3 V
     assert e.saturated and np.max(np.abs(e.u_applied)) <= 3.0
 
 
 def test_ipmc_stability_check_uses_the_sampled_linearisation(ipmc):
     plant = IPMCPlant(ipmc, dt=0.01, voltage_limit=None)
-    assert plant.is_closed_loop_stable(PI(100.0, 1000.0, 0.01))
-    bad = PI(1500.0, 10.0, 0.01)
+    assert plant.is_closed_loop_stable(PI(100.0, 1000.0, dt=0.01))
+    bad = PI(1500.0, 10.0, dt=0.01)
     assert not plant.is_closed_loop_stable(bad)
     y = plant.run(1e-6 * np.ones(120), bad).y
     assert np.max(np.abs(y[-20:])) > 10 * np.max(np.abs(y[:20]))
@@ -155,11 +155,11 @@ def test_ipmc_output_must_be_a_state(ipmc):
 def test_cancelled_integrator_is_not_a_marginal_pole(ipmc):
     # PI with ki = 0 is a P controller: its integrator pole cancels against the zero at z = 1.
     plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0)
-    assert np.allclose(plant.closed_loop_poles(PI(0.5, 0.0, 1.0)), [0.4])
-    num, den = PI(2.0, 0.0, 1.0).minimal_transfer_function()
+    assert np.allclose(plant.closed_loop_poles(PI(0.5, 0.0, dt=1.0)), [0.4])
+    num, den = PI(2.0, 0.0, dt=1.0).minimal_transfer_function()
     assert np.allclose(num, [2.0]) and np.allclose(den, [1.0])
     strip = IPMCPlant(ipmc, dt=0.01, voltage_limit=None)
-    assert strip.is_closed_loop_stable(PI(300.0, 0.0, 0.01))
+    assert strip.is_closed_loop_stable(PI(300.0, 0.0, dt=0.01))
 
 
 def test_ipmc_output_can_be_a_function_of_the_strip_outputs(ipmc):
@@ -167,7 +167,7 @@ def test_ipmc_output_can_be_a_function_of_the_strip_outputs(ipmc):
     r = 0.05 * np.ones(80)
     angle = IPMCPlant(ipmc, dt=0.01, output=lambda y: y[3] / lever)
     tip = IPMCPlant(ipmc, dt=0.01, output="tip_y")
-    c_angle, c_tip = PI(1.0, 10.0, 0.01), PI(1.0 / lever, 10.0 / lever, 0.01)
+    c_angle, c_tip = PI(1.0, 10.0, dt=0.01), PI(1.0 / lever, 10.0 / lever, dt=0.01)
     e1 = angle.run(r, c_angle)
     e2 = tip.run(r * lever, c_tip)
     assert np.allclose(e1.y, e2.y / lever, rtol=1e-9, atol=1e-15)

@@ -18,6 +18,7 @@ trim leading zeros, which deletes delays from ``q^-1`` polynomials.
 
 from __future__ import annotations
 
+import warnings
 from typing import Sequence
 
 import casadi as ca
@@ -30,6 +31,28 @@ __all__ = [
     "q_mul", "q_add", "q_from_z", "z_from_q", "q_filter", "q_roots",
     "Controller", "PI", "PID", "PID2DOF", "LinearController", "ControllerRunner",
 ]
+
+
+def _keyword_dt(owner: str, args: tuple, dt: float | None, names: tuple[str, ...] = ("dt",)) -> list:
+    """Resolve the keyword-only ``dt`` (and ``names[1:]``) of ``owner`` given the old positional ``args``.
+
+    Before the one-vocabulary API these were positional; a positional value
+    still works with a DeprecationWarning, and a missing ``dt`` is a TypeError
+    that says how to call.
+    """
+    if len(args) > len(names):
+        raise TypeError(f"{owner}() takes {len(names)} deprecated positional argument(s) after the gains "
+                        f"({', '.join(names)}), got {len(args)}; write {', '.join(n + '=...' for n in names)}")
+    values = dict(zip(names, args))
+    if args:
+        warnings.warn(f"{owner}: passing {', '.join(values)} positionally is deprecated; write "
+                      f"{', '.join(f'{k}={v!r}' for k, v in values.items())}", DeprecationWarning, stacklevel=3)
+    if "dt" in values and dt is not None:
+        raise TypeError(f"{owner}() got dt both positionally and as dt=; give only dt=")
+    dt = values.pop("dt", dt)
+    if dt is None:
+        raise TypeError(f"{owner}() needs the sampling period as a keyword: dt=... [s]")
+    return [dt, *values.values()]
 
 
 # ---------------------------------------------------------------------------------
@@ -538,12 +561,13 @@ class PI(Controller):
         Integral gain [u per y unit per s]; with ``dt = 1`` this is the
         per-sample gain of ``kp + ki/(1 - q^-1)``.
     dt : float
-        Sampling period [s].
+        Sampling period [s], keyword-only (a positional ``dt`` is deprecated).
     """
 
     parameter_names = ("kp", "ki")
 
-    def __init__(self, kp: float, ki: float, dt: float) -> None:
+    def __init__(self, kp: float, ki: float, *args: float, dt: float | None = None) -> None:
+        dt, = _keyword_dt("PI", args, dt)
         self._den = np.array([1.0, -1.0])
         super().__init__([kp, ki], dt)
 
@@ -567,14 +591,20 @@ class PID(Controller):
     kp, ki, kd : float
         Proportional [u/y], integral [u/(y s)] and derivative [u s/y] gains.
     dt : float
-        Sampling period [s].
+        Sampling period [s], keyword-only (a positional ``dt`` is deprecated).
     tf : float, optional
         Derivative filter time constant [s], fixed (not tuned); default ``dt``.
     """
 
     parameter_names = ("kp", "ki", "kd")
 
-    def __init__(self, kp: float, ki: float, kd: float, dt: float, tf: float | None = None) -> None:
+    def __init__(self, kp: float, ki: float, kd: float, *args: float, dt: float | None = None,
+                 tf: float | None = None) -> None:
+        dt, *rest = _keyword_dt(type(self).__name__, args, dt, ("dt", "tf"))
+        if rest:
+            if tf is not None:
+                raise TypeError(f"{type(self).__name__}() got tf both positionally and as tf=; give only tf=")
+            tf = rest[0]
         dtf = _check_tf("dt", dt)
         self.tf = dtf if tf is None else _check_tf("tf", tf)
         if self.tf < 0:
@@ -619,9 +649,10 @@ class PID2DOF(PID):
     kp, ki, kd : float
         PID gains as in `PID`.
     b, c : float
-        Set-point weights of the proportional and derivative terms.
+        Set-point weights of the proportional and derivative terms, keyword-only
+        (positional values are refused: they used to be taken as ``b``, ``c``).
     dt : float
-        Sampling period [s].
+        Sampling period [s], keyword-only (a positional ``dt`` is deprecated).
     tf : float, optional
         Derivative filter time constant [s]; default ``dt``.
     """
@@ -629,10 +660,18 @@ class PID2DOF(PID):
     parameter_names = ("kp", "ki", "kd", "b", "c")
     two_dof = True
 
-    def __init__(self, kp: float, ki: float, kd: float, b: float = 1.0, c: float = 0.0, dt: float = 1.0,
-                 tf: float | None = None) -> None:
+    def __init__(self, kp: float, ki: float, kd: float, *args: float, b: float = 1.0, c: float = 0.0,
+                 dt: float | None = None, tf: float | None = None) -> None:
+        if args:
+            # PID2DOF(1, 2, 0.1, 0.01) used to take 0.01 as b while PID(1, 2, 0.1, 0.01) takes it as dt:
+            # refuse rather than guess which was meant.
+            raise TypeError(f"PID2DOF() takes b, c, dt and tf as keywords only (got {len(args)} positional value(s) "
+                            f"after kp, ki, kd: {', '.join(map(repr, args))}); write "
+                            "PID2DOF(kp, ki, kd, b=..., c=..., dt=..., tf=...)")
+        if dt is None:
+            raise TypeError("PID2DOF() needs the sampling period as a keyword: dt=... [s]")
         self._bc = (b, c)
-        super().__init__(kp, ki, kd, dt, tf)
+        super().__init__(kp, ki, kd, dt=dt, tf=tf)
 
     def _initial(self, kp, ki, kd, *rest):
         return [kp, ki, kd, *self._bc]
@@ -670,10 +709,11 @@ class LinearController(Controller):
     den : sequence of float
         Fixed denominator, descending powers of z (``den[0] != 0``).
     dt : float
-        Sampling period [s].
+        Sampling period [s], keyword-only (a positional ``dt`` is deprecated).
     """
 
-    def __init__(self, num: Sequence[float], den: Sequence[float], dt: float) -> None:
+    def __init__(self, num: Sequence[float], den: Sequence[float], *args: float, dt: float | None = None) -> None:
+        dt, = _keyword_dt("LinearController", args, dt)
         num = _as_poly("num", num)
         den = _as_poly("den", den)
         if den[0] == 0.0:

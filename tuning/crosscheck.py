@@ -191,7 +191,7 @@ def _lti_case(size: str, seed: int) -> tuple[dict, dict]:
     r[n // 2:] = 0.0
     y_d = q_filter(*q_from_z(*LTI_REFERENCE_MODEL), r)
     lam = 0.01
-    ctrls = [PI(0.8, 0.15, 1.0), PID(0.8, 0.15, 0.4, 1.0, tf=0.5),
+    ctrls = [PI(0.8, 0.15, dt=1.0), PID(0.8, 0.15, 0.4, dt=1.0, tf=0.5),
              PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5)]
     for c in ctrls:
         if not plant.is_closed_loop_stable(c):
@@ -250,7 +250,7 @@ def _ipmc_case(size: str) -> tuple[dict, dict]:
         r = amp * np.ones(n)
         r[n // 2:] = 0.0
         y_d = q_filter(*q_from_z(*tdm), r)
-        for ctrl in (PI(150.0, 1500.0, dt), PID(150.0, 1500.0, 2.0, dt, tf=2 * dt)):
+        for ctrl in (PI(150.0, 1500.0, dt=dt), PID(150.0, 1500.0, 2.0, dt=dt, tf=2 * dt)):
             c = gradient_triplet(plant, ctrl, r, y_d, lam)
             c["amplitude_m"] = amp
             cases.append(c)
@@ -267,7 +267,7 @@ def _experiments_case(size: str, setup: dict) -> dict:
     plant, dt, n, tdm, lam = setup["plant"], setup["dt"], setup["n"], setup["tdm"], setup["lam"]
     r = 1e-3 * np.ones(n)
     r[n // 2:] = 0.0
-    start = PI(60.0, 300.0, dt)
+    start = PI(60.0, 300.0, dt=dt)
     common = dict(reference_model=tdm, weight_u=lam, trust_region=1.0)
     plant.experiments = 0
     classical = IFTTuner(plant, start, r, gradient="classical", **common).fit(cfg["iterations"])
@@ -309,7 +309,7 @@ def _mismatch_case(size: str, setup: dict) -> dict:
     rig = IPMCPlant(model_plant.model, params=p.replace(**{k: p[k] * f for k, f in MISMATCH.items()}), dt=dt)
     r = 1e-3 * np.ones(n)
     r[n // 2:] = 0.0
-    start = PI(60.0, 300.0, dt)
+    start = PI(60.0, 300.0, dt=dt)
     common = dict(reference_model=tdm, weight_u=lam, trust_region=1.0)
     it = cfg["iterations"]
     classical = IFTTuner(rig, start, r, gradient="classical", **common).fit(it)

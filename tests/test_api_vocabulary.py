@@ -1,0 +1,59 @@
+"""One API vocabulary: new names work, old names warn and still work (issue 12 item 4)."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from ipmc_opt.api import renamed_keywords
+from tuning.controllers import PI, PID, PID2DOF, LinearController
+
+
+def test_controllers_take_dt_as_keyword_and_warn_on_a_positional_dt():
+    new = PID(1.0, 2.0, 0.1, dt=0.01, tf=0.02)
+    with pytest.warns(DeprecationWarning, match="dt=0.01"):
+        old = PID(1.0, 2.0, 0.1, 0.01, tf=0.02)
+    assert old.dt == new.dt == 0.01 and old.tf == new.tf == 0.02
+    assert np.allclose(old.transfer_function()[0], new.transfer_function()[0])
+    with pytest.warns(DeprecationWarning):
+        assert PI(1.0, 2.0, 0.5).dt == 0.5
+    with pytest.warns(DeprecationWarning):
+        assert LinearController([1.0], [1.0, -1.0], 0.2).dt == 0.2
+    assert PI(1.0, 2.0, dt=0.5).dt == 0.5 and LinearController([1.0], [1.0, -1.0], dt=0.2).dt == 0.2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the keyword form is silent
+        PI(1.0, 2.0, dt=0.5)
+        PID2DOF(1.0, 2.0, 0.1, b=0.5, c=0.2, dt=0.01)
+
+
+def test_a_missing_or_doubled_dt_is_a_clear_error():
+    for make in (lambda: PI(1.0, 2.0), lambda: PID(1.0, 2.0, 0.1), lambda: LinearController([1.0], [1.0, -1.0]),
+                 lambda: PID2DOF(1.0, 2.0, 0.1, b=1.0)):
+        with pytest.raises(TypeError, match=r"dt=\.\.\."):
+            make()
+    with pytest.raises(TypeError, match="give only dt="), pytest.warns(DeprecationWarning):
+        PI(1.0, 2.0, 0.1, dt=0.1)
+
+
+def test_pid2dof_refuses_positional_b_c_dt_instead_of_guessing():
+    # PID2DOF(1, 2, 0.1, 0.01) used to take 0.01 as b (while PID takes it as dt)
+    with pytest.raises(TypeError, match=r"keywords only.*0\.01.*b=\.\.\., c=\.\.\., dt=\.\.\."):
+        PID2DOF(1, 2, 0.1, 0.01)
+    c = PID2DOF(1, 2, 0.1, dt=0.01)
+    assert c.dt == 0.01 and dict(zip(c.parameter_names, c.parameters))["b"] == 1.0
+
+
+def test_renamed_keywords_warns_names_the_new_keyword_and_refuses_both():
+    @renamed_keywords(maxiter="max_iter", seed="random_state")
+    def solve(x, *, max_iter=10, random_state=None):
+        return x, max_iter, random_state
+
+    with pytest.warns(DeprecationWarning, match=r"maxiter=\.\.\.\) is deprecated; use max_iter="):
+        assert solve(1, maxiter=3) == (1, 3, None)
+    with pytest.warns(DeprecationWarning, match="random_state"):
+        assert solve(1, seed=4) == (1, 10, 4)
+    with pytest.raises(TypeError, match="give only max_iter"):
+        solve(1, maxiter=3, max_iter=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert solve(2, max_iter=5) == (2, 5, None)
