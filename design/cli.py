@@ -24,6 +24,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ipmc_opt.api import renamed_keywords
+
 from .pipeline import DEVICES, design_device, summary_lines
 from .specs import load_spec
 
@@ -62,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     if args.plot and args.device not in ("manipulator", "pump"):
         raise InputError(f"--plot is available for the manipulator and the pump, not the {args.device}")
     spec = load_spec(args.device, args.spec)
-    record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free, seed=args.seed,
+    record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free,
+                                   random_state=args.seed,
                                    strips=args.strips)
     status, message = 0, ""
     if args.device in ("manipulator", "pump"):
@@ -102,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def design(spec, *, derivative_free: bool = True, seed: int = 0):
+@renamed_keywords(seed="random_state")
+def design(spec, *, derivative_free: bool = True, random_state: int = 0):
     """Optimise the manipulator or pump of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the
@@ -111,4 +115,4 @@ def design(spec, *, derivative_free: bool = True, seed: int = 0):
     """
     from .pipeline import _optimised
 
-    return _optimised(spec, derivative_free, seed)
+    return _optimised(spec, derivative_free, random_state)

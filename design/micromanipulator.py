@@ -44,6 +44,7 @@ from typing import Mapping
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import IPMCModel, as_parameter_vector
@@ -296,7 +297,8 @@ class Micromanipulator:
         #: Thickness [m] the design problem and the figures use (the first choice until `optimize` picks).
         self.thickness = self.thicknesses[0]
 
-    def optimize(self, *, derivative_free: bool = False, seed: int = 0):
+    @renamed_keywords(seed="random_state")
+    def optimize(self, *, derivative_free: bool = False, random_state: int | np.random.Generator = 0):
         """Design the manipulator: IPOPT for each available sheet thickness, keep the best.
 
         The thickness is a discrete choice (the sheets one can buy), so the
@@ -341,7 +343,7 @@ class Micromanipulator:
             dfs = []
             for h in self.thicknesses:
                 self.thickness = h
-                dfs.append(solve_derivative_free(self.design_problem(), seed=seed))
+                dfs.append(solve_derivative_free(self.design_problem(), random_state=random_state))
             self.thickness = self.thicknesses[best]
             ok = [d for d in dfs if d.feasible] or dfs
             df = max(ok, key=lambda d: sign * d.objective)

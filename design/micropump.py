@@ -48,6 +48,7 @@ from typing import Mapping
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.dae import DAE_OUTPUTS
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
@@ -334,8 +335,9 @@ class Micropump:
         """Parameter vector of the strip material."""
         return as_parameter_vector(self.params)
 
+    @renamed_keywords(seed="random_state")
     def optimize(self, *, derivative_free: bool = False, max_corrections: int = 5, correction_tol: float = 1e-6,
-                 seed: int = 0):
+                 random_state: int | np.random.Generator = 0):
         """Design the pump: IPOPT on `design_problem`, calibrated against re-simulation.
 
         The describing-function amplitude of the strip force is an
@@ -381,7 +383,7 @@ class Micropump:
         result.performance["force_correction"] = float(self.force_correction)
         result.performance["correction_rounds"] = round_
         if derivative_free:
-            result.derivative_free = solve_derivative_free(self.design_problem(), seed=seed)
+            result.derivative_free = solve_derivative_free(self.design_problem(), random_state=random_state)
         return result
 
     def constants(self, back_pressure: float | None = None, force_correction: float | None = None) -> np.ndarray:

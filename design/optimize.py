@@ -31,8 +31,10 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError
-from ipmc_opt.fileio import write_text_atomic
+from ipmc_opt.fileio import JSONResultMixin, jsonable
+from ipmc_opt.units import display_factor, human
 
 #: Scaled slack below which a constraint counts as active.
 ACTIVE_TOL = 1e-6
@@ -210,7 +212,7 @@ class DerivativeFreeResult:
 
 
 @dataclass
-class DesignResult:
+class DesignResult(JSONResultMixin):
     """Optimum of a design problem (lmfit-style report).
 
     Attributes
@@ -282,12 +284,18 @@ class DesignResult:
         if self.derivative_free is None:
             return None
         df = self.derivative_free
-        ratio = self.objective["value"] / df.objective if df.objective else float("nan")
+        ratio = self.objective["value"] / df.objective if df.objective else None  # no ratio to a zero objective
         return {"objective_ratio": ratio, "evaluations_ratio": df.evaluations / max(self.evaluations, 1),
                 "seconds_ratio": df.seconds / max(self.seconds, 1e-12)}
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict in the layout of ``ipmc design --out`` (JSON-ready)."""
+        """Plain dict in the layout of ``ipmc design --out`` (strict JSON data, SI).
+
+        Raises
+        ------
+        ipmc_opt.errors.NumericalError
+            A NaN or infinite figure (`ipmc_opt.fileio.jsonable`): a result holding one is not a result.
+        """
         d = {
             "problem": self.problem,
             "objective": dict(self.objective),
@@ -307,21 +315,15 @@ class DesignResult:
             "comparison": self.comparison(),
             "performance": dict(self.performance),
         }
-        return _jsonable(d)
-
-    def to_json(self, path: str | Path | None = None, indent: int = 2) -> str:
-        """JSON text; written atomically to ``path`` when given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
-        if path is not None:
-            write_text_atomic(path, text + "\n")
-        return text
+        return jsonable(d, self.problem)
 
     def __str__(self) -> str:
+        """Report in human units (uL/min, mm, um, mN, deg); the JSON keeps SI."""
         o = self.objective
         head = ("OPTIMUM" if self.converged else "NOT CONVERGED (feasible point, not an optimum)") if self.feasible \
             else "INFEASIBLE SPECIFICATION (no optimum)"
         lines = [f"[[{self.problem} design: {head}]]",
-                 f"  objective   {o['sense']} {o['name']} = {o['value']:.6g} {o['unit']}",
+                 f"  objective   {o['sense']} {o['name']} = {human(o['value'], o['unit'], 6)}",
                  f"  solver      IPOPT {self.status}, {self.iterations} iterations, "
                  f"{self.evaluations} model evaluations, {self.seconds:.3g} s"]
         if not self.feasible:
@@ -329,31 +331,42 @@ class DesignResult:
             lines.append(f"  conflicting violated: {', '.join(self.violated) or '-'}; binding: {', '.join(binding) or '-'}")
         lines.append("[[variables]]")
         for k, v in self.variables.items():
-            lines.append(f"  {k:<22} {v['value']:.6g} {v['unit']}  (bounds {v['lower']:.4g} .. {v['upper']:.4g})")
+            lines.append(f"  {k:<22} {human(v['value'], v['unit'], 6)}  (bounds {human(v['lower'], v['unit'])} .. "
+                         f"{human(v['upper'], v['unit'])})")
         lines.append("[[constraints]]   value / bound [unit]   active   d objective / d bound")
         for c in self.constraints:
             rel = ">=" if c.kind == "min" else "<="
             flag = "ACTIVE" if c.active else "      "
-            mult = f"{c.multiplier:.4g} {o['unit']}/{c.unit} (elasticity {c.elasticity:.3g})" if c.active else ""
-            lines.append(f"  {c.name:<22} {c.value:.6g} {rel} {c.bound:.6g} {c.unit:<4} {flag} {mult}")
+            mult = f"{_per(c.multiplier, o['value'], o['unit'], c.bound, c.unit)} (elasticity {c.elasticity:.3g})" if c.active else ""
+            lines.append(f"  {c.name:<22} {human(c.value, c.unit, 6)} {rel} {human(c.bound, c.unit, 6)}  {flag} {mult}")
         if self.verified is not None:
             lines.append(f"[[re-simulation]] max violation {self.verified.max_violation:.3g}, objective "
-                         f"{self.verified.objective:.6g} {o['unit']} (rel. diff {self.verified.objective_error:.2g})")
+                         f"{human(self.verified.objective, o['unit'], 6)} (rel. diff {self.verified.objective_error:.2g})")
         if self.derivative_free is not None:
             df = self.derivative_free
             cmp = self.comparison()
-            lines.append(f"[[derivative-free: {df.method}]] objective {df.objective:.6g} {o['unit']}, "
+            lines.append(f"[[derivative-free: {df.method}]] objective {human(df.objective, o['unit'], 6)}, "
                          f"{df.evaluations} evaluations, {df.seconds:.3g} s, max violation {df.max_violation:.2g}")
-            lines.append(f"  gradient/derivative-free objective ratio {cmp['objective_ratio']:.6f}; "
+            ratio = "-" if cmp["objective_ratio"] is None else f"{cmp['objective_ratio']:.6f}"
+            lines.append(f"  gradient/derivative-free objective ratio {ratio}; "
                          f"{cmp['evaluations_ratio']:.1f}x fewer evaluations")
         return "\n".join(lines)
+
+
+def _per(multiplier: float, objective: float, objective_unit: str, bound: float, constraint_unit: str) -> str:
+    """A sensitivity d objective / d bound in the display units of both (uL/min per mm, not m^3/s per m)."""
+    fo, uo = display_factor(objective, objective_unit)
+    fb, ub = display_factor(bound, constraint_unit)
+    per = "" if ub in ("", "1") else f"/{ub}"
+    return f"{multiplier * fo / fb:.4g} {uo}{per}".rstrip()
 
 
 # ---------------------------------------------------------------------------------
 # Gradient-based solve
 # ---------------------------------------------------------------------------------
+@renamed_keywords(seed="random_state")
 def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bool = False,
-             tol: float = 1e-10, max_iter: int = 500, seed: int = 0, print_level: int = 0,
+             tol: float = 1e-10, max_iter: int = 500, random_state: int | np.random.Generator = 0, print_level: int = 0,
              restarts: int = 8) -> DesignResult:
     """Solve ``problem`` with CasADi Opti + IPOPT (exact first and second derivatives).
 
@@ -375,8 +388,9 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         Also solve with `solve_derivative_free` for comparison.
     tol, max_iter : float, int
         IPOPT tolerance and iteration limit.
-    seed : int
-        Seed of the restarts and of the derivative-free search.
+    random_state : int or numpy.random.Generator
+        Seed of the restarts and of the derivative-free search (``seed=`` is its
+        deprecated alias).
     print_level : int
         IPOPT print level (0 silent).
     restarts : int
@@ -394,7 +408,7 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
     if not (tried[0][0].feasible and tried[0][0].converged) and restarts > 0:
         from scipy.stats import qmc
 
-        for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=seed).random(int(restarts)):
+        for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=random_state).random(int(restarts)):
             tried.append(run(z0))
             if tried[-1][0].feasible and tried[-1][0].converged:
                 break
@@ -413,7 +427,7 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
     if verify and result.feasible and problem.verify is not None:
         result.verified = verify_design(problem, result.x, result.objective["value"])
     if derivative_free:
-        result.derivative_free = solve_derivative_free(problem, seed=seed)
+        result.derivative_free = solve_derivative_free(problem, random_state=random_state)
     return result
 
 
@@ -525,7 +539,9 @@ def verify_design(problem: DesignProblem, x: np.ndarray, objective: float) -> Ve
 # ---------------------------------------------------------------------------------
 # Derivative-free solve
 # ---------------------------------------------------------------------------------
-def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int = 15, maxiter: int = 1000,
+@renamed_keywords(seed="random_state", maxiter="max_iter")
+def solve_derivative_free(problem: DesignProblem, *, random_state: int | np.random.Generator = 0, popsize: int = 15,
+                          max_iter: int = 1000,
                           tol: float = 1e-6, polish: bool = True, vectorized: bool = True) -> DerivativeFreeResult:
     """Solve ``problem`` with `scipy.optimize.differential_evolution` (no exact derivatives).
 
@@ -535,6 +551,9 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
     yields the objective and every constraint), polish included. With
     ``vectorized`` a whole population is evaluated in one mapped call of the
     Function (DE then updates the population generation-wise).
+
+    ``random_state`` (int or Generator) seeds DE and ``max_iter`` caps its
+    generations; ``seed=`` and ``maxiter=`` are their deprecated aliases.
     """
     from scipy.optimize import NonlinearConstraint, differential_evolution
 
@@ -580,8 +599,8 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
 
     t0 = time.perf_counter()
     res = differential_evolution(objective, bounds=[(0.0, 1.0)] * nv,
-                                 constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=seed,
-                                 popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol",
+                                 constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=random_state,
+                                 popsize=popsize, maxiter=max_iter, tol=tol, polish=polish, init="sobol",
                                  vectorized=vectorized, updating="deferred" if vectorized else "immediate")
     seconds = time.perf_counter() - t0
     z = np.clip(res.x, 0, 1)
@@ -594,17 +613,5 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
                                 evaluations=int(count[0]), seconds=float(seconds), message=str(res.message))
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 

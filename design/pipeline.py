@@ -35,7 +35,9 @@ from typing import Any
 import numpy as np
 
 from ipmc_opt.errors import InputError
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.geometry import Geometry
+from ipmc_opt.units import human
 
 from .specs import Spec, load_spec
 from .strip import StripActuator
@@ -68,7 +70,9 @@ def _strip(section: dict, n_segments: int | None = None) -> StripActuator:
     return StripActuator(geo, n_segments=int(n_segments if n_segments is not None else section["segments"]))
 
 
-def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool = False, seed: int = 0,
+@renamed_keywords(seed="random_state")
+def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool = False,
+                  random_state: int | np.random.Generator = 0,
                   strips: int | None = None) -> tuple[dict, Any]:
     """Design the device ``kind`` from ``spec``.
 
@@ -80,8 +84,9 @@ def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool 
         Its specification (default: the shipped one).
     derivative_free : bool, optional
         Optimised devices: also solve with differential evolution for comparison.
-    seed : int, optional
-        Seed of the derivative-free search and the IPOPT restarts.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the derivative-free search and the IPOPT restarts (``seed=`` is
+        its deprecated alias).
     strips : int, optional
         Stepper only: number of strips (overrides ``mechanism.n_strips``).
 
@@ -100,7 +105,7 @@ def design_device(kind: str, spec: Spec | None = None, *, derivative_free: bool 
         raise InputError(f"the specification is for a {spec.kind!r}, not a {kind!r}")
     if strips is not None and kind != "stepper":
         raise InputError("--strips applies to the stepper motor only")
-    record, native = _BUILDERS[kind](spec, derivative_free=derivative_free, seed=seed, strips=strips)
+    record, native = _BUILDERS[kind](spec, derivative_free=derivative_free, seed=random_state, strips=strips)
     record = {"device": kind, **record, "spec": {"sources": [_source(p) for p in spec.sources],
                                                  "values": spec.to_dict()}}
     return _finite(record), native
@@ -119,11 +124,11 @@ def _optimised(spec: Spec, derivative_free: bool, seed: int):
         from .micromanipulator import Micromanipulator
 
         device = Micromanipulator(spec)
-        return device.optimize(derivative_free=derivative_free, seed=seed), device
+        return device.optimize(derivative_free=derivative_free, random_state=seed), device
     from .micropump import Micropump
 
     device = Micropump(spec)
-    result = device.optimize(derivative_free=derivative_free, seed=seed)
+    result = device.optimize(derivative_free=derivative_free, random_state=seed)
     if result.feasible:
         f_best, q_best = device.best_frequency(result.x)
         result.performance["best_frequency"] = f_best
@@ -401,19 +406,6 @@ def device_from_design(data: dict, kind: str | None = None, n_segments: int | No
 
 
 # ---- report -------------------------------------------------------------------------------
-_HUMAN = {"m": (1e3, "mm"), "N": (1e6, "uN"), "rad": (180 / math.pi, "deg"), "A": (1e3, "mA"), "V": (1.0, "V"),
-          "N*m": (1e6, "uN*m"), "kg": (1e6, "mg"), "Hz": (1.0, "Hz"), "1": (1.0, ""), "m^3/s": (6e10, "uL/min"),
-          "N/m": (1.0, "N/m")}
-
-
-def human(value: float | None, unit: str) -> str:
-    """``value`` [SI ``unit``] in the human unit of printed output (mm, uN, deg, mA, uL/min)."""
-    if value is None:
-        return "-"
-    f, u = _HUMAN.get(unit, (1.0, unit))
-    return f"{f * float(value):.4g} {u}".rstrip()
-
-
 def summary_lines(record: dict) -> list[str]:
     """Printed summary of a design record (human units; the file keeps SI).
 

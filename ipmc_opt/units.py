@@ -1,42 +1,64 @@
 """Human units for printed output; files keep SI.
 
 `human` turns an SI value into the unit a user of the devices reads
-(uL/min for flow, mm or um for lengths, mN for forces, deg for angles, mA for
-currents). Only what is printed changes: result files stay in SI.
+(uL/min for flow, mm or um for lengths, mN or uN for forces, deg for angles,
+mA for currents). Only what is printed changes: result files stay in SI.
 """
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["DISPLAY_UNITS", "to_display", "human"]
+__all__ = ["DISPLAY_UNITS", "display_factor", "to_display", "human"]
 
-#: SI unit -> (display unit, factor SI -> display). A length is shown in mm;
-#: `human` switches to um below 0.1 mm.
-DISPLAY_UNITS: dict[str, tuple[str, float]] = {
-    "m^3/s": ("uL/min", 1e9 * 60.0),
-    "m3/s": ("uL/min", 1e9 * 60.0),
-    "m": ("mm", 1e3),
-    "m^2": ("mm^2", 1e6),
-    "m^3": ("uL", 1e9),
-    "N": ("mN", 1e3),
-    "N*m": ("mN*m", 1e3),
-    "N m": ("mN*m", 1e3),
-    "rad": ("deg", 180.0 / math.pi),
-    "rad/s": ("deg/s", 180.0 / math.pi),
-    "A": ("mA", 1e3),
-    "W": ("mW", 1e3),
-    "J": ("mJ", 1e3),
-    "Pa": ("kPa", 1e-3),
-    "m/s": ("mm/s", 1e3),
+#: SI unit -> display units (name, factor SI -> display), largest first: a value
+#: is shown in the first unit where it reads >= 1 (163 um, not 0.163 mm).
+DISPLAY_UNITS: dict[str, tuple[tuple[str, float], ...]] = {
+    "m^3/s": (("uL/min", 6e10),),
+    "m3/s": (("uL/min", 6e10),),
+    "m": (("mm", 1e3), ("um", 1e6)),
+    "m^2": (("mm^2", 1e6),),
+    "m^3": (("uL", 1e9),),
+    "N": (("mN", 1e3), ("uN", 1e6)),
+    "N*m": (("mN*m", 1e3), ("uN*m", 1e6)),
+    "rad": (("deg", 180.0 / math.pi),),
+    "rad/s": (("deg/s", 180.0 / math.pi),),
+    "A": (("mA", 1e3), ("uA", 1e6)),
+    "W": (("mW", 1e3), ("uW", 1e6)),
+    "J": (("mJ", 1e3), ("uJ", 1e6)),
+    "kg": (("g", 1e3), ("mg", 1e6)),
+    "m/s": (("mm/s", 1e3),),
+    "1": (("", 1.0),),
 }
+
+
+def display_factor(value: float, unit: str) -> tuple[float, str]:
+    """Factor SI -> display and display unit chosen for ``value`` [``unit``] (1 and ``unit`` when none).
+
+    Parameters
+    ----------
+    value : float
+        A typical SI value (picks mm or um, mN or uN).
+    unit : str
+        Its SI unit.
+
+    Returns
+    -------
+    (float, str)
+    """
+    choices = DISPLAY_UNITS.get(unit.strip())
+    if choices is None:
+        return 1.0, unit
+    for name, factor in choices:
+        if not math.isfinite(value) or value == 0 or abs(value * factor) >= 1.0:
+            return factor, name
+    return choices[-1][1], choices[-1][0]
 
 
 def to_display(value: float, unit: str) -> tuple[float, str]:
     """``value`` [``unit``, SI] in its display unit: ``(number, display unit)``.
 
-    Units not in `DISPLAY_UNITS` (V, Hz, s, 1, ...) are returned unchanged;
-    lengths below 0.1 mm are shown in um.
+    Units not in `DISPLAY_UNITS` (V, Hz, s, Pa, N/m, ...) are returned unchanged.
 
     Parameters
     ----------
@@ -49,22 +71,17 @@ def to_display(value: float, unit: str) -> tuple[float, str]:
     -------
     (float, str)
     """
-    u = unit.strip()
-    if u not in DISPLAY_UNITS:
-        return value, unit
-    if u == "m" and value is not None and math.isfinite(value) and 0 < abs(value) < 1e-4:
-        return value * 1e6, "um"
-    name, factor = DISPLAY_UNITS[u]
+    factor, name = display_factor(value, unit)
     return value * factor, name
 
 
-def human(value: float, unit: str, digits: int = 4) -> str:
+def human(value: float | None, unit: str, digits: int = 4) -> str:
     """``value`` [SI ``unit``] as text in its display unit: ``human(6.16e-10, "m^3/s") == "36.98 uL/min"``.
 
     Parameters
     ----------
-    value : float
-        The SI value (NaN prints as ``nan``).
+    value : float or None
+        The SI value (None prints as ``-``, NaN as ``nan``).
     unit : str
         Its SI unit.
     digits : int
@@ -74,6 +91,7 @@ def human(value: float, unit: str, digits: int = 4) -> str:
     -------
     str
     """
+    if value is None:
+        return "-"
     v, u = to_display(float(value), unit)
-    text = f"{v:.{digits}g}"
-    return f"{text} {u}".rstrip() if u not in ("", "1", "-") else text
+    return f"{v:.{digits}g} {u}".rstrip()

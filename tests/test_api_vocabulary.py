@@ -57,3 +57,42 @@ def test_renamed_keywords_warns_names_the_new_keyword_and_refuses_both():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert solve(2, max_iter=5) == (2, 5, None)
+
+
+def _toy_problem():
+    import casadi as ca
+
+    from design.optimize import ConstraintSpec, DesignProblem, Variable
+
+    xs = ca.SX.sym("x", 2)
+    fun = ca.Function("f", [xs], [xs[0] * xs[1], ca.vertcat(xs[0] + xs[1], xs[0])])
+    return DesignProblem("toy", [Variable("x", "m", 1e-3, 10e-3, 1e-3), Variable("y", "m", 1e-4, 1e-3, 5e-4)],
+                         "area", "m^2", "max", [ConstraintSpec("sum", "m", "max", 3e-3),
+                                                ConstraintSpec("x_min", "m", "min", 0.5e-3)], fun)
+
+
+def test_design_result_prints_human_units_and_writes_strict_si_json(tmp_path):
+    import json
+
+    from design.optimize import optimize, solve_derivative_free
+
+    r = optimize(_toy_problem(), verify=False)
+    text = str(r)
+    assert "area = 2 mm^2" in text and "x                      2 mm" in text and "(bounds 100 um .. 1 mm)" in text
+    assert " m^2" not in text
+    path = tmp_path / "toy.json"
+    assert json.loads(r.to_json(path)) == json.loads(path.read_text())
+    assert json.loads(path.read_text())["objective"] == {"name": "area", "value": pytest.approx(2e-6), "unit": "m^2",
+                                                         "sense": "max"}
+    r.objective["value"] = float("nan")  # the shared strict converter: NaN is refused, never written as null
+    from ipmc_opt.errors import NumericalError
+
+    with pytest.raises(NumericalError, match="not finite"):
+        r.to_json()
+    # old option names of the design drivers
+    with pytest.warns(DeprecationWarning, match="use random_state="):
+        old = optimize(_toy_problem(), verify=False, seed=3)
+    assert old.objective["value"] == pytest.approx(2e-6)
+    with pytest.warns(DeprecationWarning, match="use max_iter="):
+        df = solve_derivative_free(_toy_problem(), maxiter=30, random_state=1)
+    assert df.feasible

@@ -217,7 +217,7 @@ def test_driver_on_analytic_problem_multipliers_are_sensitivities():
     r3 = optimize(prob, verify=False)
     assert (r3.objective["value"] - r.objective["value"]) / h == pytest.approx(rows["y_max"].multiplier, rel=1e-3)
     # and the derivative-free search finds the same optimum
-    df = solve_derivative_free(prob, maxiter=200)
+    df = solve_derivative_free(prob, max_iter=200)
     assert df.feasible and df.objective == pytest.approx(r3.objective["value"], rel=1e-3)
 
 
@@ -287,6 +287,10 @@ def test_pump_optimum_verified_by_simulation():
     f_best, q_best = dev.best_frequency(r.x)
     assert f_best == pytest.approx(r.variables["frequency"]["value"], rel=1e-3)
     assert q_best == pytest.approx(r.objective["value"], rel=1e-6)
+    # printed in uL/min and mm (issue 12); the JSON keeps SI
+    text = str(r)
+    assert f"max flow = {r.objective['value'] * 6e10:.6g} uL/min" in text and "m^3/s" not in text
+    assert r.to_dict()["objective"]["unit"] == "m^3/s"
 
 
 def test_pump_flow_falls_with_back_pressure_and_peaks_in_frequency():
