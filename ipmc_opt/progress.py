@@ -4,6 +4,11 @@ A tqdm bar when stderr is a terminal, one plain line per step otherwise (a log
 file or CI shows what the job is doing and how far it got), nothing with
 ``quiet``. Progress never goes to stdout, which holds the result table.
 
+Library code does not print: a long loop calls `report_step` after each
+iteration, which updates the `Progress` the command entered (``with
+Progress(...)``) and does nothing otherwise, so a notebook user sees nothing
+unless they ask for it.
+
 Examples
 --------
 >>> with Progress("ipmc tune position", total=3, unit="iteration", quiet=True) as bar:
@@ -13,11 +18,29 @@ Examples
 
 from __future__ import annotations
 
+import contextvars
 import sys
 import time
 from typing import IO, Any
 
-__all__ = ["Progress"]
+__all__ = ["Progress", "report_step"]
+
+_CURRENT: contextvars.ContextVar["Progress | None"] = contextvars.ContextVar("ipmc_progress", default=None)
+
+
+def report_step(message: str = "", steps: int = 1) -> None:
+    """Tell the active `Progress` (if any) that a step finished; a no-op outside ``with Progress(...)``.
+
+    Parameters
+    ----------
+    message : str
+        Status of the step (``"IFT iteration 3: J = 2.1e-10"``).
+    steps : int
+        Number of steps it counts for.
+    """
+    active = _CURRENT.get()
+    if active is not None:
+        active.update(message, steps)
 
 
 class Progress:
@@ -51,6 +74,7 @@ class Progress:
         self.count = 0
         self._t0 = time.perf_counter()
         self._bar: Any = None
+        self._token: contextvars.Token | None = None
         if self.quiet:
             return
         if bar is None:
@@ -88,12 +112,16 @@ class Progress:
         print(f"{self.desc}: {self.unit} {self.count}{of} ({elapsed:.1f} s){tail}", file=self.stream, flush=True)
 
     def close(self) -> None:
-        """End the report (removes the bar; lines need no closing)."""
+        """End the report (removes the bar; lines need no closing) and stop receiving `report_step`."""
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+        if self._token is not None:
+            _CURRENT.reset(self._token)
+            self._token = None
 
     def __enter__(self) -> "Progress":
+        self._token = _CURRENT.set(self)  # report_step in library code now reaches this report
         return self
 
     def __exit__(self, *exc: object) -> None:

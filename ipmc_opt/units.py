@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["DISPLAY_UNITS", "display_factor", "to_display", "human"]
+__all__ = ["DISPLAY_UNITS", "SUFFIX_UNITS", "display_factor", "to_display", "human", "split_unit_suffix"]
 
 #: SI unit -> display units (name, factor SI -> display), largest first: a value
 #: is shown in the first unit where it reads >= 1 (163 um, not 0.163 mm).
@@ -17,7 +17,9 @@ DISPLAY_UNITS: dict[str, tuple[tuple[str, float], ...]] = {
     "m^3/s": (("uL/min", 6e10),),
     "m3/s": (("uL/min", 6e10),),
     "m": (("mm", 1e3), ("um", 1e6)),
-    "m^2": (("mm^2", 1e6),),
+    "m^2": (("mm^2", 1e6), ("um^2", 1e12)),
+    "rad^2": (("deg^2", (180.0 / math.pi) ** 2),),
+    "N^2": (("mN^2", 1e6), ("uN^2", 1e12)),
     "m^3": (("uL", 1e9),),
     "N": (("mN", 1e3), ("uN", 1e6)),
     "N*m": (("mN*m", 1e3), ("uN*m", 1e6)),
@@ -95,3 +97,25 @@ def human(value: float | None, unit: str, digits: int = 4) -> str:
         return "-"
     v, u = to_display(float(value), unit)
     return f"{v:.{digits}g} {u}".rstrip()
+
+
+#: Key suffixes of result figures named with their SI unit (``rms_error_m``).
+SUFFIX_UNITS = {"_m": "m", "_rad": "rad", "_N": "N", "_A": "A", "_m3s": "m^3/s", "_m2": "m^2", "_rad2": "rad^2"}
+
+
+def split_unit_suffix(key: str) -> tuple[str, str | None]:
+    """``("rms_error", "m")`` for ``"rms_error_m"``; ``(key, None)`` without a unit suffix.
+
+    Parameters
+    ----------
+    key : str
+        A result key.
+
+    Returns
+    -------
+    (str, str or None)
+    """
+    for suffix, unit in SUFFIX_UNITS.items():
+        if key.endswith(suffix) and len(key) > len(suffix):
+            return key[: -len(suffix)], unit
+    return key, None

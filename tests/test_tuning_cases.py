@@ -146,9 +146,14 @@ def test_unknown_case_and_bad_size():
 def test_write_json_is_atomic_and_checks_the_folder(tmp_path):
     from tuning.cases import write_json
 
-    write_json({"a": np.float64(1.5), "b": np.array([1, 2]), "c": float("nan"), "d": np.bool_(True)},
-               tmp_path / "x.json")
-    assert json.loads((tmp_path / "x.json").read_text()) == {"a": 1.5, "b": [1, 2], "c": None, "d": True}
+    write_json({"a": np.float64(1.5), "b": np.array([1, 2]), "d": np.bool_(True)}, tmp_path / "x.json")
+    assert json.loads((tmp_path / "x.json").read_text()) == {"a": 1.5, "b": [1, 2], "d": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
+    # the one strict converter (ipmc_opt.fileio.jsonable): a NaN is refused by name, never written as null
+    from ipmc_opt.errors import NumericalError
+
+    with pytest.raises(NumericalError, match=r"result\.c = nan"):
+        write_json({"c": float("nan")}, tmp_path / "y.json")
     assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
     with pytest.raises(InputError, match="does not exist"):
         write_json({}, tmp_path / "missing" / "x.json")

@@ -274,7 +274,7 @@ def test_interfaces_md_example_reaches_the_reference_model_controller():
     plant = DiscretePlant(num=[0.5], den=[1.0, -0.9], dt=1.0)
     r = np.ones(100)
     tuner = IFTTuner(plant, PI(kp=0.5, ki=0.05, dt=1.0), reference=r, reference_model=([0.6], [1.0, -0.4]))
-    tuner.fit(iterations=10)
+    tuner.fit(max_iter=10)
     num, den = tuner.controller_.transfer_function()
     assert np.allclose(num, [1.2, -1.08], atol=1e-8) and np.allclose(den, [1.0, -1.0])
     lin = IFTTuner(plant, LinearController(num=[0.5, -0.4], den=[1, -1], dt=1.0), reference=r,

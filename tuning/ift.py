@@ -66,6 +66,8 @@ import osqp
 from scipy import sparse
 
 from ipmc_opt import InputError
+from ipmc_opt.api import renamed_keywords
+from ipmc_opt.progress import report_step
 
 from .closed_loop import closed_loop
 from .controllers import Controller, q_filter, q_from_z
@@ -843,22 +845,25 @@ class IFTTuner(TunerCore):
                              "step QP); scale the reference and the weights to the device's units")
 
     # ---- the iteration ----------------------------------------------------------------
-    def fit(self, iterations: int = 10) -> "IFTTuner":
-        """Run up to ``iterations`` IFT iterations, then a final normal experiment at a new controller.
+    @renamed_keywords(iterations="max_iter")
+    def fit(self, max_iter: int = 10) -> "IFTTuner":
+        """Run up to ``max_iter`` IFT iterations, then a final normal experiment at a new controller.
 
         Parameters
         ----------
-        iterations : int, optional
+        max_iter : int, optional
             Largest number of gradient iterations (default 10); the run ends
             earlier when it has converged or stalled (see ``status_``).
+            ``iterations=`` is its deprecated alias.
 
         Returns
         -------
         IFTTuner
             self, with ``controller_``, ``history_``, ``criterion_``, ``experiments_``, ``status_``.
         """
+        iterations = max_iter
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
-            raise InputError(f"iterations = {iterations!r} must be an integer >= 0")
+            raise InputError(f"max_iter = {iterations!r} must be an integer >= 0")
         self._validate()
         self._rng = resolve_random_state(self.random_state, self.seed, self.rng, "IFTTuner")
         self._count = 0
@@ -920,6 +925,7 @@ class IFTTuner(TunerCore):
             def record(grad=None, R=None, step=None, g=gamma, m=mu):
                 history.append(IterationRecord(it, rho, float(J), grad, R, step, g, self._count - before,
                                                self._count, flags, model_J, m, sigma_J))
+                report_step(f"IFT iteration {it}: J = {float(J):.4g}, {self._count} experiments")
 
             # A rise beyond rounding and beyond the criterion's noise level is a failed step.
             if acc is not None:

@@ -44,6 +44,8 @@ from typing import Sequence
 import numpy as np
 
 from ipmc_opt import InputError
+from ipmc_opt.api import renamed_keywords
+from ipmc_opt.progress import report_step
 
 from .controllers import Controller, q_filter, q_from_z
 from .criterion import CriterionSettings, criterion, criterion_gradient
@@ -270,21 +272,23 @@ class OnlineIFT(TunerCore):
             return self.controller.with_parameters(rho), np.zeros_like(rho)
         return cand, d
 
-    def fit(self, updates: int = 5) -> "OnlineIFT":
-        """Run the loop for ``updates`` gain updates (``3 + 3 s`` periods each) after the warm-up.
+    @renamed_keywords(updates="max_iter")
+    def fit(self, max_iter: int = 5) -> "OnlineIFT":
+        """Run the loop for ``max_iter`` gain updates (``3 + 3 s`` periods each) after the warm-up.
 
         Parameters
         ----------
-        updates : int, optional
-            Number of gain updates (>= 0).
+        max_iter : int, optional
+            Number of gain updates (>= 0); ``updates=`` is its deprecated alias.
 
         Returns
         -------
         OnlineIFT
             self, with ``controller_``, ``history_``, ``periods_``, ``criterion_trace_``.
         """
+        updates = max_iter
         if not isinstance(updates, (int, np.integer)) or updates < 0:
-            raise InputError(f"updates = {updates!r} must be an integer >= 0")
+            raise InputError(f"max_iter = {updates!r} must be an integer >= 0 (the number of gain updates)")
         self._validate()
         self._rng = resolve_random_state(self.random_state, self.seed, None, "OnlineIFT")
         self._reset_status()
@@ -345,6 +349,7 @@ class OnlineIFT(TunerCore):
             ctrl, d = self._propose_online(rho, cg.gradient, cg.gauss_newton, gamma, flags)
             history.append(OnlineRecord(it, start, rho, JA, JC, cg.gradient, d, gamma, self.periods_, flags))
             self._loop.retune(ctrl)
+            report_step(f"online IFT update {it}: J = {float(JC):.4g}, {self.periods_} periods")
         # One more normal period at the final gains: the criterion the tuning ends with.
         final = self._normal(trace)
         self.final_period_ = final

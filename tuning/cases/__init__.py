@@ -28,7 +28,6 @@ surgical       cutting-force PI with a gain schedule over the commanded force
 from __future__ import annotations
 
 import importlib
-import json
 import math
 import os
 import time
@@ -37,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
+from ipmc_opt.fileio import JSONResultMixin, jsonable, json_text, save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
+from ipmc_opt.units import display_factor, split_unit_suffix
 
 __all__ = ["CASES", "DESIGNED", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary",
            "comparison_table", "worst_status", "noise_free"]
@@ -57,25 +57,8 @@ CASES = {
 SIZES = ("ci", "full")
 
 
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    return v
-
-
 @dataclass
-class CaseResult:
+class CaseResult(JSONResultMixin):
     """Outcome of one control case.
 
     Attributes
@@ -163,12 +146,14 @@ class CaseResult:
         return bool(self.closed_loop_stable and self.applied_stable)
 
     def to_dict(self) -> dict:
-        """JSON-ready dict (traces excluded)."""
-        return _jsonable({
+        """Strict JSON data (traces excluded; `ipmc_opt.fileio.jsonable`: a NaN is a NumericalError, never null)."""
+        ratio = self.improvement
+        return jsonable({
             "case": self.case, "size": self.size, "seed": self.seed,
             "description": CASES[self.case][1] if self.case in CASES else "",
             "criterion": {"initial": self.criterion_initial, "final": self.criterion_final,
-                          "improvement_ratio": self.improvement, "unit": self.units.get("criterion", "")},
+                          "improvement_ratio": ratio if math.isfinite(ratio) else None,  # None: J_final = 0
+                          "unit": self.units.get("criterion", "")},
             "experiments": self.experiments,
             "status": self.status, "status_message": self.status_message,
             "comparison": self.comparison,
@@ -184,22 +169,22 @@ class CaseResult:
             "details": self.details,
             "history": self.history,
             "seconds": self.seconds,
-        })
-
-    def to_json(self, indent: int = 2) -> str:
-        """`to_dict` as a JSON string."""
-        return json.dumps(self.to_dict(), indent=indent)
+        }, f"case {self.case}")
 
     def __str__(self) -> str:
         fin = self.controller_final.get("parameters", {})
+        unit_text = self.units.get("criterion", "")
+        unit = unit_text.split(" ")[0] if unit_text else ""
+        f, shown = display_factor(max(abs(self.criterion_initial), abs(self.criterion_final)), unit)
+        note = unit_text[len(unit):].strip()
         lines = [f"case {self.case} ({self.size}, seed {self.seed}): {CASES.get(self.case, ('', ''))[1]}",
-                 f"  criterion   {self.criterion_initial:.4g} -> {self.criterion_final:.4g} "
-                 f"(x{self.improvement:.3g} better) {self.units.get('criterion', '')}",
+                 f"  criterion   {self.criterion_initial * f:.4g} -> {self.criterion_final * f:.4g} "
+                 f"(x{self.improvement:.3g} better) {shown} {note}".rstrip(),
                  f"  experiments {self.experiments}; stable on model: {self.stable}; rejected steps: "
                  f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
                  "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items())]
         if self.comparison:
-            lines += comparison_table(self.comparison)
+            lines += comparison_table(self.comparison, unit)
         if self.status_message:
             lines.append(f"  {self.status_message}")
         path = self.details.get("path")
@@ -212,14 +197,20 @@ class CaseResult:
         return "\n".join(lines)
 
 
-def comparison_table(comparison: dict) -> list[str]:
+def comparison_table(comparison: dict, criterion_unit: str = "") -> list[str]:
     """Lines of a small table: tuned vs the best simpler alternative vs the start, one column per criterion.
+
+    Figures are printed in human units: a key with a unit suffix
+    (``rms_error_m``) in um or mm, the criteria ``J*`` in the display unit of
+    ``criterion_unit`` (``m^2`` -> um^2); the JSON keeps SI.
 
     Parameters
     ----------
     comparison : dict
         ``{"alternative": {...}, "tuned": {...}, "start": {...}}``; every entry
         maps criterion names to values (``"name"`` labels the row).
+    criterion_unit : str, optional
+        SI unit of the ``J*`` columns (the first word of the case's criterion unit).
 
     Returns
     -------
@@ -228,14 +219,24 @@ def comparison_table(comparison: dict) -> list[str]:
     rows = [("tuned", comparison["tuned"]), ("alternative", comparison["alternative"]),
             ("start", comparison["start"])]
     keys = [k for k, v in comparison["tuned"].items() if k != "name" and isinstance(v, (int, float))]
+    heads, factors = [], []
+    for k in keys:
+        name, unit = split_unit_suffix(k)
+        if unit is None and k.startswith("J") and criterion_unit:
+            unit = criterion_unit
+        # one unit per column, chosen from the largest entry (the start)
+        f, shown = display_factor(max(abs(r[k]) for _, r in rows), unit) if unit else (1.0, "")
+        heads.append(f"{name} [{shown}]" if shown else name)
+        factors.append(f)
     out = ["  noise-free evaluation " + comparison.get("evaluation", "")]
-    width = [max(12, len(k) + 2) for k in keys]
-    out.append("  " + f"{'':<40}" + "".join(f"{k:>{w}}" for k, w in zip(keys, width)))
+    width = [max(12, len(h) + 2) for h in heads]
+    out.append("  " + f"{'':<40}" + "".join(f"{h:>{w}}" for h, w in zip(heads, width)))
     for label, row in rows:
         name = f"{label}: {row.get('name', '')}"[:39]
-        out.append("  " + f"{name:<40}" + "".join(f"{row[k]:>{w}.4g}" for k, w in zip(keys, width)))
+        out.append("  " + f"{name:<40}" + "".join(f"{row[k] * f:>{w}.4g}" for k, f, w in zip(keys, factors, width)))
     alt = comparison["alternative"]
-    ratios = [f"{k} x{alt[k] / comparison['tuned'][k]:.3g}" for k in keys if comparison["tuned"][k] > 0]
+    ratios = [f"{split_unit_suffix(k)[0]} x{alt[k] / comparison['tuned'][k]:.3g}" for k in keys
+              if comparison["tuned"][k] > 0]
     out.append("  alternative / tuned: " + ", ".join(ratios))
     return out
 
@@ -386,16 +387,15 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
     path : path-like
         Output image (PNG, PDF, SVG: by extension), written atomically.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot): the caller's backend and open figures are left alone
+    from matplotlib.figure import Figure
 
     panels = list(result.traces.items())
     n = len(panels) + 1
     ncol = 2 if n > 2 else 1
     nrow = math.ceil(n / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 2.8 * nrow), squeeze=False)
+    fig = Figure(figsize=(6.0 * ncol, 2.8 * nrow))
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     axes = axes.ravel()
     for ax, (title, panel) in zip(axes, panels):
         x = panel.get("t")
@@ -421,10 +421,7 @@ def plot_case(result: CaseResult, path: str | os.PathLike) -> None:
         extra.set_visible(False)
     fig.suptitle(f"{result.case}: J {result.criterion_initial:.3g} -> {result.criterion_final:.3g}", fontsize=10)
     fig.tight_layout()
-    try:
-        save_figure_atomic(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
+    save_figure_atomic(fig, path, dpi=110)
 
 
 def write_json(data: dict, path: str | os.PathLike) -> None:
@@ -433,7 +430,7 @@ def write_json(data: dict, path: str | os.PathLike) -> None:
     Parameters
     ----------
     data : dict
-        JSON-serialisable data (numpy values are converted).
+        Result data (numpy values are converted; a NaN or Inf is a NumericalError, not null).
     path : path-like
         Output file; its folder must exist.
     """
@@ -441,4 +438,4 @@ def write_json(data: dict, path: str | os.PathLike) -> None:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"--out {str(path)!r}: folder {str(folder)!r} does not exist")
-    write_text_atomic(path, json.dumps(_jsonable(data), indent=2) + "\n")
+    write_text_atomic(path, json_text(data))
