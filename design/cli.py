@@ -14,7 +14,9 @@ unit, lower, upper}}, "requirements", "performance" and "sampled_device"
 (what ipmc tune CASE --design DESIGN.json rebuilds the device from), all
 SI; the optimised devices add "objective", "constraints" (value, bound,
 active, multiplier), "evaluations", "seconds", "verified" and
-"derivative_free". Exit status 0 for a feasible design, 1 for an infeasible
+"derivative_free". The printed summary is in human units (uL/min, mm, um,
+mN, deg, mA); progress (one line per solver stage, a bar on a terminal) goes
+to stderr, silenced by --quiet. Exit status 0 for a feasible design, 1 for an infeasible
 specification (the unmet or conflicting requirements are named) or a solver
 that did not converge, 2 for bad input (unknown key or unit in the spec file).
 """
@@ -45,6 +47,7 @@ def register(subparsers) -> None:
     p.add_argument("--strips", type=int, default=None, metavar="N",
                    help="stepper: number of strips n_a (default: the spec's mechanism.n_strips)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
 
 
@@ -52,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc design``; returns the exit status."""
     from ipmc_opt.errors import InputError, check_finite_result, check_integer
     from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
+    from ipmc_opt.progress import Progress
 
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
@@ -64,9 +68,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot and args.device not in ("manipulator", "pump"):
         raise InputError(f"--plot is available for the manipulator and the pump, not the {args.device}")
     spec = load_spec(args.device, args.spec)
-    record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free,
-                                   random_state=args.seed,
-                                   strips=args.strips)
+    with Progress(f"ipmc design {args.device}", unit="stage", quiet=getattr(args, "quiet", False)):
+        record, native = design_device(args.device, spec, derivative_free=not args.no_derivative_free,
+                                       random_state=args.seed, strips=args.strips)
     status, message = 0, ""
     if args.device in ("manipulator", "pump"):
         result, device = native

@@ -34,6 +34,7 @@ import numpy as np
 from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError
 from ipmc_opt.fileio import JSONResultMixin, jsonable
+from ipmc_opt.progress import report_step
 from ipmc_opt.units import display_factor, human
 
 #: Scaled slack below which a constraint counts as active.
@@ -331,14 +332,15 @@ class DesignResult(JSONResultMixin):
             lines.append(f"  conflicting violated: {', '.join(self.violated) or '-'}; binding: {', '.join(binding) or '-'}")
         lines.append("[[variables]]")
         for k, v in self.variables.items():
-            lines.append(f"  {k:<22} {human(v['value'], v['unit'], 6)}  (bounds {human(v['lower'], v['unit'])} .. "
-                         f"{human(v['upper'], v['unit'])})")
+            f, u = display_factor(v["value"], v["unit"])  # one unit per row
+            lines.append(f"  {k:<22} {v['value'] * f:.6g} {u}  (bounds {v['lower'] * f:.4g} .. {v['upper'] * f:.4g} {u})".rstrip())
         lines.append("[[constraints]]   value / bound [unit]   active   d objective / d bound")
         for c in self.constraints:
             rel = ">=" if c.kind == "min" else "<="
             flag = "ACTIVE" if c.active else "      "
             mult = f"{_per(c.multiplier, o['value'], o['unit'], c.bound, c.unit)} (elasticity {c.elasticity:.3g})" if c.active else ""
-            lines.append(f"  {c.name:<22} {human(c.value, c.unit, 6)} {rel} {human(c.bound, c.unit, 6)}  {flag} {mult}")
+            f, u = display_factor(max(abs(c.value), abs(c.bound)), c.unit)
+            lines.append(f"  {c.name:<22} {c.value * f:.6g} {rel} {c.bound * f:.6g} {u:<6} {flag} {mult}")
         if self.verified is not None:
             lines.append(f"[[re-simulation]] max violation {self.verified.max_violation:.3g}, objective "
                          f"{human(self.verified.objective, o['unit'], 6)} (rel. diff {self.verified.objective_error:.2g})")
@@ -404,12 +406,20 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         number of solves.
     """
     run = _Solver(problem, tol=tol, max_iter=max_iter, print_level=print_level)
-    tried = [run(problem.to_z(problem.start))]
+
+    def solve(z0):
+        out = run(z0)
+        r = out[0]
+        report_step(f"{problem.name}: IPOPT solve {r.status}, {r.iterations} iterations, "
+                    f"{r.objective['name']} = {human(r.objective['value'], r.objective['unit'])}")
+        return out
+
+    tried = [solve(problem.to_z(problem.start))]
     if not (tried[0][0].feasible and tried[0][0].converged) and restarts > 0:
         from scipy.stats import qmc
 
         for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=random_state).random(int(restarts)):
-            tried.append(run(z0))
+            tried.append(solve(z0))
             if tried[-1][0].feasible and tried[-1][0].converged:
                 break
     good = [r for r, _ in tried if r.feasible and r.converged]
@@ -426,8 +436,10 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
     result.performance["starts"] = len(tried)
     if verify and result.feasible and problem.verify is not None:
         result.verified = verify_design(problem, result.x, result.objective["value"])
+        report_step(f"{problem.name}: re-simulated the optimum, max violation {result.verified.max_violation:.2g}")
     if derivative_free:
         result.derivative_free = solve_derivative_free(problem, random_state=random_state)
+        report_step(f"{problem.name}: differential evolution, {result.derivative_free.evaluations} evaluations")
     return result
 
 

@@ -78,7 +78,8 @@ def test_design_result_prints_human_units_and_writes_strict_si_json(tmp_path):
 
     r = optimize(_toy_problem(), verify=False)
     text = str(r)
-    assert "area = 2 mm^2" in text and "x                      2 mm" in text and "(bounds 100 um .. 1 mm)" in text
+    assert "area = 2 mm^2" in text and "x                      2 mm  (bounds 1 .. 10 mm)" in text
+    assert "y                      1 mm  (bounds 0.1 .. 1 mm)" in text and "sum                    3 <= 3 mm" in text
     assert " m^2" not in text
     path = tmp_path / "toy.json"
     assert json.loads(r.to_json(path)) == json.loads(path.read_text())

@@ -34,7 +34,7 @@ def test_case_writes_json_and_figure(tmp_path, capsys):
     (["tune", "position", "--size", "huge"], "--size 'huge'"),
     (["tune", "position", "--seed", "x"], "--seed = 'x' is not an integer"),
     (["tune", "position", "--seed", "-3"], "--seed = -3 is out of range"),
-    (["tune", "crosscheck", "--plot", "f.png"], "--plot is only available"),
+    (["tune", "crosscheck", "--design", "d.json"], "--design applies to the cases"),
     (["tune", "stability", "--runs", "0"], "--runs = 0 is out of range"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, needle):
@@ -67,17 +67,25 @@ def test_stability_subcommand(tmp_path, capsys, monkeypatch):
     code, stdout, err = _run(["tune", "stability", "--out", str(out), "--runs", "2"], capsys)
     assert code == 0, err
     d = json.loads(out.read_text())
-    assert d["runs"] == 2 and d["destabilised_runs"] == 0 and "0 of 2" in stdout
+    assert d["runs"] == 2 and d["destabilised_runs"] == 0 and "destabilised runs                0 (seeds -)" in stdout
 
 
 @pytest.mark.slow
 def test_crosscheck_subcommand(tmp_path, capsys):
-    out = tmp_path / "crosscheck.json"
-    code, _, err = _run(["tune", "crosscheck", "--out", str(out)], capsys)
+    out, fig = tmp_path / "crosscheck.json", tmp_path / "crosscheck.png"
+    code, text, err = _run(["tune", "crosscheck", "--out", str(out), "--plot", str(fig)], capsys)
     assert code == 0, err
     d = json.loads(out.read_text())
     assert "max_rel_diff_ift_vs_ad" in d["lti_noise_free"] and "max_rel_diff_ift_vs_ad" in d["ipmc_model"]
     assert {"classical", "algorithmic"} <= set(d["experiments_to_target"])
+    # the printed table (issue 12): bias, spread and experiments per route, as in the file
+    assert f"bias {100 * d['lti_noise']['bias_rel']:.3g} %" in text
+    assert f"spread {100 * d['lti_noise']['spread_rel']:.3g} %" in text
+    exps = d["experiments_to_target"]
+    rows = [ln.split() for ln in text.splitlines() if ln.strip().startswith("classical IFT (experiments)")]
+    assert rows[0][3:5] == [str(exps["classical"]), str(exps["classical_total"])]  # to target, total
+    assert "IFT vs AD" in text and "plant differs from the model" in text
+    assert fig.stat().st_size > 10_000 and fig.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):

@@ -3,13 +3,17 @@
 ::
 
     ipmc tune CASE --out CASE.json [--plot FIG.png] [--size ci|full] [--seed N] [--design DESIGN.json]
-    ipmc tune crosscheck --out crosscheck.json [--size ci|full] [--seed N]
-    ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
+    ipmc tune crosscheck --out crosscheck.json [--plot FIG.png] [--size ci|full] [--seed N]
+    ipmc tune stability --out stability.json [--plot FIG.png] [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
 surgical, manipulator2d). Every case prints and writes (under ``comparison``) the tuned
 controller against the best simpler alternative and the start on the same
-noise-free evaluation experiments. ``--design`` (pump, manipulator,
+noise-free evaluation experiments; crosscheck prints the gradient agreement,
+the bias and spread under noise and the experiments per route, stability the
+destabilised runs and the spread of the improvement (human units on screen,
+SI in the file). Progress (one line per IFT iteration or stability run, a bar
+on a terminal) goes to stderr; --quiet silences it. ``--design`` (pump, manipulator,
 manipulator2d, finger, surgical) tunes the device of a design file of
 ``ipmc design``; without it they tune the shipped default design. Exit status
 0 when the tuned controller improved the criterion and the loop stayed stable
@@ -27,6 +31,7 @@ import sys
 from ipmc_opt import InputError
 from ipmc_opt.errors import check_finite_result
 from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
+from ipmc_opt.progress import Progress
 
 from .cases import CASES, SIZES, plot_case, run_case
 
@@ -49,7 +54,9 @@ def register(subparsers) -> None:
         epilog="cases: " + "; ".join(f"{k}: {v[1]}" for k, v in CASES.items()))
     p.add_argument("case", metavar="CASE", help=f"one of {', '.join(CASES)}, or {' / '.join(SPECIAL)}")
     p.add_argument("--out", required=True, metavar="FILE.json", help="result file (JSON, written atomically)")
-    p.add_argument("--plot", metavar="FIG.png", help="also write a figure (cases only)")
+    p.add_argument("--plot", metavar="FIG.png", help="also write a figure (a case's traces and criterion, the "
+                   "cross-check's gradients and experiments, the stability study's runs)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--size", default="ci", help="problem size: ci (fast, default) or full")
     p.add_argument("--seed", default="0", help="seed of the rig's strip and noise (integer >= 0, default 0)")
     p.add_argument("--runs", default="50", help="stability: number of seeded runs (default 50)")
@@ -96,32 +103,38 @@ def handler(args: argparse.Namespace) -> int:
     seed = _int("--seed", args.seed, 0)
     if getattr(args, "design", None) is not None and case in SPECIAL:
         raise InputError(f"--design applies to the cases, not {case!r}")
-    if args.plot is not None and case in SPECIAL:
-        raise InputError(f"--plot is only available for the cases ({', '.join(CASES)}), not {case!r}")
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
     plan.add(args.plot, "--plot", FIGURE)
     plan.check(inputs=[getattr(args, "design", None)])
 
+    quiet = bool(getattr(args, "quiet", False))
     if case == "crosscheck":
         from .crosscheck import run_crosscheck
+        from .reports import crosscheck_table, plot_crosscheck
 
-        data = run_crosscheck(size=args.size, seed=seed)
+        with Progress("ipmc tune crosscheck", unit="iteration", quiet=quiet):
+            data = run_crosscheck(size=args.size, seed=seed)
         plan.write_json(args.out, data)
+        if args.plot is not None:
+            plan.write(args.plot, lambda tmp: plot_crosscheck(data, tmp))
         plan.commit()
-        print(f"ipmc tune crosscheck: wrote {args.out}")
+        print("\n".join(crosscheck_table(data)))
         return 0
     if case == "stability":
         from .cases.position import stability_study
+        from .reports import plot_stability, stability_table
 
         runs = _int("--runs", args.runs, 1, MAX_RUNS)
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
         extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
-        data = stability_study(n_runs=runs, seed=seed, **extra)
+        with Progress("ipmc tune stability", unit="step", quiet=quiet):
+            data = stability_study(n_runs=runs, seed=seed, **extra)
         plan.write_json(args.out, data)
+        if args.plot is not None:
+            plan.write(args.plot, lambda tmp: plot_stability(data, tmp))
         plan.commit()
-        print(f"ipmc tune stability: {data['destabilised_runs']} of {data['runs']} seeded runs destabilised the "
-              f"loop; wrote {args.out}")
+        print("\n".join(stability_table(data)))
         return 0 if data["destabilised_runs"] == 0 else 1
 
     design = None
@@ -129,7 +142,8 @@ def handler(args: argparse.Namespace) -> int:
         from design.pipeline import read_design
 
         design = read_design(args.design)
-    result = run_case(case, size=args.size, seed=seed, design=design)
+    with Progress(f"ipmc tune {case}", unit="iteration", quiet=quiet):
+        result = run_case(case, size=args.size, seed=seed, design=design)
     # the result's converter writes a NaN as null: the criterion must be a number to be reported
     check_finite_result("tuning criterion", {"initial": result.criterion_initial, "final": result.criterion_final},
                         cause="the closed loop diverged on the virtual rig")

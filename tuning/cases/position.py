@@ -23,6 +23,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.progress import report_step
 
 from ..controllers import PI, PID
 from ..criterion import criterion
@@ -214,7 +215,7 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         ``runs_with_rejected_steps``, ``rejected_unstable_steps`` (steps the
         safeguard caught before they reached the rig), ``improvement_ratio``
         (min / median / max of J_initial/J_final), ``experiments_per_run``,
-        ``seconds``.
+        ``run_seeds`` and ``improvement_ratios`` (per run), ``seconds``.
     """
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise InputError(f"n_runs = {n_runs!r} must be an integer >= 1")
@@ -237,10 +238,14 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         rejected_runs += n_rej > 0
         ratios.append(tuner.initial_criterion_ / tuner.criterion_)
         experiments.append(tuner.experiments_)
+        report_step(f"stability run {k + 1}/{n_runs} (seed {s}): J x{ratios[-1]:.3g}"
+                    f"{', DESTABILISED' if bad and bad[-1] == s else ''}")
     ratios = np.asarray(ratios)
     return {"runs": int(n_runs), "seconds_per_record": seconds, "iterations": iterations,
             "destabilised_runs": len(bad), "destabilised_seeds": bad,
             "runs_with_rejected_steps": int(rejected_runs), "rejected_unstable_steps": int(rejected_steps),
             "improvement_ratio": {"min": float(ratios.min()), "median": float(np.median(ratios)),
                                   "max": float(ratios.max())},
-            "experiments_per_run": int(max(experiments)), "seconds": time.perf_counter() - t0}
+            "experiments_per_run": int(max(experiments)),
+            "run_seeds": [seed + k for k in range(int(n_runs))], "improvement_ratios": ratios.tolist(),
+            "seconds": time.perf_counter() - t0}

@@ -1,0 +1,96 @@
+"""CLI conventions of issue 12: plain help texts, progress on stderr, human units on screen, tables and --plot."""
+
+import argparse
+import io
+import json
+
+import ipmc_cli
+from ipmc_opt.clihelp import plain
+from ipmc_opt.progress import Progress, report_step
+from ipmc_opt.units import human
+
+
+def _parsers(parser):
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _parsers(sub)
+
+
+def test_no_subcommand_help_shows_rst_markup(capsys):
+    parsers = list(_parsers(ipmc_cli.build_parser()))
+    assert {"design", "tune", "simulate"} <= {p.prog.split()[-1] for p in parsers}
+    for p in parsers:
+        text = p.format_help()
+        assert "``" not in text and ":class:" not in text and ":func:" not in text, p.prog
+    # the raw docstring does have the markup: the helper is what removes it
+    import design.cli
+    assert "``" in design.cli.__doc__
+
+
+def test_plain_strips_literals_roles_links_and_block_markers():
+    text = "Use ``--out`` with `Parameters` (:class:`~ipmc_opt.Parameters`), see `docs <https://x.org>`_::\n\n::\n  ipmc x"
+    assert plain(text) == "Use --out with Parameters (Parameters), see docs (https://x.org):\n\n  ipmc x"
+    assert plain(None) is None
+
+
+def test_human_units():
+    assert human(6.16298e-10, "m^3/s") == "36.98 uL/min"
+    assert human(2e-3, "m") == "2 mm" and human(2e-5, "m") == "20 um"
+    assert human(5e-4, "N") == "500 uN" and human(2e-3, "N") == "2 mN"
+    assert human(0.12217304763960307, "rad") == "7 deg" and human(0.0123, "A") == "12.3 mA"
+    assert human(3.0, "V") == "3 V" and human(None, "m") == "-"
+
+
+def test_progress_writes_one_line_per_step_without_a_terminal_and_nothing_when_quiet():
+    out = io.StringIO()  # not a terminal: plain lines
+    with Progress("ipmc job", total=2, unit="iteration", stream=out):
+        report_step("J = 1")
+        report_step("J = 0.5")
+    report_step("outside: nobody listens")  # a no-op without an active Progress
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("ipmc job: iteration 1/2 (") and lines[1].endswith("J = 0.5")
+    quiet = io.StringIO()
+    with Progress("ipmc job", quiet=True, stream=quiet):
+        report_step("J = 1")
+    assert quiet.getvalue() == ""
+    bar = io.StringIO()
+    with Progress("ipmc job", total=3, stream=bar, bar=True):  # a terminal gets the tqdm bar instead
+        report_step("J = 1")
+    assert "ipmc job" in bar.getvalue() and "1/3" in bar.getvalue()
+
+
+def test_tune_stability_prints_a_table_writes_a_plot_and_reports_progress(tmp_path, capsys):
+    out, fig = tmp_path / "st.json", tmp_path / "st.png"
+    assert ipmc_cli.main(["tune", "stability", "--runs", "2", "--out", str(out), "--plot", str(fig)]) == 0
+    captured = capsys.readouterr()
+    assert "destabilised runs                0" in captured.out and "improvement J_initial/J_final" in captured.out
+    progress = [ln for ln in captured.err.splitlines() if ln.startswith("ipmc tune stability: step ")]
+    assert any("IFT iteration" in ln for ln in progress) and progress[-1].endswith("stability run 2/2 (seed 1): "
+                                                                                   + progress[-1].split(": ")[-1])
+    assert fig.stat().st_size > 10_000 and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads(out.read_text())
+    assert len(data["improvement_ratios"]) == 2 and min(data["improvement_ratios"]) > 1
+    quiet = tmp_path / "q.json"
+    assert ipmc_cli.main(["tune", "stability", "--runs", "1", "--quiet", "--out", str(quiet)]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_tune_case_prints_human_units_and_keeps_si_in_the_file(tmp_path, capsys):
+    out = tmp_path / "pos.json"
+    assert ipmc_cli.main(["tune", "position", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "rms_error [um]" in text and "um^2" in text and "m^2" not in text.replace("um^2", "")
+    data = json.loads(out.read_text())
+    assert data["criterion"]["unit"] == "m^2" and "rms_error_m" in data["comparison"]["tuned"]
+
+
+def test_design_prints_human_units_and_progress(tmp_path, capsys):
+    out = tmp_path / "man.json"
+    assert ipmc_cli.main(["design", "manipulator", "--no-derivative-free", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert " mm  (bounds " in captured.out and " deg " in captured.out and " mN " in captured.out
+    assert captured.err.startswith("ipmc design manipulator: stage 1 (") and "IPOPT solve" in captured.err
+    data = json.loads(out.read_text())
+    assert data["variables"]["strip_length"]["unit"] == "m" and data["variables"]["strip_length"]["value"] < 0.1
