@@ -182,7 +182,7 @@ def identify_main(args: argparse.Namespace) -> int:
 def validate_main(args: argparse.Namespace) -> int:
     """Handler of ``ipmc validate``; returns the exit status (0, or 1 above ``--max-nrmse``)."""
     from .fit import predict, validate
-    from .report import plot_fit
+    from .report import fit_lines, plot_fit
 
     plan = OutputPlan(args.force)
     plan.add(args.out, "--out", JSON_SUFFIXES)
@@ -199,8 +199,8 @@ def validate_main(args: argparse.Namespace) -> int:
     # a NaN NRMSE would pass any threshold (every comparison with NaN is false): refuse it
     check_finite_result("NRMSE", table, cause="the prediction did not simulate with these parameters")
     worst = 0.0
-    for f, ch in table.items():
-        print(f"{f}: " + ", ".join(f"{c} NRMSE {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
+    print("\n".join(fit_lines(table)))
+    for ch in table.values():
         worst = max([worst] + [d["nrmse"] for d in ch.values()])
     if args.out:
         plan.write_json(args.out, {"result": str(args.result), "n_segments": n_segments, "fit": table})

@@ -53,7 +53,7 @@ from .least_squares import (
     levenberg_marquardt,
     solve_ipopt_gauss_newton,
 )
-from .report import IdentificationResult, ParameterEstimate
+from .report import IdentificationResult, ParameterEstimate, channel_fit
 from .residuals import ResidualProblem, nrmse
 
 __all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS"]
@@ -463,7 +463,7 @@ class IPMCIdentifier:
         fit_table: dict[str, dict[str, dict[str, float]]] = {}
         for i, (e, b) in enumerate(zip(experiments, problem.blocks)):
             key = _unique_key(fit_table, getattr(e, "name", "") or b.source)
-            fit_table[key] = {c: {"nrmse": nrmse(preds[i][c], e.channels[c])} for c in b.channels}
+            fit_table[key] = {c: channel_fit(preds[i][c], e.channels[c], b.sigma[c]) for c in b.channels}
         noise = {}
         for i, (e, b) in enumerate(zip(experiments, problem.blocks)):
             noise[_unique_key(noise, getattr(e, "name", "") or b.source)] = dict(b.sigma)
@@ -561,12 +561,13 @@ def validate(params: Parameters, experiments: Sequence, n_segments: int = 10) ->
     Returns
     -------
     dict
-        ``{file: {channel: {"nrmse": value}}}`` (RMS error over the data range).
+        ``{file: {channel: {"nrmse", "rms_over_sigma"}}}`` (RMS error over the
+        data range; residual RMS over the noise sigma estimated from the record).
     """
     experiments = list(experiments)
     preds = predict(params, experiments, n_segments=n_segments)
     out: dict[str, dict[str, dict[str, float]]] = {}
     for e, pr in zip(experiments, preds):
         key = _unique_key(out, getattr(e, "name", "") or getattr(e, "source", "experiment"))
-        out[key] = {c: {"nrmse": nrmse(pr[c], e.channels[c])} for c in pr}
+        out[key] = {c: channel_fit(pr[c], e.channels[c]) for c in pr}  # sigma estimated from the record
     return out

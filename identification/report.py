@@ -4,12 +4,14 @@
 ``ipmc identify`` result file::
 
     {"parameters": {name: {"value", "unit", "stderr", "ci95", "free"}},
-     "fit": {file: {channel: {"nrmse"}}},
+     "fit": {file: {channel: {"nrmse", "rms_over_sigma"}}},
      "solver": {"status", "iterations", "seconds", ...},
      "warnings": [...]}
 
 Fixed (or not identifiable) parameters have ``"free": false`` and ``null``
-standard error and interval.
+standard error and interval. ``rms_over_sigma`` is the residual RMS over the
+channel's noise sigma: about 1 means the fit is at the noise floor (a large
+NRMSE on a noisy channel is then the noise, not the model).
 """
 
 from __future__ import annotations
@@ -22,9 +24,62 @@ from typing import Any, Sequence
 import numpy as np
 
 from ipmc_opt import InputError, Parameters
-from ipmc_opt.fileio import JSONResultMixin, save_figure_atomic
+from ipmc_opt.fileio import JSONResultMixin, jsonable, save_figure_atomic
 
-__all__ = ["ParameterEstimate", "IdentificationResult", "plot_fit"]
+from .residuals import estimate_noise_sigma, nrmse
+
+__all__ = ["ParameterEstimate", "IdentificationResult", "channel_fit", "fit_lines", "plot_fit"]
+
+#: Legend of the fit table.
+FIT_LEGEND = ("NRMSE = RMS error / data range; RMS/sigma = residual RMS / noise sigma "
+              "(~1: at the noise floor, the rest is noise; >> 1: the model misses something)")
+
+
+def channel_fit(model: np.ndarray, data: np.ndarray, sigma: float | None = None) -> dict[str, float]:
+    """Fit figures of one channel: ``{"nrmse", "rms_over_sigma"}``.
+
+    Parameters
+    ----------
+    model, data : ndarray
+        Prediction and measurement (same length, SI).
+    sigma : float, optional
+        Noise standard deviation of the channel [SI] (the fit's weight); by
+        default estimated from the record (`estimate_noise_sigma`).
+
+    Returns
+    -------
+    dict
+        ``nrmse`` (RMS error over the data range) and ``rms_over_sigma``
+        (residual RMS over the noise sigma; ~1 at the noise floor).
+    """
+    model = np.asarray(model, dtype=float).ravel()
+    data = np.asarray(data, dtype=float).ravel()
+    sigma = estimate_noise_sigma(data) if sigma is None else float(sigma)
+    rms = float(np.sqrt(np.mean((model - data) ** 2)))
+    return {"nrmse": nrmse(model, data), "rms_over_sigma": rms / sigma}
+
+
+def fit_lines(fit: dict[str, dict[str, dict[str, float]]]) -> list[str]:
+    """Per file, the channels' NRMSE and RMS/sigma, then the legend line.
+
+    Parameters
+    ----------
+    fit : dict
+        ``{file: {channel: {"nrmse", "rms_over_sigma"}}}`` (``rms_over_sigma`` optional).
+
+    Returns
+    -------
+    list of str
+    """
+    lines = []
+    for f, ch in fit.items():
+        parts = []
+        for c, d in ch.items():
+            ratio = d.get("rms_over_sigma")
+            parts.append(f"{c} NRMSE {100 * d['nrmse']:.3f} %" + ("" if ratio is None else f", RMS/sigma {ratio:.2f}"))
+        lines.append(f"{f}: " + "; ".join(parts))
+    lines.append(f"({FIT_LEGEND})")
+    return lines
 
 
 @dataclass
@@ -123,7 +178,7 @@ class IdentificationResult(JSONResultMixin):
         return {
             "parameters": {n: e.to_dict() for n, e in self.parameters.items()},
             "fit": {f: {c: {k: float(v) for k, v in d.items()} for c, d in ch.items()} for f, ch in self.fit.items()},
-            "solver": _jsonable(self.solver),
+            "solver": jsonable(self.solver, "solver"),
             "warnings": [str(w) for w in self.warnings],
         }
 
@@ -139,9 +194,8 @@ class IdentificationResult(JSONResultMixin):
                 lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {e.stderr:>10.3g} {rel:>7.2f}  {ci:<27} {e.start:>11.5g}")
             else:
                 lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {'(fixed)':>10} {'':>7}  {'':<27} {e.start:>11.5g}")
-        lines.append("    fit (NRMSE = RMS error / data range):")
-        for f, ch in self.fit.items():
-            lines.append(f"      {f}: " + ", ".join(f"{c} {100 * d['nrmse']:.3f} %" for c, d in ch.items()))
+        lines.append("    fit:")
+        lines += [f"      {line}" for line in fit_lines(self.fit)]
         if self.free_names and self.correlation.size:
             strong = []
             for i in range(len(self.free_names)):
@@ -154,21 +208,6 @@ class IdentificationResult(JSONResultMixin):
         for w in self.warnings:
             lines.append(f"    warning: {w}")
         return "\n".join(lines)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
 
 
 _LABELS = {"current_A": ("current", 1e3, "mA"), "displacement_m": ("displacement", 1e3, "mm"), "force_N": ("force", 1e3, "mN")}
@@ -190,10 +229,8 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
     title : str, optional
         Figure title.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot): the caller's backend and open figures are left alone
+    from matplotlib.figure import Figure
 
     if len(experiments) != len(predictions):
         raise InputError(f"plot_fit got {len(experiments)} experiments but {len(predictions)} predictions")
@@ -202,8 +239,8 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
         raise InputError("plot_fit: nothing to plot (no measured channel with a prediction)")
     ncol = min(3, len(panels))
     nrow = math.ceil(len(panels) / ncol)
-    fig, axes = plt.subplots(2 * nrow, ncol, figsize=(4.6 * ncol, 3.6 * nrow), squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 1] * nrow})
+    fig = Figure(figsize=(4.6 * ncol, 3.6 * nrow))
+    axes = fig.subplots(2 * nrow, ncol, squeeze=False, gridspec_kw={"height_ratios": [3, 1] * nrow})
     for k, (i, c) in enumerate(panels):
         e = experiments[i]
         row, col = 2 * (k // ncol), k % ncol
@@ -224,7 +261,4 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    try:
-        save_figure_atomic(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
+    save_figure_atomic(fig, path, dpi=110)

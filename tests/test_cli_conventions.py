@@ -4,6 +4,8 @@ import argparse
 import io
 import json
 
+import pytest
+
 import ipmc_cli
 from ipmc_opt.clihelp import plain
 from ipmc_opt.progress import Progress, report_step
@@ -94,3 +96,24 @@ def test_design_prints_human_units_and_progress(tmp_path, capsys):
     assert captured.err.startswith("ipmc design manipulator: stage 1 (") and "IPOPT solve" in captured.err
     data = json.loads(out.read_text())
     assert data["variables"]["strip_length"]["unit"] == "m" and data["variables"]["strip_length"]["value"] < 0.1
+
+
+def test_channel_fit_tells_the_noise_floor_from_a_model_error():
+    import numpy as np
+
+    from identification.report import channel_fit, fit_lines
+
+    rng = np.random.default_rng(1)
+    t = np.linspace(0.0, 2.0, 2000)
+    truth = 1e-3 * np.sin(2 * np.pi * t)
+    data = truth + 2e-5 * rng.standard_normal(t.size)
+    at_floor = channel_fit(truth, data, sigma=2e-5)
+    assert at_floor["rms_over_sigma"] == pytest.approx(1.0, abs=0.05)
+    assert channel_fit(truth, data)["rms_over_sigma"] == pytest.approx(1.0, abs=0.1)  # sigma from the record
+    # a 10 % gain error: RMS 0.1 * 1 mm / sqrt(2) = 71 um over 20 um of noise, i.e. sqrt(1 + 3.54^2) = 3.7
+    missing = channel_fit(0.9 * truth, data, sigma=2e-5)
+    assert missing["rms_over_sigma"] == pytest.approx(np.hypot(1.0, 1e-4 / np.sqrt(2) / 2e-5), rel=0.03)
+    lines = fit_lines({"a.csv": {"displacement_m": at_floor}})
+    assert lines[0] == f"a.csv: displacement_m NRMSE {100 * at_floor['nrmse']:.3f} %, RMS/sigma " \
+                       f"{at_floor['rms_over_sigma']:.2f}"
+    assert "noise floor" in lines[-1]

@@ -55,6 +55,10 @@ def test_identify_writes_result_and_validate_reports_nrmse(data_files, tmp_path,
     lo, hi = d["parameters"]["c_A"]["ci95"]
     assert lo < d["parameters"]["c_A"]["value"] < hi
     assert set(d["fit"]["step.csv"]) == {"current_A", "displacement_m"}
+    # the true model fitted to noisy data: the residual is the noise (RMS/sigma ~ 1), and the table says so
+    for channel in ("current_A", "displacement_m"):
+        assert 0.8 < d["fit"]["step.csv"][channel]["rms_over_sigma"] < 1.25
+    assert "RMS/sigma" in stdout and "~1: at the noise floor" in stdout
     assert d["solver"]["status"] == "converged"
     assert (tmp_path / "fit.png").stat().st_size > 1000
     assert not list(tmp_path.glob(".*tmp"))  # no temporary file left behind
@@ -65,6 +69,7 @@ def test_identify_writes_result_and_validate_reports_nrmse(data_files, tmp_path,
     assert "held.csv" in stdout and "NRMSE" in stdout
     v = json.loads(vout.read_text())
     assert v["fit"]["held.csv"]["current_A"]["nrmse"] < 0.05
+    assert 0.8 < v["fit"]["held.csv"]["current_A"]["rms_over_sigma"] < 1.25 and "RMS/sigma" in stdout
     status, _, err = run(["validate", out, held, "--max-nrmse", "1e-9"], capsys)
     assert status == 1 and "exceeds" in err
 
