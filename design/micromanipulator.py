@@ -485,18 +485,16 @@ def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray
 
     Saved atomically to ``path`` (PNG) when given; returns the matplotlib Figure.
     """
-    import matplotlib
-
-    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot, no backend switch): a notebook shows the returned figure inline
+    from matplotlib.figure import Figure
 
     d = _as_design(design)
     vmax = device.spec["drive"]["voltage_max"]
     v = np.linspace(-vmax, vmax, 25)
     beta = device.angles(d, v)
     ws = device.workspace(d, n_points=13)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
     ax1.plot(v, np.degrees(beta), "-o", ms=3)
     req = np.degrees(device.spec["requirements"]["range"])
     ax1.axhline(req, ls="--", c="gray")

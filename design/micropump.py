@@ -574,11 +574,8 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
 
     Saved atomically to ``path`` (PNG) when given; returns the matplotlib Figure.
     """
-    import matplotlib
-
-    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot, no backend switch): a notebook shows the returned figure inline
+    from matplotlib.figure import Figure
 
     d = _as_design(design)
     P_t = device.spec["fluid"]["back_pressure"]
@@ -589,7 +586,8 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
     shut = device.performance(d).shutoff_pressure
     P = np.linspace(0, max(shut, P_t) * 1.05, 40)
     Qp = device.flow_map(d, [d.frequency], P)[0]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
     for j, Pj in enumerate(pressures):
         ax1.semilogx(f, Q[:, j] * 1e9 * 60, label=f"P = {Pj:g} Pa")
     ax1.axvline(d.frequency, ls="--", c="gray", label=f"design {d.frequency:.3g} Hz")

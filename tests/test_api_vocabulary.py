@@ -97,3 +97,35 @@ def test_design_result_prints_human_units_and_writes_strict_si_json(tmp_path):
     with pytest.warns(DeprecationWarning, match="use max_iter="):
         df = solve_derivative_free(_toy_problem(), maxiter=30, random_state=1)
     assert df.feasible
+
+
+@pytest.mark.slow
+def test_library_figures_use_no_pyplot_and_keep_the_backend(tmp_path):
+    import pathlib
+    import re
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    offenders = [str(p.relative_to(root)) for pkg in ("ipmc_opt", "identification", "design", "tuning")
+                 for p in (root / pkg).rglob("*.py")
+                 if re.search(r"^\s*(import matplotlib\.pyplot|from matplotlib import pyplot|matplotlib\.use\()",
+                              p.read_text(), re.M)]
+    assert offenders == []
+    # and at run time: drawing a design, a case-style report and a fit leaves pyplot unimported, the backend as set
+    code = f"""
+import sys, matplotlib
+matplotlib.use("svg")
+from design.micromanipulator import Micromanipulator, plot_design
+from tuning.reports import plot_stability
+dev = Micromanipulator()
+fig = plot_design(dev, dev.optimize().x, {str(tmp_path / 'm.png')!r})
+plot_stability({{"improvement_ratios": [3.0, 5.0], "run_seeds": [0, 1], "destabilised_seeds": [1], "runs": 2,
+                "destabilised_runs": 1}}, {str(tmp_path / 's.png')!r})
+assert type(fig).__module__ == "matplotlib.figure", type(fig)
+assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"
+assert matplotlib.get_backend() == "svg", matplotlib.get_backend()
+"""
+    run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "s.png").stat().st_size > 5000
