@@ -19,6 +19,8 @@ import traceback
 
 from ipmc_opt.errors import NumericalError
 
+__all__ = ["build_parser", "main"]
+
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
 _CLI_MODULES = ("ipmc_opt.cli", "identification.cli", "design.cli", "tuning.cli")

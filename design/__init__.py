@@ -12,3 +12,10 @@ from .surgical_tool import CuttingResponse, StrainGauge, SurgicalTool, Tissue
 from .device import DeviceResponse, SampledDevice, StripDevice
 from .micromanipulator import ManipulatorAxes
 from .micropump import PumpDevice
+
+__all__ = ["STATIC_OUTPUTS", "StaticResponse", "StripActuator", "ManipulatorDesign", "ManipulatorPerformance",
+           "Micromanipulator", "tip_position", "Micropump", "PumpDesign", "PumpPerformance", "membrane_stiffness",
+           "swept_volume", "DesignProblem", "DesignResult", "optimize", "solve_derivative_free", "Spec", "load_spec",
+           "GripperDesign", "Microgripper", "design_for_band", "FingerEquilibrium", "FingerJoint", "FingerResponse",
+           "StepperFigures", "StepperMotor", "SteppingResponse", "CuttingResponse", "StrainGauge", "SurgicalTool",
+           "Tissue", "DeviceResponse", "SampledDevice", "StripDevice", "ManipulatorAxes", "PumpDevice"]

@@ -31,6 +31,8 @@ from ipmc_opt.api import renamed_keywords
 from .pipeline import DEVICES, design_device, summary_lines
 from .specs import load_spec
 
+__all__ = ["register", "run", "design"]
+
 
 def register(subparsers) -> None:
     """Add the ``design`` subcommand to the ``ipmc`` parser."""

@@ -38,6 +38,9 @@ from ipmc_opt.parameters import PARAM_NAMES
 from .device import SampledDevice
 from .strip import StripActuator, _voltage_array, static_function
 
+__all__ = ["FINGER_FIELDS", "EQUILIBRIUM_ITERATIONS", "SUBSTEPS", "FingerEquilibrium", "FingerResponse",
+           "FingerJoint"]
+
 #: Order of the mechanism vector ``m`` the finger's CasADi functions take.
 FINGER_FIELDS = ("lever_arm", "joint_stiffness", "joint_damping", "inertia", "finger_length", "tip_force")
 #: Newton steps of the equilibrium solve (quadratic convergence from the linear solution).

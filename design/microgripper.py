@@ -38,6 +38,8 @@ from ipmc_opt.parameters import PARAM_NAMES
 from .device import SampledDevice
 from .strip import StripActuator, _voltage_array
 
+__all__ = ["GripperDesign", "Microgripper", "design_for_band"]
+
 
 @dataclass
 class GripperDesign:

@@ -54,6 +54,11 @@ from .device import SampledDevice
 from .specs import Spec, load_spec
 from .strip import StripActuator, static_function
 
+__all__ = ["VARIABLES", "CONSTANTS", "STRIP_QUANTITIES", "PERFORMANCE", "PERFORMANCE_UNITS", "TIP_MASS_FRACTION",
+           "EQUILIBRIUM_ITERATIONS", "tip_position", "lever_angle", "mechanism_function", "strip_function",
+           "performance_function", "ManipulatorDesign", "ManipulatorPerformance", "Micromanipulator", "plot_design",
+           "ManipulatorAxes"]
+
 #: Design variables, in the order of the design vector.
 VARIABLES = ("strip_length", "strip_width", "lever_arm", "tool_length")
 #: Fixed constants passed to the graphs, in order (from the spec).

@@ -60,6 +60,11 @@ from .device import SampledDevice
 from .specs import Spec, load_spec
 from .strip import StripActuator, static_function
 
+__all__ = ["VARIABLES", "VARIABLE_UNITS", "CONSTANTS", "STRIP_QUANTITIES", "PERFORMANCE", "PERFORMANCE_UNITS",
+           "TIP_MASS_FRACTION", "membrane_stiffness", "swept_volume", "relative_gain_function", "mechanism_function",
+           "strip_function", "performance_function", "PumpDesign", "PumpPerformance", "TrackingResult", "Micropump",
+           "plot_design", "PumpDevice"]
+
 #: Design variables, in the order of the design vector.
 VARIABLES = ("membrane_radius", "membrane_thickness", "strip_length", "strip_width", "frequency", "amplitude")
 #: Units of the design variables.

@@ -37,6 +37,10 @@ from ipmc_opt.fileio import JSONResultMixin, jsonable
 from ipmc_opt.progress import report_step
 from ipmc_opt.units import display_factor, human
 
+__all__ = ["ACTIVE_TOL", "FEASIBILITY_TOL", "Variable", "ConstraintSpec", "DesignProblem", "ConstraintResult",
+           "Verification", "DerivativeFreeResult", "DesignResult", "optimize", "verify_design",
+           "solve_derivative_free"]
+
 #: Scaled slack below which a constraint counts as active.
 ACTIVE_TOL = 1e-6
 #: Relative violation above which a point is infeasible.

@@ -21,6 +21,9 @@ from typing import Any, Mapping
 
 from ipmc_opt.errors import LIMITS, MAX_DRIVE_VOLTAGE, MAX_SEGMENTS, InputError, check_integer, check_length, check_range
 
+__all__ = ["UNITS", "SCHEMAS", "PHYSICAL", "check_physical", "LIST_KEYS", "Spec", "default_path", "load_spec",
+           "spec_from_mapping", "parse_quantity"]
+
 #: Units accepted per dimension, with their factor to SI.
 UNITS: dict[str, dict[str, float]] = {
     "length": {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6},

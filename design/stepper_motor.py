@@ -50,6 +50,8 @@ from ipmc_opt.parameters import PARAM_NAMES
 from .device import SampledDevice
 from .strip import StripActuator, _dynamic_step, smooth_positive, static_function
 
+__all__ = ["STEPPER_FIELDS", "SUBSTEPS", "SteppingResponse", "StepperFigures", "StepperMotor", "stepper_outputs"]
+
 #: Order of the mechanism vector ``m`` of the stepper's CasADi functions.
 STEPPER_FIELDS = ("wheel_radius", "n_teeth", "inertia", "damping", "load_torque", "pawl_stiffness",
                   "overtravel", "smoothing")

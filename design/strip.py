@@ -38,6 +38,8 @@ from ipmc_opt.model import as_parameter_vector
 from ipmc_opt.parameters import PARAM_NAMES, Parameters
 from ipmc_opt.statics import steady_state_function
 
+__all__ = ["STATIC_OUTPUTS", "StaticResponse", "StripActuator", "check_state", "static_function", "smooth_positive"]
+
 #: Named outputs of `StripActuator.static_function`, in order.
 STATIC_OUTPUTS = ("y_free", "k_b", "F_b", "y_tip", "tip_angle", "tip_x", "current")
 

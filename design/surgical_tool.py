@@ -48,6 +48,8 @@ from ipmc_opt.parameters import PARAM_NAMES
 from .device import SampledDevice
 from .strip import StripActuator, _dynamic_step, check_state
 
+__all__ = ["TISSUE_FIELDS", "TOOL_FIELDS", "SUBSTEPS", "Tissue", "StrainGauge", "CuttingResponse", "SurgicalTool"]
+
 #: Order of the tissue vector of the CasADi functions.
 TISSUE_FIELDS = ("k_0", "k_2", "cut_force", "cut_force_per_depth")
 #: Order of the tool vector (blade, gap, gauge).

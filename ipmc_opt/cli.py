@@ -17,6 +17,9 @@ from .fileio import CSV_SUFFIXES, FIGURE, OutputPlan, csv_table_text, read_wavef
 from .geometry import Geometry
 from .model import IPMCModel, SimulationResult
 from .parameters import PARAM_NAMES, Parameters
+from .units import human
+
+__all__ = ["WAVEFORMS", "SAFE_VOLTAGE", "register", "waveform", "write_simulation_csv", "plot_simulation", "run"]
 
 WAVEFORMS = ("step", "sine", "square", "csv")
 #: Above this a real strip electrolyses and dries out (ipmc-model.md).
@@ -163,6 +166,8 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plan.write(args.plot, lambda tmp: plot_simulation(tmp, result))
     plan.commit()
-    print(f"simulated {t.size} samples ({t[-1] - t[0]:g} s): peak current {1e3 * np.max(np.abs(result.current)):.3g} mA, "
-          f"peak displacement {1e3 * np.max(np.abs(result.displacement)):.3g} mm -> {args.out}")
+    peak = {k: float(np.max(np.abs(getattr(result, k)))) for k in ("current", "displacement", "blocked_force")}
+    print(f"simulated {t.size} samples ({t[-1] - t[0]:g} s): peak current {human(peak['current'], 'A', 3)}, "
+          f"peak displacement {human(peak['displacement'], 'm', 3)}, peak blocked force "
+          f"{human(peak['blocked_force'], 'N', 3)} -> {args.out} (SI columns)")
     return 0

@@ -17,6 +17,8 @@ from . import equations as eq
 from .parameters import PARAM_NAMES
 from .statics import steady_expressions
 
+__all__ = ["DAE_OUTPUTS", "dae_function", "steady_point"]
+
 #: Output rows of `dae_function` (same meaning as the simulator's).
 DAE_OUTPUTS = ("current", "displacement", "tip_x", "tip_y", "tip_angle", "blocked_force")
 

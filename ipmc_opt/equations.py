@@ -18,6 +18,10 @@ import casadi as ca
 
 from .parameters import PARAM_NAMES
 
+__all__ = ["LAMBDA_1", "Segments", "unpack", "solve_ladder", "solve_circuit", "MAX_SEGMENT_ANGLE", "arc_chain",
+           "curvature", "quasi_static_outputs", "max_segment_angle", "free_deflection_small", "blocked_force",
+           "contact_force"]
+
 #: First-mode eigenvalue of a clamped-free beam (lambda_1 L).
 LAMBDA_1 = 1.8751040687119611
 

@@ -24,6 +24,10 @@ import numpy as np
 
 from .errors import InputError, NumericalError, parse_number
 
+__all__ = ["COLUMNS", "OUTPUT_CHANNELS", "UNITS", "parse_column", "read_waveform_csv", "atomic_write",
+           "write_text_atomic", "write_json_atomic", "one_line", "csv_table_text", "save_figure_atomic", "jsonable",
+           "json_text", "JSONResultMixin", "JSON_SUFFIXES", "CSV_SUFFIXES", "FIGURE", "figure_suffixes", "OutputPlan"]
+
 #: Canonical (SI) column name of each quantity.
 COLUMNS = {"time": "time_s", "voltage": "voltage_V", "current": "current_A", "displacement": "displacement_m", "force": "force_N"}
 #: Measured output channels, in the order files are written.

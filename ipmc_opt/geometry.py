@@ -9,6 +9,8 @@ import numpy as np
 
 from .errors import InputError, check_length, check_real
 
+__all__ = ["GEOMETRY_FIELDS", "Geometry"]
+
 #: Order of the geometry vector passed to the CasADi functions.
 GEOMETRY_FIELDS = ("length", "width", "thickness", "laser_position", "force_position")
 

@@ -16,6 +16,8 @@ import numpy as np
 from .dae import DAE_OUTPUTS, dae_function, steady_point
 from .parameters import PARAM_NAMES
 
+__all__ = ["linear_system_function", "LinearModel", "linearize"]
+
 
 @lru_cache(maxsize=None)
 def linear_system_function(n: int) -> ca.Function:

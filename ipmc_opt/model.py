@@ -30,6 +30,9 @@ from .errors import MAX_SEGMENTS, MAX_SUBSTEPS, InputError, as_real_array, check
 from .geometry import Geometry
 from .parameters import PARAM_NAMES, Parameters
 
+__all__ = ["OUTPUTS", "DIAGNOSTICS", "UNIFORM_RTOL", "SimulationResult", "IPMCModel", "check_time_and_input",
+           "as_parameter_vector"]
+
 #: Rows of the simulator's output matrix.
 OUTPUTS = ("current", "displacement", "tip_x", "tip_y", "tip_angle", "blocked_force")
 #: Diagnostic rows that follow `OUTPUTS` in the simulator output.

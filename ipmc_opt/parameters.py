@@ -19,6 +19,8 @@ import numpy as np
 
 from .errors import InputError, check_real
 
+__all__ = ["PARAM_NAMES", "Parameter", "TRANSFORMS", "ENTRY_FIELDS", "Parameters"]
+
 #: Canonical parameter order of every CasADi function in the toolkit.
 PARAM_NAMES = (
     "rho_s", "c_A", "r_c", "r_p", "j_0", "V_0", "R_0",

@@ -18,6 +18,9 @@ import numpy as np
 from . import equations as eq
 from .parameters import PARAM_NAMES
 
+__all__ = ["STEADY_OUTPUTS", "STEADY_ITERATIONS", "SteadyState", "steady_expressions", "steady_state_function",
+           "steady_state"]
+
 #: Named outputs of `steady_state_function`, in order.
 STEADY_OUTPUTS = ("charge", "curvature", "displacement", "tip_x", "tip_y", "tip_angle",
                   "y_free", "k_b", "blocked_force", "current", "newton_update")

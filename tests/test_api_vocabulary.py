@@ -129,3 +129,22 @@ assert matplotlib.get_backend() == "svg", matplotlib.get_backend()
     run = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "s.png").stat().st_size > 5000
+
+
+#: Modules rewritten on a parallel branch when this test was written; they get __all__ at the merge.
+_ALL_PENDING = {"tuning.cases.manipulator"}
+
+
+def test_every_public_module_declares_all_and_every_listed_name_exists():
+    from test_docstrings import public_modules
+
+    missing, unknown = [], []
+    for module in public_modules():
+        if module.__name__ in _ALL_PENDING:
+            continue
+        names = getattr(module, "__all__", None)
+        if names is None:
+            missing.append(module.__name__)
+            continue
+        unknown += [f"{module.__name__}.{n}" for n in names if not hasattr(module, n)]
+    assert missing == [] and unknown == []

@@ -117,3 +117,12 @@ def test_channel_fit_tells_the_noise_floor_from_a_model_error():
     assert lines[0] == f"a.csv: displacement_m NRMSE {100 * at_floor['nrmse']:.3f} %, RMS/sigma " \
                        f"{at_floor['rms_over_sigma']:.2f}"
     assert "noise floor" in lines[-1]
+
+
+def test_simulate_prints_human_units_and_writes_si(tmp_path, capsys):
+    out = tmp_path / "sim.csv"
+    assert ipmc_cli.main(["simulate", "step", "--duration", "1", "--rate", "200", "--n-segments", "6",
+                          "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert " mA, peak displacement " in text and " mm, peak blocked force " in text and "uN" in text
+    assert "displacement_m" in out.read_text()

@@ -35,6 +35,8 @@ from ipmc_opt.progress import Progress
 
 from .cases import CASES, SIZES, plot_case, run_case
 
+__all__ = ["SPECIAL", "register", "MAX_RUNS", "handler"]
+
 #: Subcommand words that are not cases.
 SPECIAL = ("crosscheck", "stability")
 

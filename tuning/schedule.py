@@ -20,6 +20,8 @@ import numpy as np
 
 from ipmc_opt import InputError
 
+__all__ = ["GainSchedule", "fit_gain_schedule"]
+
 #: Points of the grid on which shape constraints are imposed.
 _GRID_POINTS = 41
 

@@ -32,6 +32,9 @@ from . import CaseResult
 from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
 
+__all__ = ["DT", "RAMP", "TF", "NOISE", "TAU_D", "START", "BOUNDS", "SIZES", "make_joint", "make_rig",
+           "step_reference", "reference_model", "run"]
+
 DT = 0.02                 # sampling period [s] (50 Hz)
 RAMP = 0.6                # duration of the smoothed reference step [s]
 TF = 0.1                  # derivative filter time constant [s] (limits the derivative kick on steps)

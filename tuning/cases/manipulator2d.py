@@ -45,6 +45,8 @@ from . import CaseResult, tuner_summary
 from ._references import first_order_model
 from .manipulator import DT, NOISE, TF, loop_constants, make_rig
 
+__all__ = ["LAP", "FRACTION", "TAU_D", "SIZES", "reference_model", "tip_path", "run"]
+
 LAP = 4.0                   # time per lap of each shape [s]
 FRACTION = 0.6              # path size as a fraction of the tip travel of the spec's range
 TAU_D = 0.15                # desired angle response time constant [s]

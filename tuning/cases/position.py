@@ -33,6 +33,9 @@ from ..rig import VirtualRig
 from . import CaseResult, noise_free, tuner_summary, worst_status
 from ._references import first_order_model
 
+__all__ = ["DT", "NOISE", "STEP", "SINE", "TAU_D", "START", "BOUNDS", "SIZES", "reference", "reference_model",
+           "make_rig", "run", "stability_study"]
+
 DT = 0.01            # sampling period [s] (100 Hz)
 NOISE = 2e-6         # laser noise [m]
 STEP = 1e-3          # step height [m]

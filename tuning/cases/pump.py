@@ -42,6 +42,9 @@ from ..rig import VirtualRig
 from . import CaseResult, noise_free
 from ._references import first_order_model
 
+__all__ = ["DT", "NOISE", "REFERENCES", "TAU_D", "START_LOOP", "BOUNDS_LOOP", "GAIN_FREQUENCY", "SIZES", "make_pump",
+           "gains", "references", "make_rig", "period_reference", "reference_model", "run", "drift_tracking"]
+
 DT = 0.05                  # sampling period [s] (20 Hz)
 NOISE = 2e-6               # membrane deflection sensor noise [m]
 REFERENCES = ((0.1, 100e-6), (0.1, 300e-6), (0.05, 100e-6), (0.05, 300e-6))  # the book's (Hz, m)

@@ -32,6 +32,9 @@ from . import CaseResult
 from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
 
+__all__ = ["DT", "NOISE", "RAMP", "TAU_D", "START", "BOUNDS", "SIZES", "make_tool", "make_rig", "contact_model",
+           "force_reference", "reference_model", "run"]
+
 DT = 0.01                   # sampling period [s] (100 Hz)
 NOISE = 2e-6                # force sensor noise [N]
 RAMP = 0.5                  # duration of the smoothed force step [s]
