@@ -32,6 +32,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import equations as eq
+from ipmc_opt.api import deprecated_attribute
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import as_parameter_vector
@@ -204,18 +205,24 @@ class StripActuator:
 
     # ---- dynamics ----------------------------------------------------------------------
     @property
-    def n_step_states(self) -> int:
+    def n_states(self) -> int:
         """Length of the state carried by `dynamic_step`: physical state plus Newton warm start."""
         return int(self.dynamic_step().size1_in(0))
 
+    @property
+    def n_step_states(self) -> int:
+        """Deprecated name of `n_states` (the carried state length, as on every device)."""
+        deprecated_attribute("StripActuator", "n_step_states", "n_states")
+        return self.n_states
+
     def initial_state(self) -> np.ndarray:
         """Rest state (all zero) for `dynamic_step`."""
-        return np.zeros(self.n_step_states)
+        return np.zeros(self.n_states)
 
     def dynamic_step(self) -> ca.Function:
         """One sampling interval of the strip for a mechanism simulation.
 
-        ``(x[n_step_states], u, p, g, dt) -> (x_next, y_free, tip_y, current)``:
+        ``(x[n_states], u, p, g, dt) -> (x_next, y_free, tip_y, current)``:
         the model's own SDIRK step (`ipmc_opt.IPMCModel.step_function`);
         ``y_free`` is the quasi-static free deflection at s_f *at the start*
         of the interval (blocked force / k_b, a function of the charge state

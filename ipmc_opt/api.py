@@ -14,7 +14,7 @@ import functools
 import warnings
 from typing import Any, Callable, TypeVar
 
-__all__ = ["renamed_keywords", "deprecated_keyword"]
+__all__ = ["renamed_keywords", "deprecated_keyword", "deprecated_attribute", "integer_seed"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -32,6 +32,22 @@ def deprecated_keyword(owner: str, old: str, new: str, stacklevel: int = 3) -> N
         Passed to `warnings.warn` (3 points at the caller of a decorated function).
     """
     warnings.warn(f"{owner}({old}=...) is deprecated; use {new}=... (the same meaning)", DeprecationWarning,
+                  stacklevel=stacklevel)
+
+
+def deprecated_attribute(owner: str, old: str, new: str, stacklevel: int = 3) -> None:
+    """Warn that attribute ``old`` of ``owner`` is now called ``new`` (DeprecationWarning).
+
+    Parameters
+    ----------
+    owner : str
+        Class name shown in the message.
+    old, new : str
+        The old and the new attribute name.
+    stacklevel : int
+        Passed to `warnings.warn` (3 points at the code reading a property).
+    """
+    warnings.warn(f"{owner}.{old} is deprecated; use {owner}.{new} (the same value)", DeprecationWarning,
                   stacklevel=stacklevel)
 
 
@@ -80,3 +96,42 @@ def renamed_keywords(**renames: str) -> Callable[[F], F]:
 
     return decorate
 
+
+def integer_seed(random_state: Any, name: str = "random_state") -> int:
+    """An integer seed >= 0 from ``random_state`` (an int, or a numpy Generator that one is drawn from).
+
+    For code that derives several seeded streams (``seed``, ``seed + 1``, ...)
+    and therefore needs the integer itself.
+
+    Parameters
+    ----------
+    random_state : int or numpy.random.Generator
+    name : str
+        Name in the error message.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    ipmc_opt.errors.InputError
+        Anything else, or a negative integer.
+    """
+    import numpy as np
+
+    from .errors import InputError
+
+    if isinstance(random_state, np.random.Generator):
+        return int(random_state.integers(0, 2**31 - 1))
+    if isinstance(random_state, (bool, np.bool_)) or not isinstance(random_state, (int, np.integer)):
+        try:  # "3" from a command line or 3.0 from a JSON file
+            value = float(random_state)
+        except (TypeError, ValueError):
+            value = float("nan")
+        if not (value == value and value.is_integer()):
+            raise InputError(f"{name} = {random_state!r} must be an integer >= 0 or a numpy.random.Generator")
+        random_state = int(value)
+    if random_state < 0:
+        raise InputError(f"{name} = {random_state} must be >= 0")
+    return int(random_state)

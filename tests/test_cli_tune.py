@@ -61,8 +61,8 @@ def test_stability_subcommand(tmp_path, capsys, monkeypatch):
     import tuning.cases.position as pos
 
     real = pos.stability_study
-    monkeypatch.setattr(pos, "stability_study", lambda n_runs, seed, **kw: real(n_runs=n_runs, seed=seed, seconds=2.5,
-                                                                                iterations=2))
+    monkeypatch.setattr(pos, "stability_study", lambda n_runs, random_state, **kw: real(
+        n_runs=n_runs, random_state=random_state, seconds=2.5, max_iter=2))
     out = tmp_path / "s.json"
     code, stdout, err = _run(["tune", "stability", "--out", str(out), "--runs", "2"], capsys)
     assert code == 0, err
@@ -101,7 +101,7 @@ def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
                      status_message="IFTTuner stalled: the measured criterion rose after every step (5 rejections)",
                      comparison={"tuned": {"name": "PID", "J": 0.5}, "alternative": {"name": "PI", "J": 0.6},
                                  "start": {"name": "start", "J": 1.0}})
-    monkeypatch.setattr(cli, "run_case", lambda case, size, seed, design=None: res)
+    monkeypatch.setattr(cli, "run_case", lambda case, size, random_state, design=None: res)
     out = tmp_path / "r.json"
     code, stdout, err = _run(["tune", "position", "--out", str(out)], capsys)
     assert code == 1

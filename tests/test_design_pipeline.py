@@ -42,7 +42,7 @@ def test_every_device_implements_the_protocol(strip):
         step = dev.step_function()
         assert step.name_in() == ["x", "u", "c", "p", "g", "dt"], name
         # n_states is read from the step, and the output names cover every row of y.
-        assert dev.n_states == step.size1_in(0) and dev.n_states > strip.n_step_states - 1
+        assert dev.n_states == step.size1_in(0) and dev.n_states > strip.n_states - 1
         assert step.size1_out(1) == len(dev.outputs) == len(dev.output_units)
         assert dev.constants().size == step.size1_in(2)
         t = np.arange(40) * 5e-3
@@ -153,7 +153,7 @@ def test_shipped_designs_match_the_shipped_specs_and_rebuild_their_devices():
 def test_device_plant_builds_model_and_rig(strip):
     axis = ManipulatorAxes.from_design(ManipulatorDesign(0.01, 0.008, 7e-3, 16e-3), n_segments=6).axis()
     model = device_plant(axis, 0.02, "beta")
-    rig = device_plant(axis, 0.02, "beta", rig=True, noise_std=1e-4, seed=3)
+    rig = device_plant(axis, 0.02, "beta", rig=True, noise_std=1e-4, random_state=3)
     assert type(model) is IPMCPlant and rig.device is axis and rig.nominal_plant().device is axis
     with pytest.raises(ipmc_opt.InputError, match="drive inputs"):
         device_plant(ManipulatorAxes(strip, 7e-3, 1e-6, 16e-3), 0.02, "beta_1")
@@ -229,7 +229,7 @@ def test_tuned_pump_is_the_designed_pump(tmp_path, capsys):
 def test_two_axis_manipulator_tracks_the_square_and_circle(tmp_path):
     from tuning.cases import plot_case, run_case
 
-    res = run_case("manipulator2d", "ci", seed=0)
+    res = run_case("manipulator2d", "ci", random_state=0)
     d = res.to_dict()
     path = d["details"]["path"]
     assert d["stability"]["closed_loop_stable_on_model"] and d["stability"]["applied_controllers_stable_on_model"]

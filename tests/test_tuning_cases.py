@@ -26,7 +26,7 @@ def _check(res, min_ratio):
 
 
 def test_position_case(tmp_path):
-    res = run_case("position", "ci", seed=0)
+    res = run_case("position", "ci", random_state=0)
     d = _check(res, 10)
     ev = d["details"]["evaluation"]
     assert ev["tuned"]["J_step"] < ev["initial"]["J_step"] and ev["tuned"]["J_sine"] < ev["initial"]["J_sine"]
@@ -37,7 +37,7 @@ def test_position_case(tmp_path):
 
 
 def test_manipulator_case():
-    res = run_case("manipulator", "ci", seed=0)
+    res = run_case("manipulator", "ci", random_state=0)
     d = _check(res, 10)
     stages = d["details"]["stages"]
     assert stages["disturbance_rejection"]["criterion_final"] < stages["disturbance_rejection"]["criterion_initial"]
@@ -70,7 +70,7 @@ def test_manipulator_case():
 
 
 def test_finger_case():
-    res = run_case("finger", "ci", seed=0)
+    res = run_case("finger", "ci", random_state=0)
     d = _check(res, 10)
     sched = d["details"]["schedule"]
     assert d["details"]["fitted_schedule"]["status"] == "optimal" and sched["degree"] == 2
@@ -97,7 +97,7 @@ def _check_schedule_comparison(d):
 
 
 def test_surgical_case():
-    res = run_case("surgical", "ci", seed=0)
+    res = run_case("surgical", "ci", random_state=0)
     d = _check(res, 10)
     cut = d["details"]["cutting"]
     depth = [c["depth_m"] for c in cut]
@@ -111,7 +111,7 @@ def test_surgical_case():
 
 @pytest.mark.slow
 def test_pump_case():
-    res = run_case("pump", "ci", seed=0)
+    res = run_case("pump", "ci", random_state=0)
     d = _check(res, 5)
     refs = d["details"]["references"]
     assert [(r["frequency_Hz"], r["amplitude_requested_m"]) for r in refs] == [(0.1, 1e-4), (0.1, 3e-4),
@@ -128,7 +128,7 @@ def test_pump_case():
 def test_stability_study_ci():
     from tuning.cases.position import stability_study
 
-    res = stability_study(n_runs=10, seconds=2.5, iterations=4)
+    res = stability_study(n_runs=10, seconds=2.5, max_iter=4)
     assert res["runs"] == 10 and res["destabilised_runs"] == 0
     assert res["improvement_ratio"]["min"] > 1
 
@@ -139,7 +139,7 @@ def test_unknown_case_and_bad_size():
     with pytest.raises(InputError, match="size"):
         run_case("position", size="huge")
     with pytest.raises(InputError, match="seed"):
-        run_case("position", seed=-1)
+        run_case("position", random_state=-1)
     assert set(CASES) == {"position", "finger", "pump", "manipulator", "manipulator2d", "surgical"}
 
 

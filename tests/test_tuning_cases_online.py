@@ -14,7 +14,7 @@ TD = ([0.4], [1.0, -0.6])
 
 
 def _plant(noise=0.0):
-    return DiscretePlant([0.5], [1.0, -0.5], dt=1.0, noise_std=noise, seed=0)
+    return DiscretePlant([0.5], [1.0, -0.5], dt=1.0, noise_std=noise, random_state=0)
 
 
 def _periodic_J(rho, yd, periods=8):
@@ -56,7 +56,7 @@ def test_online_ift_lowers_the_criterion_on_an_lti_loop():
 def test_online_ift_tracks_a_drying_strip():
     from tuning.cases.pump import drift_tracking
 
-    res = drift_tracking(seed=0, updates=5)
+    res = drift_tracking(random_state=0, max_iter=5)
     # The frozen gains lose tracking as alpha_0 and c_A fall by 40 %; online IFT keeps up by raising the gains.
     assert res["J_end_online"] < res["J_end_frozen"] / 3
     assert res["gains_end_online"]["ki"] > 1.2 * res["gains_start"]["ki"]

@@ -33,7 +33,7 @@ def test_nominal_rig_equals_the_ipmc_plant(model):
 
 
 def test_drift_law_and_clock(model):
-    rig = VirtualRig(model, dt=DT, drift={"c_A": -0.05, "alpha_0": -0.1}, drift_time=100.0, seed=4)
+    rig = VirtualRig(model, dt=DT, drift={"c_A": -0.05, "alpha_0": -0.1}, drift_time=100.0, random_state=4)
     p0 = rig.parameters_at(0.0)
     i_c, i_a = ipmc_opt.PARAM_NAMES.index("c_A"), ipmc_opt.PARAM_NAMES.index("alpha_0")
     np.testing.assert_allclose(rig.parameters_at(100.0)[[i_c, i_a]] / p0[[i_c, i_a]], [0.95, 0.9], rtol=1e-12)
@@ -48,7 +48,7 @@ def test_drift_law_and_clock(model):
 
 
 def test_perturbation_is_seeded(model):
-    a, b, c = (VirtualRig(model, dt=DT, seed=s) for s in (3, 3, 4))
+    a, b, c = (VirtualRig(model, dt=DT, random_state=s) for s in (3, 3, 4))
     np.testing.assert_array_equal(a.params.vector(), b.params.vector())
     assert not np.allclose(a.params.vector(), c.params.vector())
     assert a.nominal_plant().params.vector() == pytest.approx(ipmc_opt.Parameters.reference().vector())
@@ -92,7 +92,7 @@ def test_finger_mechanism_matches_the_design_model(model):
 
 
 def test_saturating_reference_is_flagged(model):
-    rig = VirtualRig(model, dt=DT, noise_std=1e-6, seed=1)
+    rig = VirtualRig(model, dt=DT, noise_std=1e-6, random_state=1)
     big = _ref(80, 20e-3)  # 20 mm needs far more than 3 V
     e = rig.run(big, PI(200.0, 2000.0, dt=DT))
     assert e.saturated and e.n_saturated > 0

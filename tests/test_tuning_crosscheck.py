@@ -10,7 +10,7 @@ from tuning.crosscheck import rel_diff, run_crosscheck
 
 @pytest.mark.slow
 def test_crosscheck_ci_report():
-    d = run_crosscheck("ci", seed=0)
+    d = run_crosscheck("ci", random_state=0)
     json.dumps(d)  # JSON-ready
     assert d["lti_noise_free"]["max_rel_diff_ift_vs_ad"] < 1e-10
     assert d["lti_noise_free"]["max_rel_diff_ad_vs_fd"] < 1e-6

@@ -46,7 +46,7 @@ def test_closed_loop_poles_decide_stability():
 
 
 def test_noise_is_seeded_and_has_the_given_std():
-    plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.1, seed=3)
+    plant = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.1, random_state=3)
     c = PI(0.18, 0.02, dt=1.0)
     e1 = plant.run(np.ones(4000), c, rng=7)
     e2 = plant.run(np.ones(4000), c, rng=7)
@@ -121,7 +121,7 @@ def test_ipmc_fast_and_sample_by_sample_paths_agree(ipmc):
         plant = IPMCPlant(ipmc, dt=0.01, noise_std=1e-5, fast=fast, input_disturbance=0.1 * np.ones(120))
         e = plant.run(r, PID(100.0, 1000.0, 0.5, dt=0.01), rng=5)
         first = plant.run(r[:60], PID(100.0, 1000.0, 0.5, dt=0.01), rng=6)
-        assert first.final_state.shape == (plant.n_state,)
+        assert first.final_state.shape == (plant.n_states,)
         out.append((e, first))
     (a, fa), (b, fb) = out
     assert a.saturated and b.saturated and a.n_saturated == b.n_saturated

@@ -116,7 +116,7 @@ def handler(args: argparse.Namespace) -> int:
         from .reports import crosscheck_table, plot_crosscheck
 
         with Progress("ipmc tune crosscheck", unit="iteration", quiet=quiet):
-            data = run_crosscheck(size=args.size, seed=seed)
+            data = run_crosscheck(size=args.size, random_state=seed)
         plan.write_json(args.out, data)
         if args.plot is not None:
             plan.write(args.plot, lambda tmp: plot_crosscheck(data, tmp))
@@ -129,9 +129,9 @@ def handler(args: argparse.Namespace) -> int:
 
         runs = _int("--runs", args.runs, 1, MAX_RUNS)
         # ci: 3 s records, 6 iterations; full: 4 s records, 10 iterations.
-        extra = {} if args.size == "ci" else {"seconds": 4.0, "iterations": 10}
+        extra = {} if args.size == "ci" else {"seconds": 4.0, "max_iter": 10}
         with Progress("ipmc tune stability", unit="step", quiet=quiet):
-            data = stability_study(n_runs=runs, seed=seed, **extra)
+            data = stability_study(n_runs=runs, random_state=seed, **extra)
         plan.write_json(args.out, data)
         if args.plot is not None:
             plan.write(args.plot, lambda tmp: plot_stability(data, tmp))
@@ -145,7 +145,7 @@ def handler(args: argparse.Namespace) -> int:
 
         design = read_design(args.design)
     with Progress(f"ipmc tune {case}", unit="iteration", quiet=quiet):
-        result = run_case(case, size=args.size, seed=seed, design=design)
+        result = run_case(case, size=args.size, random_state=seed, design=design)
     # the result's converter writes a NaN as null: the criterion must be a number to be reported
     check_finite_result("tuning criterion", {"initial": result.criterion_initial, "final": result.criterion_final},
                         cause="the closed loop diverged on the virtual rig")

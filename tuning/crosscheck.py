@@ -27,6 +27,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 
 from .closed_loop import closed_loop
 from .controllers import PI, PID, PID2DOF, Controller, q_filter, q_from_z
@@ -328,7 +329,8 @@ def _mismatch_case(size: str, setup: dict) -> dict:
     return out
 
 
-def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
+@renamed_keywords(seed="random_state")
+def run_crosscheck(size: str = "ci", random_state: int | np.random.Generator = 0) -> dict:
     """Run the whole cross-check and return its figures as a JSON-ready dict.
 
     Parameters
@@ -336,8 +338,8 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     size : {"ci", "full"}, optional
         "ci": ~200 noisy runs, a 2 s IPMC record at 100 Hz with 6 segments;
         "full": 2000 runs, 4 s at 200 Hz, 10 segments.
-    seed : int, optional
-        Seed of the noisy runs.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the noisy runs (``seed=`` is its deprecated alias).
 
     Returns
     -------
@@ -350,10 +352,7 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     """
     if size not in _SIZES:
         raise InputError(f"size = {size!r}; choose one of {', '.join(_SIZES)}")
-    try:
-        seed = int(seed)
-    except (TypeError, ValueError):
-        raise InputError(f"seed = {seed!r} is not an integer") from None
+    seed = integer_seed(random_state)
     t0 = time.perf_counter()
     lti, noise = _lti_case(size, seed)
     ipmc, setup = _ipmc_case(size)

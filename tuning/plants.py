@@ -33,6 +33,7 @@ from scipy import signal
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.api import deprecated_attribute, renamed_keywords
 
 from .closed_loop import ClosedLoop, PlantModel, check_reference
 from .controllers import Controller, q_add, q_filter, q_from_z, q_mul, q_roots, z_from_q
@@ -285,14 +286,15 @@ class DiscretePlant(_PlantBase):
         Deterministic output disturbance added in normal experiments.
     input_disturbance : array_like, optional
         Deterministic input disturbance (added to u) in normal experiments.
-    seed : int or numpy.random.Generator, optional
-        Seed of the plant's own noise generator.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the plant's own noise generator (``seed=`` is its deprecated alias).
     """
 
+    @renamed_keywords(seed="random_state")
     def __init__(self, num: Sequence[float], den: Sequence[float], dt: float, noise_std: float = 0.0,
                  noise=None, input_limit: float | None = None, disturbance=None, input_disturbance=None,
-                 seed=None) -> None:
-        super().__init__(dt, noise_std, input_limit, disturbance, input_disturbance, seed, noise)
+                 random_state=None) -> None:
+        super().__init__(dt, noise_std, input_limit, disturbance, input_disturbance, random_state, noise)
         self.b, self.a = q_from_z(num, den, name="plant")
         if self.b[0] != 0.0:
             raise InputError(f"plant num = {list(num)!r}, den = {list(den)!r} has direct feedthrough; "
@@ -417,8 +419,8 @@ class IPMCPlant(_PlantBase):
     disturbance, input_disturbance : array_like, optional
         Deterministic output [output unit] / input [V] disturbances in normal
         experiments.
-    seed : int or numpy.random.Generator, optional
-        Seed of the plant's own noise generator.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the plant's own noise generator (``seed=`` is its deprecated alias).
     fast : bool, optional
         Run experiments with the tuning controllers as one compiled CasADi
         closed loop (`tuning.closed_loop`, the same sample sequence) when the
@@ -439,10 +441,11 @@ class IPMCPlant(_PlantBase):
     (13, N) array of per-sample parameters.
     """
 
+    @renamed_keywords(seed="random_state")
     def __init__(self, model: ipmc_opt.IPMCModel | None = None, params: ipmc_opt.Parameters | None = None,
                  dt: float = 0.01, output: str | Callable = "displacement", noise_std: float = 0.0,
                  voltage_limit: float | None = 3.0, geometry: ipmc_opt.Geometry | None = None, disturbance=None,
-                 input_disturbance=None, seed=None, fast: bool = True, device=None,
+                 input_disturbance=None, random_state=None, fast: bool = True, device=None,
                  operating_voltage: float = 0.0) -> None:
         from design.device import SampledDevice, StripDevice
 
@@ -462,7 +465,7 @@ class IPMCPlant(_PlantBase):
         if device.n_inputs != 1:
             raise InputError(f"{type(device).__name__} has {device.n_inputs} drive inputs; a tuning plant has one "
                              "(tune each axis on its own plant, e.g. ManipulatorAxes.axis())")
-        super().__init__(dt, noise_std, voltage_limit, disturbance, input_disturbance, seed)
+        super().__init__(dt, noise_std, voltage_limit, disturbance, input_disturbance, random_state)
         self.model = model
         self.device = device
         self.params = device.strip.params if params is None else params
@@ -485,9 +488,15 @@ class IPMCPlant(_PlantBase):
                 f"voltage_limit={self.input_limit!r})")
 
     @property
-    def n_state(self) -> int:
-        """Size of the step-function state (the device's `n_states`)."""
+    def n_states(self) -> int:
+        """Length of the carried step-function state (the device's `n_states`)."""
         return int(self._step.size1_in(0))
+
+    @property
+    def n_state(self) -> int:
+        """Deprecated name of `n_states`."""
+        deprecated_attribute(type(self).__name__, "n_state", "n_states")
+        return self.n_states
 
     def parameter_vector(self, experiment: int) -> np.ndarray:
         """Parameters for experiment number ``experiment`` (override to drift).
@@ -515,9 +524,9 @@ class IPMCPlant(_PlantBase):
         npar = len(ipmc_opt.PARAM_NAMES)
         if pv.shape not in ((npar,), (npar, n)):
             raise InputError(f"parameter_vector returned shape {pv.shape}; expected (13,) or (13, {n})")
-        x = np.zeros(self.n_state) if initial_state is None else np.asarray(initial_state, float).ravel().copy()
-        if x.shape != (self.n_state,):
-            raise InputError(f"initial_state has {x.size} values; this plant's state has {self.n_state}")
+        x = np.zeros(self.n_states) if initial_state is None else np.asarray(initial_state, float).ravel().copy()
+        if x.shape != (self.n_states,):
+            raise InputError(f"initial_state has {x.size} values; this plant's state has {self.n_states}")
         if self.fast and pv.ndim == 1 and isinstance(controller, Controller):
             return self._simulate_graph(r, v, du, controller, x, pv)
         if pv.ndim == 1:
@@ -555,7 +564,7 @@ class IPMCPlant(_PlantBase):
     def closed_loop_model(self) -> PlantModel:
         """The device as CasADi step/output functions, ``theta = [p, g, dt, c]``."""
         # Structural key: the device class and structure and the measured output; the numbers are theta.
-        return PlantModel(step=self._step, output=self._out, x0=np.zeros(self.n_state), theta=self.theta(),
+        return PlantModel(step=self._step, output=self._out, x0=np.zeros(self.n_states), theta=self.theta(),
                           input_limit=self.input_limit, key=("IPMCPlant",) + self._key)
 
     def linearization(self, voltage: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -582,7 +591,7 @@ class IPMCPlant(_PlantBase):
         cache = self.__dict__.setdefault("_lin_cache", {})
         if key in cache:
             return cache[key]
-        x0 = np.zeros(self.n_state)
+        x0 = np.zeros(self.n_states)
         if voltage != 0.0:
             # March to the steady state of the discrete scheme (slow relaxation: many steps).
             for _ in range(20000):
@@ -632,7 +641,7 @@ def device_plant(device: "SampledDevice", dt: float, output: str | Callable, *, 
     rig : bool, optional
         Build the virtual rig instead of the model plant.
     **options
-        Passed to `IPMCPlant` or `VirtualRig` (noise_std, seed, drift, ...).
+        Passed to `IPMCPlant` or `VirtualRig` (noise_std, random_state, drift, ...).
 
     Returns
     -------

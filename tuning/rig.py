@@ -29,6 +29,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import check_positive, check_range
 
 from .plants import IPMCPlant
@@ -77,8 +78,10 @@ class VirtualRig(IPMCPlant):
         each in [-0.99, 10] (default `DRYING`); ``{}`` for no drift.
     drift_time : float, optional
         Time scale of the drift [s] (> 0, default 600 s).
-    seed : int, optional
-        Seed of the strip perturbation; the noise generator uses ``seed + 1``.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the strip perturbation; the noise generator uses ``seed + 1``
+        (a Generator gives the seed: one integer drawn from it). ``seed=`` is
+        its deprecated alias; the integer is kept as ``seed``.
     disturbance, input_disturbance : array_like, optional
         Deterministic output / input [V] disturbances in normal experiments.
     operating_voltage : float, optional
@@ -96,11 +99,13 @@ class VirtualRig(IPMCPlant):
         Number of experiments run so far.
     """
 
+    @renamed_keywords(seed="random_state")
     def __init__(self, model: ipmc_opt.IPMCModel, params: Parameters | None = None, dt: float = 0.01, *,
                  output: str | Callable = "displacement", device=None, noise_std: float = 0.0, voltage_limit: float = 3.0,
                  geometry: ipmc_opt.Geometry | None = None, perturbation: float = 0.1,
                  perturbed: Sequence[str] = PERTURBED, drift: Mapping[str, float] | None = None,
-                 drift_time: float = 600.0, seed: int = 0, disturbance=None, input_disturbance=None,
+                 drift_time: float = 600.0, random_state: int | np.random.Generator = 0, disturbance=None,
+                 input_disturbance=None,
                  operating_voltage: float = 0.0) -> None:
         if params is None and device is not None:
             params = device.strip.params
@@ -115,10 +120,12 @@ class VirtualRig(IPMCPlant):
         for name, rel in self.drift.items():
             check_range(f"drift[{name!r}]", rel, -0.99, 10.0)
         self.drift_time = check_positive("drift_time", drift_time, "s")
+        if isinstance(random_state, np.random.Generator):
+            random_state = int(random_state.integers(0, 2**31 - 1))
         try:
-            self.seed = int(seed)
+            self.seed = int(random_state)
         except (TypeError, ValueError):
-            raise InputError(f"seed = {seed!r} must be an integer") from None
+            raise InputError(f"random_state = {random_state!r} must be an integer or a numpy Generator") from None
         factors = np.exp(self.perturbation * np.random.default_rng(self.seed).standard_normal(len(perturbed)))
         p0 = nominal.vector()
         for name, f in zip(perturbed, factors):
@@ -126,7 +133,7 @@ class VirtualRig(IPMCPlant):
         self.nominal_params = nominal
         super().__init__(model, nominal.with_vector(p0), dt=dt, output=output, noise_std=noise_std,
                          voltage_limit=voltage_limit, geometry=geometry, disturbance=disturbance,
-                         input_disturbance=input_disturbance, seed=self.seed + 1, device=device,
+                         input_disturbance=input_disturbance, random_state=self.seed + 1, device=device,
                          operating_voltage=operating_voltage)
         self._p0 = p0
         self._drift_index = np.array([PARAM_NAMES.index(k) for k in self.drift], dtype=int)

@@ -38,6 +38,7 @@ import numpy as np
 
 from ipmc_opt.fileio import JSONResultMixin, jsonable, json_text, save_figure_atomic, write_text_atomic
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 from ipmc_opt.units import display_factor, split_unit_suffix
 
 __all__ = ["CASES", "DESIGNED", "SIZES", "CaseResult", "run_case", "plot_case", "write_json", "tuner_summary",
@@ -336,7 +337,9 @@ DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "mani
             "surgical": "surgical"}
 
 
-def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
+@renamed_keywords(seed="random_state")
+def run_case(name: str, size: str = "ci", random_state: int | np.random.Generator = 0,
+             design: dict | None = None) -> CaseResult:
     """Run one control case.
 
     Parameters
@@ -345,8 +348,9 @@ def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = N
         One of `CASES`.
     size : {"ci", "full"}, optional
         Problem size (default "ci": under a minute).
-    seed : int, optional
-        Seed of the rig's strip perturbation and noise (default 0).
+    random_state : int or numpy.random.Generator, optional
+        Seed of the rig's strip perturbation and noise (default 0; a Generator
+        gives one integer seed). ``seed=`` is its deprecated alias.
     design : dict, optional
         Design record of the case's device (`design.pipeline.read_design`;
         cases in `DESIGNED` only; default: the shipped default design).
@@ -364,12 +368,7 @@ def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = N
                              f"{design.get('device')!r}; design one with `ipmc design {DESIGNED[name]} --out FILE`")
     if size not in SIZES:
         raise InputError(f"size = {size!r}; choose one of {', '.join(SIZES)}")
-    try:
-        seed = int(seed)
-    except (TypeError, ValueError):
-        raise InputError(f"seed = {seed!r} must be an integer") from None
-    if seed < 0:
-        raise InputError(f"seed = {seed} must be >= 0")
+    seed = integer_seed(random_state)
     mod = _module(name)
     t0 = time.perf_counter()
     res = mod.run(size=size, seed=seed) if design is None else mod.run(size=size, seed=seed, design=design)

@@ -23,6 +23,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 from ipmc_opt.progress import report_step
 
 from ..controllers import PI, PID
@@ -103,7 +104,7 @@ def make_rig(seed: int, segments: int = 8, noise_std: float = NOISE, **kwargs) -
     VirtualRig
     """
     return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, output="displacement",
-                      noise_std=noise_std, seed=seed, **kwargs)
+                      noise_std=noise_std, random_state=seed, **kwargs)
 
 
 def _tuner(rig: VirtualRig, r: np.ndarray, seed: int, start=START, controller=None) -> IFTTuner:
@@ -188,8 +189,9 @@ def _desired(r: np.ndarray) -> np.ndarray:
     return q_filter(*q_from_z(*reference_model()), r)
 
 
-def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6, seed: int = 0,
-                    segments: int = 8) -> dict:
+@renamed_keywords(iterations="max_iter", seed="random_state")
+def stability_study(n_runs: int = 50, seconds: float = 3.0, max_iter: int = 6,
+                    random_state: int | np.random.Generator = 0, segments: int = 8) -> dict:
     """Classical IFT on ``n_runs`` seeded noisy, drifting rigs: is the loop ever destabilised?
 
     Each run draws its own strip (perturbation) and noise from ``seed + run``
@@ -204,10 +206,10 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         Number of seeded runs (default 50).
     seconds : float, optional
         Record length [s] (>= 2.5).
-    iterations : int, optional
-        IFT iterations per run.
-    seed : int, optional
-        First seed.
+    max_iter : int, optional
+        IFT iterations per run (``iterations=`` is its deprecated alias).
+    random_state : int or numpy.random.Generator, optional
+        First seed (``seed=`` is its deprecated alias).
     segments : int, optional
         Strip segments.
 
@@ -222,6 +224,7 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
     """
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise InputError(f"n_runs = {n_runs!r} must be an integer >= 1")
+    seed, iterations = integer_seed(random_state), max_iter
     t0 = time.perf_counter()
     r = reference(seconds)
     bad, ratios, rejected_runs, rejected_steps, experiments = [], [], 0, 0, []

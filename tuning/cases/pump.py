@@ -33,6 +33,7 @@ import numpy as np
 import ipmc_opt
 from design.pipeline import default_design, device_from_design
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 
 from ..controllers import PI
 from ..criterion import criterion
@@ -126,7 +127,7 @@ def make_rig(seed: int, segments: int = 6, drift=None, drift_time: float = 600.0
     -------
     VirtualRig
     """
-    return device_plant(make_pump(segments, design), DT, "deflection", rig=True, noise_std=NOISE, seed=seed,
+    return device_plant(make_pump(segments, design), DT, "deflection", rig=True, noise_std=NOISE, random_state=seed,
                         drift=drift, drift_time=drift_time)
 
 
@@ -224,7 +225,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
         traces[f"membrane deflection, {f:g} Hz {A * 1e6:.0f} um, last period [um]"] = {
             "t": t, "ylabel": "w [um]", "series": {"reference": 1e6 * r, "desired": 1e6 * yd,
                                                    "measured (tuned online)": 1e6 * fin.y}}
-    drift = drift_tracking(seed=seed, updates=cfg["updates"] + 2, segments=cfg["segments"], design=design)
+    drift = drift_tracking(random_state=seed, max_iter=cfg["updates"] + 2, segments=cfg["segments"], design=design)
     traces["drift tracking: J per normal period"] = {
         "t": np.arange(len(drift["online_trace"])), "xlabel": "normal period", "ylabel": "J [m^2]",
         "series": {"online IFT": drift["online_trace"], "frozen gains": drift["frozen_trace"]}}
@@ -257,8 +258,10 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
                       units={"output": "m", "criterion": "m^2 (sum over the four references)"})
 
 
-def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, amplitude: float | None = None,
-                   drop: float = -0.4, segments: int = 6, design: dict | None = None) -> dict:
+@renamed_keywords(seed="random_state", updates="max_iter")
+def drift_tracking(random_state: int | np.random.Generator = 0, max_iter: int = 6, frequency: float = 0.1,
+                   amplitude: float | None = None, drop: float = -0.4, segments: int = 6,
+                   design: dict | None = None) -> dict:
     """Online IFT against frozen gains on a fast-drying strip.
 
     Two identical rigs (same seed) whose ``alpha_0`` and ``c_A`` fall by
@@ -269,9 +272,11 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
 
     Parameters
     ----------
-    seed : int, optional
-    updates : int, optional
-        Gain updates during the drying run (3 periods each).
+    random_state : int or numpy.random.Generator, optional
+        Seed of both rigs (``seed=`` is its deprecated alias).
+    max_iter : int, optional
+        Gain updates during the drying run (3 periods each; ``updates=`` is its
+        deprecated alias).
     frequency, amplitude : float, optional
         Reference [Hz], [m] (default amplitude: the book's 100 um reference, `references`; the strip
         that loses 40 % of alpha_0 and c_A needs almost three times the voltage, which must stay
@@ -291,6 +296,7 @@ def drift_tracking(seed: int = 0, updates: int = 6, frequency: float = 0.1, ampl
         ``noise_free_end`` (J of the online, frozen and starting gains on a
         noise-free copy of the dried strip).
     """
+    seed, updates = integer_seed(random_state), max_iter
     if amplitude is None:
         amplitude = references(design)[0]["amplitude_m"]
     r = period_reference(frequency, amplitude)

@@ -87,7 +87,7 @@ def make_rig(seed: int, segments: int = 6, drift=None, design: dict | None = Non
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
-    return device_plant(tool, DT, "measured_force", rig=True, noise_std=NOISE, seed=seed,
+    return device_plant(tool, DT, "measured_force", rig=True, noise_std=NOISE, random_state=seed,
                         drift={} if drift is None else drift)
 
 
