@@ -124,7 +124,9 @@ def integer_seed(random_state: Any, name: str = "random_state") -> int:
 
     if isinstance(random_state, np.random.Generator):
         return int(random_state.integers(0, 2**31 - 1))
-    if isinstance(random_state, (bool, np.bool_)) or not isinstance(random_state, (int, np.integer)):
+    if isinstance(random_state, (bool, np.bool_)):
+        raise InputError(f"{name} = {random_state!r} must be an integer >= 0 or a numpy.random.Generator")
+    if not isinstance(random_state, (int, np.integer)):
         try:  # "3" from a command line or 3.0 from a JSON file
             value = float(random_state)
         except (TypeError, ValueError):

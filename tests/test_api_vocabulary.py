@@ -148,3 +148,68 @@ def test_every_public_module_declares_all_and_every_listed_name_exists():
             continue
         unknown += [f"{module.__name__}.{n}" for n in names if not hasattr(module, n)]
     assert missing == [] and unknown == []
+
+
+def test_plants_and_rig_take_random_state_and_warn_on_seed():
+    import ipmc_opt
+    from tuning.plants import DiscretePlant, IPMCPlant
+    from tuning.rig import VirtualRig
+
+    new = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.1, random_state=3)
+    with pytest.warns(DeprecationWarning, match=r"DiscretePlant\(seed=\.\.\.\) is deprecated; use random_state="):
+        old = DiscretePlant([1.0], [1.0, -0.9], dt=1.0, noise_std=0.1, seed=3)
+    c = PI(0.2, 0.05, dt=1.0)
+    assert np.array_equal(new.run(np.ones(50), c).y, old.run(np.ones(50), c).y)  # same seed, same noise
+    model = ipmc_opt.IPMCModel(n_segments=4)
+    with pytest.warns(DeprecationWarning, match="VirtualRig"):
+        a = VirtualRig(model, dt=0.01, seed=5)
+    b = VirtualRig(model, dt=0.01, random_state=5)
+    g = VirtualRig(model, dt=0.01, random_state=np.random.default_rng(0))  # a Generator gives the seed
+    assert a.seed == b.seed == 5 and a.params == b.params and 0 <= g.seed < 2**31
+    with pytest.raises(TypeError, match="give only random_state"):
+        VirtualRig(model, dt=0.01, seed=1, random_state=1)
+    plant = IPMCPlant(model, dt=0.01)
+    with pytest.warns(DeprecationWarning, match=r"IPMCPlant\.n_state is deprecated; use IPMCPlant\.n_states"):
+        assert plant.n_state == plant.n_states == plant.device.n_states
+
+
+def test_strip_n_states_is_the_carried_state_length():
+    from design.strip import StripActuator
+
+    strip = StripActuator(n_segments=4)
+    assert strip.n_states == strip.dynamic_step().size1_in(0) == strip.initial_state().size
+    with pytest.warns(DeprecationWarning, match="n_step_states is deprecated"):
+        assert strip.n_step_states == strip.n_states
+
+
+def test_tuner_fit_takes_max_iter_and_warns_on_iterations_and_updates():
+    from tuning import DiscretePlant, IFTTuner, OnlineIFT
+
+    def plant():
+        return DiscretePlant([0.5], [1.0, -0.5], dt=1.0)
+
+    args = (PI(0.2, 0.1, dt=1.0), np.ones(40))
+    new = IFTTuner(plant(), *args, reference_model=([0.3], [1.0, -0.7])).fit(max_iter=2)
+    with pytest.warns(DeprecationWarning, match=r"IFTTuner\.fit\(iterations=\.\.\.\) is deprecated; use max_iter="):
+        old = IFTTuner(plant(), *args, reference_model=([0.3], [1.0, -0.7])).fit(iterations=2)
+    assert np.allclose(new.controller_.parameters, old.controller_.parameters)
+    with pytest.warns(DeprecationWarning, match=r"OnlineIFT\.fit\(updates=\.\.\.\) is deprecated"):
+        on_old = OnlineIFT(plant(), *args).fit(updates=1)
+    on_new = OnlineIFT(plant(), *args).fit(max_iter=1)
+    assert np.allclose(on_old.controller_.parameters, on_new.controller_.parameters)
+
+
+def test_case_entry_points_take_random_state_and_max_iter():
+    from ipmc_opt.api import integer_seed
+    from ipmc_opt.errors import InputError
+    from tuning.cases.position import stability_study
+
+    with pytest.warns(DeprecationWarning) as record:
+        old = stability_study(n_runs=1, seconds=2.5, iterations=1, seed=2)
+    assert {str(w.message).split("(")[1].split("=")[0] for w in record} == {"iterations", "seed"}
+    new = stability_study(n_runs=1, seconds=2.5, max_iter=1, random_state=2)
+    assert old["improvement_ratios"] == new["improvement_ratios"] and new["run_seeds"] == [2]
+    assert integer_seed(7) == 7 and integer_seed("3") == 3 and 0 <= integer_seed(np.random.default_rng(1))
+    for bad in (-1, 1.5, "x", True):
+        with pytest.raises(InputError, match="random_state"):
+            integer_seed(bad)
