@@ -23,7 +23,6 @@ width dependence of the electrode drop).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -32,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt import equations as eq
+from ipmc_opt.fileio import JSONResultMixin
 from ipmc_opt.errors import InputError, check_positive, check_range
 from ipmc_opt.parameters import PARAM_NAMES
 
@@ -42,7 +42,7 @@ __all__ = ["GripperDesign", "Microgripper", "design_for_band"]
 
 
 @dataclass
-class GripperDesign:
+class GripperDesign(JSONResultMixin):
     """Result of `design_for_band` (SI units).
 
     Attributes
@@ -91,10 +91,6 @@ class GripperDesign:
     def to_dict(self) -> dict:
         """JSON-ready dict."""
         return asdict(self)
-
-    def to_json(self) -> str:
-        """JSON text of `to_dict`."""
-        return json.dumps(self.to_dict(), indent=2)
 
     def __str__(self) -> str:
         lo, hi = self.force_band

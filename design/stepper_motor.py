@@ -36,7 +36,6 @@ R_w Delta)``, the largest load under which a stroke still completes a step.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
@@ -45,6 +44,7 @@ import casadi as ca
 import numpy as np
 
 from ipmc_opt.errors import InputError, check_positive, check_range
+from ipmc_opt.fileio import JSONResultMixin
 from ipmc_opt.parameters import PARAM_NAMES
 
 from .device import SampledDevice
@@ -117,7 +117,7 @@ class SteppingResponse:
 
 
 @dataclass
-class StepperFigures:
+class StepperFigures(JSONResultMixin):
     """Static design figures of a stepper at one drive voltage (SI).
 
     Attributes
@@ -169,10 +169,6 @@ class StepperFigures:
     def to_dict(self) -> dict:
         """JSON-ready dict."""
         return asdict(self)
-
-    def to_json(self) -> str:
-        """JSON text of `to_dict`."""
-        return json.dumps(self.to_dict(), indent=2)
 
     def __str__(self) -> str:
         return "\n".join([

@@ -213,3 +213,27 @@ def test_case_entry_points_take_random_state_and_max_iter():
     for bad in (-1, 1.5, "x", True):
         with pytest.raises(InputError, match="random_state"):
             integer_seed(bad)
+
+
+def test_every_result_class_writes_json_one_way(tmp_path):
+    import inspect
+    import json
+
+    from design.microgripper import GripperDesign
+    from design.optimize import DesignResult
+    from design.stepper_motor import StepperFigures
+    from identification.report import IdentificationResult
+    from ipmc_opt.fileio import JSONResultMixin
+    from tuning import DiscretePlant, IFTTuner, OnlineIFT
+    from tuning.cases import CaseResult
+    from tuning.schedule import GainSchedule
+
+    for cls in (DesignResult, GripperDesign, StepperFigures, IdentificationResult, IFTTuner, OnlineIFT, CaseResult,
+                GainSchedule):
+        assert issubclass(cls, JSONResultMixin), cls
+        assert str(inspect.signature(cls.to_json)) == "(self, path: 'str | os.PathLike | None' = None, " \
+                                                      "indent: 'int' = 2) -> 'str'", cls
+    t = IFTTuner(DiscretePlant([0.5], [1.0, -0.5], dt=1.0), PI(0.2, 0.1, dt=1.0), np.ones(40),
+                 reference_model=([0.3], [1.0, -0.7])).fit(max_iter=1)
+    text = t.to_json(tmp_path / "t.json", indent=None)
+    assert "\n" not in text.strip() and json.loads((tmp_path / "t.json").read_text())["controller"]["type"] == "PI"

@@ -57,7 +57,6 @@ the error and the model for the sensitivities.
 from __future__ import annotations
 
 import inspect
-import json
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -67,6 +66,7 @@ from scipy import sparse
 
 from ipmc_opt import InputError
 from ipmc_opt.api import renamed_keywords
+from ipmc_opt.fileio import JSONResultMixin
 from ipmc_opt.progress import report_step
 
 from .closed_loop import closed_loop
@@ -564,7 +564,7 @@ class _Accepted:
     R: np.ndarray
 
 
-class IFTTuner(TunerCore):
+class IFTTuner(TunerCore, JSONResultMixin):
     """Tune a fixed-structure controller by Iterative Feedback Tuning.
 
     Parameters
@@ -1023,10 +1023,6 @@ class IFTTuner(TunerCore):
                 "controller": self.controller_.to_dict(),
                 "flags": sorted({f for h in self.history_ for f in h.flags}),
                 "history": [h.to_dict() for h in self.history_]}
-
-    def to_json(self, indent: int = 2) -> str:
-        """`to_dict` as a JSON string."""
-        return json.dumps(self.to_dict(), indent=indent)
 
     def _fitted(self) -> None:
         if not hasattr(self, "history_"):

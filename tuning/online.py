@@ -37,7 +37,6 @@ so a slowly drifting plant (a drying strip) is tracked as it drifts.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -45,6 +44,7 @@ import numpy as np
 
 from ipmc_opt import InputError
 from ipmc_opt.api import renamed_keywords
+from ipmc_opt.fileio import JSONResultMixin
 from ipmc_opt.progress import report_step
 
 from .controllers import Controller, q_filter, q_from_z
@@ -125,7 +125,7 @@ class _Running:
         self.controller = controller
 
 
-class OnlineIFT(TunerCore):
+class OnlineIFT(TunerCore, JSONResultMixin):
     """Online Iterative Feedback Tuning of a 1-DOF controller on a periodic reference.
 
     Parameters
@@ -369,10 +369,6 @@ class OnlineIFT(TunerCore):
                 "final_criterion": self.criterion_,
                 "periods": self.periods_, "controller": self.controller_.to_dict(),
                 "criterion_trace": self.criterion_trace_.tolist(), "history": [h.to_dict() for h in self.history_]}
-
-    def to_json(self, indent: int = 2) -> str:
-        """`to_dict` as JSON."""
-        return json.dumps(self.to_dict(), indent=indent)
 
     def __str__(self) -> str:
         if not hasattr(self, "history_"):

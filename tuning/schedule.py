@@ -19,6 +19,7 @@ import cvxpy as cp
 import numpy as np
 
 from ipmc_opt import InputError
+from ipmc_opt.fileio import JSONResultMixin
 
 __all__ = ["GainSchedule", "fit_gain_schedule"]
 
@@ -27,7 +28,7 @@ _GRID_POINTS = 41
 
 
 @dataclass(frozen=True)
-class GainSchedule:
+class GainSchedule(JSONResultMixin):
     """Polynomial gain schedule ``K_i(a) = sum_k c_ik s^k``, ``s = (a - a_lo)/(a_hi - a_lo)``.
 
     Attributes
@@ -91,10 +92,6 @@ class GainSchedule:
             "residual_rms": dict(zip(self.names, self.residual_rms.tolist())),
             "status": self.status,
         }
-
-    def to_json(self) -> str:
-        """`to_dict` as a JSON string."""
-        return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
     def from_dict(cls, data: dict) -> "GainSchedule":
