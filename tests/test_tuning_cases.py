@@ -138,7 +138,7 @@ def test_unknown_case_and_bad_size():
         run_case("teleporter")
     with pytest.raises(InputError, match="size"):
         run_case("position", size="huge")
-    with pytest.raises(InputError, match="seed"):
+    with pytest.raises(InputError, match="random_state = -1 must be >= 0"):
         run_case("position", random_state=-1)
     assert set(CASES) == {"position", "finger", "pump", "manipulator", "manipulator2d", "surgical"}
 
