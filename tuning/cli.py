@@ -115,7 +115,7 @@ def handler(args: argparse.Namespace) -> int:
         from .crosscheck import run_crosscheck
         from .reports import crosscheck_table, plot_crosscheck
 
-        with Progress("ipmc tune crosscheck", unit="iteration", quiet=quiet):
+        with Progress("ipmc tune crosscheck", unit="step", quiet=quiet):
             data = run_crosscheck(size=args.size, random_state=seed)
         plan.write_json(args.out, data)
         if args.plot is not None:
@@ -144,7 +144,7 @@ def handler(args: argparse.Namespace) -> int:
         from design.pipeline import read_design
 
         design = read_design(args.design)
-    with Progress(f"ipmc tune {case}", unit="iteration", quiet=quiet):
+    with Progress(f"ipmc tune {case}", unit="step", quiet=quiet):
         result = run_case(case, size=args.size, random_state=seed, design=design)
     # the result's converter writes a NaN as null: the criterion must be a number to be reported
     check_finite_result("tuning criterion", {"initial": result.criterion_initial, "final": result.criterion_final},

@@ -180,7 +180,7 @@ class CaseResult(JSONResultMixin):
         note = unit_text[len(unit):].strip()
         lines = [f"case {self.case} ({self.size}, seed {self.seed}): {CASES.get(self.case, ('', ''))[1]}",
                  f"  criterion   {self.criterion_initial * f:.4g} -> {self.criterion_final * f:.4g} "
-                 f"(x{self.improvement:.3g} better) {shown} {note}".rstrip(),
+                 f"(x{self.improvement:.3g} better) {' '.join(x for x in (shown, note) if x)}".rstrip(),
                  f"  experiments {self.experiments}; stable on model: {self.stable}; rejected steps: "
                  f"{self.rejected_iterations} (unstable {self.unstable_iterations}); saturated: {self.saturated}",
                  "  final gains " + ", ".join(f"{k} = {v:.4g}" for k, v in fin.items())]
