@@ -304,6 +304,13 @@ class JSONResultMixin:
         -------
         str
         """
+        if isinstance(path, int) and not isinstance(path, bool):
+            # the older to_json(indent) of the tuners and cases: a number is an indent, not a file name
+            import warnings
+
+            warnings.warn("to_json(INDENT) is deprecated; write to_json(indent=INDENT) (the first argument is the path)",
+                          DeprecationWarning, stacklevel=2)
+            path, indent = None, path
         text = json_text(self.to_dict(), indent)  # type: ignore[attr-defined]
         if path is not None:
             write_text_atomic(path, text)

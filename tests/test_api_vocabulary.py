@@ -237,3 +237,16 @@ def test_every_result_class_writes_json_one_way(tmp_path):
                  reference_model=([0.3], [1.0, -0.7])).fit(max_iter=1)
     text = t.to_json(tmp_path / "t.json", indent=None)
     assert "\n" not in text.strip() and json.loads((tmp_path / "t.json").read_text())["controller"]["type"] == "PI"
+
+
+def test_to_json_with_a_number_first_is_the_old_indent_and_warns(tmp_path, monkeypatch):
+    import json
+
+    from tuning.schedule import GainSchedule
+
+    monkeypatch.chdir(tmp_path)
+    s = GainSchedule.__new__(GainSchedule)
+    monkeypatch.setattr(GainSchedule, "to_dict", lambda self: {"a": [1, 2]})
+    with pytest.warns(DeprecationWarning, match="to_json\\(indent=INDENT\\)"):
+        text = s.to_json(4)
+    assert text == json.dumps({"a": [1, 2]}, indent=4) + "\n" and list(tmp_path.iterdir()) == []
