@@ -19,6 +19,8 @@ import traceback
 
 from ipmc_opt.errors import NumericalError
 
+__all__ = ["build_parser", "main"]
+
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
 _CLI_MODULES = ("ipmc_opt.cli", "ipmc_opt.linear_cli", "identification.cli", "identification.batch_cli",
@@ -51,7 +53,24 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    _plain_help(parser)
     return parser
+
+
+def _plain_help(parser: argparse.ArgumentParser) -> None:
+    """Strip rST markup from every help text of ``parser`` and its subparsers (argparse prints them raw)."""
+    from ipmc_opt.clihelp import plain
+
+    parser.description = plain(parser.description)
+    parser.epilog = plain(parser.epilog)
+    for action in parser._actions:
+        if action.help not in (None, argparse.SUPPRESS):
+            action.help = plain(action.help)
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:
+                choice.help = plain(choice.help)
+            for sub in set(action.choices.values()):
+                _plain_help(sub)
 
 
 def _debug_requested(argv: list[str]) -> tuple[bool, list[str]]:

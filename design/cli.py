@@ -14,7 +14,9 @@ unit, lower, upper}}, "requirements", "performance" and "sampled_device"
 (what ipmc tune CASE --design DESIGN.json rebuilds the device from), all
 SI; the optimised devices add "objective", "constraints" (value, bound,
 active, multiplier), "evaluations", "seconds", "verified" and
-"derivative_free". Exit status 0 for a feasible design, 1 for an infeasible
+"derivative_free". The printed summary is in human units (uL/min, mm, um,
+mN, deg, mA); progress (one line per solver stage, a bar on a terminal) goes
+to stderr, silenced by --quiet. Exit status 0 for a feasible design, 1 for an infeasible
 specification (the unmet or conflicting requirements are named) or a solver
 that did not converge, 2 for bad input (unknown key or unit in the spec file).
 """
@@ -24,8 +26,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ipmc_opt.api import renamed_keywords
+
 from .pipeline import DEVICES, design_device, summary_lines
 from .specs import load_spec
+
+__all__ = ["register", "run", "design"]
 
 
 def register(subparsers) -> None:
@@ -50,6 +56,7 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=int, default=200, metavar="N", help="strips drawn for --yield (default 200)")
     p.add_argument("--yield-plot", metavar="FIG.png", help="histograms of the --yield study")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     from ipmc_opt import parallel
 
     parallel.add_arguments(p)  # where the --yield evaluations run (a LocalCluster by default)
@@ -60,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``ipmc design``; returns the exit status."""
     from ipmc_opt.errors import InputError, check_finite_result, check_integer
     from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
+    from ipmc_opt.progress import Progress
 
     plan = OutputPlan(getattr(args, "force", False))
     plan.add(args.out, "--out", JSON_SUFFIXES)
@@ -96,8 +104,9 @@ def run(args: argparse.Namespace) -> int:
 
     _opt.PROGRESS["derivative_free"] = bool(args.compare_derivative_free)
     try:
-        record, native = design_device(args.device, spec, derivative_free=bool(args.compare_derivative_free),
-                                       seed=args.seed, strips=args.strips, params=nominal)
+        with Progress(f"ipmc design {args.device}", unit="stage", quiet=getattr(args, "quiet", False)):
+            record, native = design_device(args.device, spec, derivative_free=bool(args.compare_derivative_free),
+                                           random_state=args.seed, strips=args.strips, params=nominal)
     finally:
         _opt.PROGRESS["derivative_free"] = False
     status, message, study = 0, "", None
@@ -149,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def design(spec, *, derivative_free: bool = False, seed: int = 0, params=None):
+@renamed_keywords(seed="random_state")
+def design(spec, *, derivative_free: bool = False, random_state: int = 0, params=None):
     """Optimise the manipulator or pump of ``spec`` (a `design.specs.Spec`); returns ``(DesignResult, device)``.
 
     The pump result also carries ``performance["best_frequency"]``, the
@@ -159,4 +169,4 @@ def design(spec, *, derivative_free: bool = False, seed: int = 0, params=None):
     """
     from .pipeline import _optimised
 
-    return _optimised(spec, derivative_free, seed, params)
+    return _optimised(spec, derivative_free, random_state, params)

@@ -44,6 +44,7 @@ from typing import Mapping
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import IPMCModel, as_parameter_vector
@@ -52,6 +53,11 @@ from ipmc_opt.parameters import PARAM_NAMES, Parameters
 from .device import SampledDevice
 from .specs import Spec, load_spec
 from .strip import StripActuator, static_function
+
+__all__ = ["VARIABLES", "CONSTANTS", "STRIP_QUANTITIES", "PERFORMANCE", "PERFORMANCE_UNITS", "TIP_MASS_FRACTION",
+           "EQUILIBRIUM_ITERATIONS", "tip_position", "lever_angle", "mechanism_function", "strip_function",
+           "performance_function", "ManipulatorDesign", "ManipulatorPerformance", "Micromanipulator", "plot_design",
+           "ManipulatorAxes"]
 
 #: Design variables, in the order of the design vector.
 VARIABLES = ("strip_length", "strip_width", "lever_arm", "tool_length")
@@ -296,7 +302,8 @@ class Micromanipulator:
         #: Thickness [m] the design problem and the figures use (the first choice until `optimize` picks).
         self.thickness = self.thicknesses[0]
 
-    def optimize(self, *, derivative_free: bool = False, seed: int = 0):
+    @renamed_keywords(seed="random_state")
+    def optimize(self, *, derivative_free: bool = False, random_state: int | np.random.Generator = 0):
         """Design the manipulator: IPOPT for each available sheet thickness, keep the best.
 
         The thickness is a discrete choice (the sheets one can buy), so the
@@ -341,7 +348,7 @@ class Micromanipulator:
             dfs = []
             for h in self.thicknesses:
                 self.thickness = h
-                dfs.append(solve_derivative_free(self.design_problem(), seed=seed))
+                dfs.append(solve_derivative_free(self.design_problem(), random_state=random_state))
             self.thickness = self.thicknesses[best]
             ok = [d for d in dfs if d.feasible] or dfs
             df = max(ok, key=lambda d: sign * d.objective)
@@ -483,18 +490,16 @@ def plot_design(device: Micromanipulator, design: ManipulatorDesign | np.ndarray
 
     Saved atomically to ``path`` (PNG) when given; returns the matplotlib Figure.
     """
-    import matplotlib
-
-    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot, no backend switch): a notebook shows the returned figure inline
+    from matplotlib.figure import Figure
 
     d = _as_design(design)
     vmax = device.spec["drive"]["voltage_max"]
     v = np.linspace(-vmax, vmax, 25)
     beta = device.angles(d, v)
     ws = device.workspace(d, n_points=13)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
     ax1.plot(v, np.degrees(beta), "-o", ms=3)
     req = np.degrees(device.spec["requirements"]["range"])
     ax1.axhline(req, ls="--", c="gray")

@@ -48,6 +48,7 @@ from typing import Mapping
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.dae import DAE_OUTPUTS
 from ipmc_opt.errors import InputError
 from ipmc_opt.geometry import Geometry
@@ -58,6 +59,11 @@ from ipmc_opt.parameters import PARAM_NAMES, Parameters
 from .device import SampledDevice
 from .specs import Spec, load_spec
 from .strip import StripActuator, static_function
+
+__all__ = ["VARIABLES", "VARIABLE_UNITS", "CONSTANTS", "STRIP_QUANTITIES", "PERFORMANCE", "PERFORMANCE_UNITS",
+           "TIP_MASS_FRACTION", "membrane_stiffness", "swept_volume", "relative_gain_function", "mechanism_function",
+           "strip_function", "performance_function", "PumpDesign", "PumpPerformance", "TrackingResult", "Micropump",
+           "plot_design", "PumpDevice"]
 
 #: Design variables, in the order of the design vector.
 VARIABLES = ("membrane_radius", "membrane_thickness", "strip_length", "strip_width", "frequency", "amplitude")
@@ -334,8 +340,9 @@ class Micropump:
         """Parameter vector of the strip material."""
         return as_parameter_vector(self.params)
 
+    @renamed_keywords(seed="random_state")
     def optimize(self, *, derivative_free: bool = False, max_corrections: int = 5, correction_tol: float = 1e-6,
-                 seed: int = 0):
+                 random_state: int | np.random.Generator = 0):
         """Design the pump: IPOPT on `design_problem`, calibrated against re-simulation.
 
         The describing-function amplitude of the strip force is an
@@ -381,7 +388,7 @@ class Micropump:
         result.performance["force_correction"] = float(self.force_correction)
         result.performance["correction_rounds"] = round_
         if derivative_free:
-            result.derivative_free = solve_derivative_free(self.design_problem(), seed=seed)
+            result.derivative_free = solve_derivative_free(self.design_problem(), random_state=random_state)
         return result
 
     def constants(self, back_pressure: float | None = None, force_correction: float | None = None) -> np.ndarray:
@@ -572,11 +579,8 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
 
     Saved atomically to ``path`` (PNG) when given; returns the matplotlib Figure.
     """
-    import matplotlib
-
-    if "inline" not in matplotlib.get_backend():  # keep a notebook's inline figures; files otherwise
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own (no pyplot, no backend switch): a notebook shows the returned figure inline
+    from matplotlib.figure import Figure
 
     d = _as_design(design)
     P_t = device.spec["fluid"]["back_pressure"]
@@ -587,7 +591,8 @@ def plot_design(device: Micropump, design: PumpDesign | np.ndarray, path=None):
     shut = device.performance(d).shutoff_pressure
     P = np.linspace(0, max(shut, P_t) * 1.05, 40)
     Qp = device.flow_map(d, [d.frequency], P)[0]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
     for j, Pj in enumerate(pressures):
         ax1.semilogx(f, Q[:, j] * 1e9 * 60, label=f"P = {Pj:g} Pa")
     ax1.axvline(d.frequency, ls="--", c="gray", label=f"design {d.frequency:.3g} Hz")

@@ -20,20 +20,25 @@ what limits the design; ``elasticity`` is the same as a ratio of relative change
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError
-from ipmc_opt.fileio import write_text_atomic
+from ipmc_opt.fileio import JSONResultMixin, jsonable
+from ipmc_opt.progress import report_step
+from ipmc_opt.units import display_factor, human
+
+__all__ = ["ACTIVE_TOL", "FEASIBILITY_TOL", "Variable", "ConstraintSpec", "DesignProblem", "ConstraintResult",
+           "Verification", "DerivativeFreeResult", "DesignResult", "optimize", "verify_design",
+           "solve_derivative_free"]
 
 #: Scaled slack below which a constraint counts as active.
 ACTIVE_TOL = 1e-6
@@ -211,7 +216,7 @@ class DerivativeFreeResult:
 
 
 @dataclass
-class DesignResult:
+class DesignResult(JSONResultMixin):
     """Optimum of a design problem (lmfit-style report).
 
     Attributes
@@ -283,12 +288,18 @@ class DesignResult:
         if self.derivative_free is None:
             return None
         df = self.derivative_free
-        ratio = self.objective["value"] / df.objective if df.objective else float("nan")
+        ratio = self.objective["value"] / df.objective if df.objective else None  # no ratio to a zero objective
         return {"objective_ratio": ratio, "evaluations_ratio": df.evaluations / max(self.evaluations, 1),
                 "seconds_ratio": df.seconds / max(self.seconds, 1e-12)}
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict in the layout of ``ipmc design --out`` (JSON-ready)."""
+        """Plain dict in the layout of ``ipmc design --out`` (strict JSON data, SI).
+
+        Raises
+        ------
+        ipmc_opt.errors.NumericalError
+            A NaN or infinite figure (`ipmc_opt.fileio.jsonable`): a result holding one is not a result.
+        """
         d = {
             "problem": self.problem,
             "objective": dict(self.objective),
@@ -308,21 +319,15 @@ class DesignResult:
             "comparison": self.comparison(),
             "performance": dict(self.performance),
         }
-        return _jsonable(d)
-
-    def to_json(self, path: str | Path | None = None, indent: int = 2) -> str:
-        """JSON text; written atomically to ``path`` when given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
-        if path is not None:
-            write_text_atomic(path, text + "\n")
-        return text
+        return jsonable(d, self.problem)
 
     def __str__(self) -> str:
+        """Report in human units (uL/min, mm, um, mN, deg); the JSON keeps SI."""
         o = self.objective
         head = ("OPTIMUM" if self.converged else "NOT CONVERGED (feasible point, not an optimum)") if self.feasible \
             else "INFEASIBLE SPECIFICATION (no optimum)"
         lines = [f"[[{self.problem} design: {head}]]",
-                 f"  objective   {o['sense']} {o['name']} = {o['value']:.6g} {o['unit']}",
+                 f"  objective   {o['sense']} {o['name']} = {human(o['value'], o['unit'], 6)}",
                  f"  solver      IPOPT {self.status}, {self.iterations} iterations, "
                  f"{self.evaluations} model evaluations, {self.seconds:.3g} s"]
         if not self.feasible:
@@ -330,31 +335,43 @@ class DesignResult:
             lines.append(f"  conflicting violated: {', '.join(self.violated) or '-'}; binding: {', '.join(binding) or '-'}")
         lines.append("[[variables]]")
         for k, v in self.variables.items():
-            lines.append(f"  {k:<22} {v['value']:.6g} {v['unit']}  (bounds {v['lower']:.4g} .. {v['upper']:.4g})")
+            f, u = display_factor(v["value"], v["unit"])  # one unit per row
+            lines.append(f"  {k:<22} {v['value'] * f:.6g} {u}  (bounds {v['lower'] * f:.4g} .. {v['upper'] * f:.4g} {u})".rstrip())
         lines.append("[[constraints]]   value / bound [unit]   active   d objective / d bound")
         for c in self.constraints:
             rel = ">=" if c.kind == "min" else "<="
             flag = "ACTIVE" if c.active else "      "
-            mult = f"{c.multiplier:.4g} {o['unit']}/{c.unit} (elasticity {c.elasticity:.3g})" if c.active else ""
-            lines.append(f"  {c.name:<22} {c.value:.6g} {rel} {c.bound:.6g} {c.unit:<4} {flag} {mult}")
+            mult = f"{_per(c.multiplier, o['value'], o['unit'], c.bound, c.unit)} (elasticity {c.elasticity:.3g})" if c.active else ""
+            f, u = display_factor(max(abs(c.value), abs(c.bound)), c.unit)
+            lines.append(f"  {c.name:<22} {c.value * f:.6g} {rel} {c.bound * f:.6g} {u:<6} {flag} {mult}")
         if self.verified is not None:
             lines.append(f"[[re-simulation]] max violation {self.verified.max_violation:.3g}, objective "
-                         f"{self.verified.objective:.6g} {o['unit']} (rel. diff {self.verified.objective_error:.2g})")
+                         f"{human(self.verified.objective, o['unit'], 6)} (rel. diff {self.verified.objective_error:.2g})")
         if self.derivative_free is not None:
             df = self.derivative_free
             cmp = self.comparison()
-            lines.append(f"[[derivative-free: {df.method}]] objective {df.objective:.6g} {o['unit']}, "
+            lines.append(f"[[derivative-free: {df.method}]] objective {human(df.objective, o['unit'], 6)}, "
                          f"{df.evaluations} evaluations, {df.seconds:.3g} s, max violation {df.max_violation:.2g}")
-            lines.append(f"  gradient/derivative-free objective ratio {cmp['objective_ratio']:.6f}; "
+            ratio = "-" if cmp["objective_ratio"] is None else f"{cmp['objective_ratio']:.6f}"
+            lines.append(f"  gradient/derivative-free objective ratio {ratio}; "
                          f"{cmp['evaluations_ratio']:.1f}x fewer evaluations")
         return "\n".join(lines)
+
+
+def _per(multiplier: float, objective: float, objective_unit: str, bound: float, constraint_unit: str) -> str:
+    """A sensitivity d objective / d bound in the display units of both (uL/min per mm, not m^3/s per m)."""
+    fo, uo = display_factor(objective, objective_unit)
+    fb, ub = display_factor(bound, constraint_unit)
+    per = "" if ub in ("", "1") else f"/{ub}"
+    return f"{multiplier * fo / fb:.4g} {uo}{per}".rstrip()
 
 
 # ---------------------------------------------------------------------------------
 # Gradient-based solve
 # ---------------------------------------------------------------------------------
+@renamed_keywords(seed="random_state")
 def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bool = False,
-             tol: float = 1e-10, max_iter: int = 500, seed: int = 0, print_level: int = 0,
+             tol: float = 1e-10, max_iter: int = 500, random_state: int | np.random.Generator = 0, print_level: int = 0,
              restarts: int = 8) -> DesignResult:
     """Solve ``problem`` with CasADi Opti + IPOPT (exact first and second derivatives).
 
@@ -376,8 +393,9 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         Also solve with `solve_derivative_free` for comparison.
     tol, max_iter : float, int
         IPOPT tolerance and iteration limit.
-    seed : int
-        Seed of the restarts and of the derivative-free search.
+    random_state : int or numpy.random.Generator
+        Seed of the restarts and of the derivative-free search (``seed=`` is its
+        deprecated alias).
     print_level : int
         IPOPT print level (0 silent).
     restarts : int
@@ -391,12 +409,20 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
         number of solves.
     """
     run = _Solver(problem, tol=tol, max_iter=max_iter, print_level=print_level)
-    tried = [run(problem.to_z(problem.start))]
+
+    def solve(z0):
+        out = run(z0)
+        r = out[0]
+        report_step(f"{problem.name}: IPOPT solve {r.status}, {r.iterations} iterations, "
+                    f"{r.objective['name']} = {human(r.objective['value'], r.objective['unit'])}")
+        return out
+
+    tried = [solve(problem.to_z(problem.start))]
     if not (tried[0][0].feasible and tried[0][0].converged) and restarts > 0:
         from scipy.stats import qmc
 
-        for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=seed).random(int(restarts)):
-            tried.append(run(z0))
+        for z0 in qmc.Sobol(len(problem.variables), scramble=True, seed=random_state).random(int(restarts)):
+            tried.append(solve(z0))
             if tried[-1][0].feasible and tried[-1][0].converged:
                 break
     good = [r for r, _ in tried if r.feasible and r.converged]
@@ -413,8 +439,10 @@ def optimize(problem: DesignProblem, *, verify: bool = True, derivative_free: bo
     result.performance["starts"] = len(tried)
     if verify and result.feasible and problem.verify is not None:
         result.verified = verify_design(problem, result.x, result.objective["value"])
+        report_step(f"{problem.name}: re-simulated the optimum, max violation {result.verified.max_violation:.2g}")
     if derivative_free:
-        result.derivative_free = solve_derivative_free(problem, seed=seed)
+        result.derivative_free = solve_derivative_free(problem, random_state=random_state)
+        report_step(f"{problem.name}: differential evolution, {result.derivative_free.evaluations} evaluations")
     return result
 
 
@@ -531,8 +559,9 @@ def verify_design(problem: DesignProblem, x: np.ndarray, objective: float) -> Ve
 PROGRESS = {"derivative_free": False}
 
 
-def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int = 15, maxiter: int = 1000,
-                          tol: float = 1e-6, polish: bool = True, vectorized: bool = True,
+@renamed_keywords(seed="random_state", maxiter="max_iter")
+def solve_derivative_free(problem: DesignProblem, *, random_state: int | np.random.Generator = 0, popsize: int = 15,
+                          max_iter: int = 1000, tol: float = 1e-6, polish: bool = True, vectorized: bool = True,
                           progress: bool | None = None) -> DerivativeFreeResult:
     """Solve ``problem`` with `scipy.optimize.differential_evolution` (no exact derivatives).
 
@@ -544,6 +573,9 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
     Function (DE then updates the population generation-wise). ``progress``
     prints the generation, evaluations and time on stderr about once a second
     (default: ``PROGRESS["derivative_free"]``).
+
+    ``random_state`` (int or Generator) seeds DE and ``max_iter`` caps its
+    generations; ``seed=`` and ``maxiter=`` are their deprecated aliases.
     """
     from scipy.optimize import NonlinearConstraint, differential_evolution
 
@@ -597,12 +629,12 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
         now = time.perf_counter()
         if now - shown[0] >= 1.0:
             shown[0] = now
-            print(f"derivative-free comparison: generation {generation[0]}/{maxiter}, {count[0]} model evaluations, "
+            print(f"derivative-free comparison: generation {generation[0]}/{max_iter}, {count[0]} model evaluations, "
                   f"{now - t0:.0f} s", file=sys.stderr, flush=True)
 
     res = differential_evolution(objective, bounds=[(0.0, 1.0)] * nv,
-                                 constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=seed,
-                                 popsize=popsize, maxiter=maxiter, tol=tol, polish=polish, init="sobol",
+                                 constraints=NonlinearConstraint(constraints, 0.0, np.inf), seed=random_state,
+                                 popsize=popsize, maxiter=max_iter, tol=tol, polish=polish, init="sobol",
                                  vectorized=vectorized, updating="deferred" if vectorized else "immediate",
                                  callback=report if show else None)
     seconds = time.perf_counter() - t0
@@ -619,17 +651,5 @@ def solve_derivative_free(problem: DesignProblem, *, seed: int = 0, popsize: int
                                 evaluations=int(count[0]), seconds=float(seconds), message=str(res.message))
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 

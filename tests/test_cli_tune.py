@@ -34,7 +34,7 @@ def test_case_writes_json_and_figure(tmp_path, capsys):
     (["tune", "position", "--size", "huge"], "--size 'huge'"),
     (["tune", "position", "--seed", "x"], "--seed = 'x' is not an integer"),
     (["tune", "position", "--seed", "-3"], "--seed = -3 is out of range"),
-    (["tune", "crosscheck", "--plot", "f.png"], "--plot is only available"),
+    (["tune", "crosscheck", "--design", "d.json"], "--design applies to the cases"),
     (["tune", "stability", "--runs", "0"], "--runs = 0 is out of range"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, needle):
@@ -61,23 +61,31 @@ def test_stability_subcommand(tmp_path, capsys, monkeypatch):
     import tuning.cases.position as pos
 
     real = pos.stability_study
-    monkeypatch.setattr(pos, "stability_study", lambda n_runs, seed, **kw: real(n_runs=n_runs, seed=seed, seconds=2.5,
-                                                                                iterations=2))
+    monkeypatch.setattr(pos, "stability_study", lambda n_runs, random_state, **kw: real(
+        n_runs=n_runs, random_state=random_state, seconds=2.5, max_iter=2))
     out = tmp_path / "s.json"
     code, stdout, err = _run(["tune", "stability", "--out", str(out), "--runs", "2"], capsys)
     assert code == 0, err
     d = json.loads(out.read_text())
-    assert d["runs"] == 2 and d["destabilised_runs"] == 0 and "0 of 2" in stdout
+    assert d["runs"] == 2 and d["destabilised_runs"] == 0 and "destabilised runs                0 (seeds -)" in stdout
 
 
 @pytest.mark.slow
 def test_crosscheck_subcommand(tmp_path, capsys):
-    out = tmp_path / "crosscheck.json"
-    code, _, err = _run(["tune", "crosscheck", "--out", str(out)], capsys)
+    out, fig = tmp_path / "crosscheck.json", tmp_path / "crosscheck.png"
+    code, text, err = _run(["tune", "crosscheck", "--out", str(out), "--plot", str(fig)], capsys)
     assert code == 0, err
     d = json.loads(out.read_text())
     assert "max_rel_diff_ift_vs_ad" in d["lti_noise_free"] and "max_rel_diff_ift_vs_ad" in d["ipmc_model"]
     assert {"classical", "algorithmic"} <= set(d["experiments_to_target"])
+    # the printed table (issue 12): bias, spread and experiments per route, as in the file
+    assert f"bias {100 * d['lti_noise']['bias_rel']:.3g} %" in text
+    assert f"spread {100 * d['lti_noise']['spread_rel']:.3g} %" in text
+    exps = d["experiments_to_target"]
+    rows = [ln.split() for ln in text.splitlines() if ln.strip().startswith("classical IFT (experiments)")]
+    assert rows[0][3:5] == [str(exps["classical"]), str(exps["classical_total"])]  # to target, total
+    assert "IFT vs AD" in text and "plant differs from the model" in text
+    assert fig.stat().st_size > 10_000 and fig.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
@@ -93,7 +101,7 @@ def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
                      status_message="IFTTuner stalled: the measured criterion rose after every step (5 rejections)",
                      comparison={"tuned": {"name": "PID", "J": 0.5}, "alternative": {"name": "PI", "J": 0.6},
                                  "start": {"name": "start", "J": 1.0}})
-    monkeypatch.setattr(cli, "run_case", lambda case, size, seed, design=None: res)
+    monkeypatch.setattr(cli, "run_case", lambda case, size, random_state, design=None: res)
     out = tmp_path / "r.json"
     code, stdout, err = _run(["tune", "position", "--out", str(out)], capsys)
     assert code == 1

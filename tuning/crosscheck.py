@@ -27,6 +27,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 
 from .closed_loop import closed_loop
 from .controllers import PI, PID, PID2DOF, Controller, q_filter, q_from_z
@@ -191,7 +192,7 @@ def _lti_case(size: str, seed: int) -> tuple[dict, dict]:
     r[n // 2:] = 0.0
     y_d = q_filter(*q_from_z(*LTI_REFERENCE_MODEL), r)
     lam = 0.01
-    ctrls = [PI(0.8, 0.15, 1.0), PID(0.8, 0.15, 0.4, 1.0, tf=0.5),
+    ctrls = [PI(0.8, 0.15, dt=1.0), PID(0.8, 0.15, 0.4, dt=1.0, tf=0.5),
              PID2DOF(0.8, 0.15, 0.4, b=0.7, c=0.3, dt=1.0, tf=0.5)]
     for c in ctrls:
         if not plant.is_closed_loop_stable(c):
@@ -250,7 +251,7 @@ def _ipmc_case(size: str) -> tuple[dict, dict]:
         r = amp * np.ones(n)
         r[n // 2:] = 0.0
         y_d = q_filter(*q_from_z(*tdm), r)
-        for ctrl in (PI(150.0, 1500.0, dt), PID(150.0, 1500.0, 2.0, dt, tf=2 * dt)):
+        for ctrl in (PI(150.0, 1500.0, dt=dt), PID(150.0, 1500.0, 2.0, dt=dt, tf=2 * dt)):
             c = gradient_triplet(plant, ctrl, r, y_d, lam)
             c["amplitude_m"] = amp
             cases.append(c)
@@ -267,7 +268,7 @@ def _experiments_case(size: str, setup: dict) -> dict:
     plant, dt, n, tdm, lam = setup["plant"], setup["dt"], setup["n"], setup["tdm"], setup["lam"]
     r = 1e-3 * np.ones(n)
     r[n // 2:] = 0.0
-    start = PI(60.0, 300.0, dt)
+    start = PI(60.0, 300.0, dt=dt)
     common = dict(reference_model=tdm, weight_u=lam, trust_region=1.0)
     plant.experiments = 0
     classical = IFTTuner(plant, start, r, gradient="classical", **common).fit(cfg["iterations"])
@@ -309,7 +310,7 @@ def _mismatch_case(size: str, setup: dict) -> dict:
     rig = IPMCPlant(model_plant.model, params=p.replace(**{k: p[k] * f for k, f in MISMATCH.items()}), dt=dt)
     r = 1e-3 * np.ones(n)
     r[n // 2:] = 0.0
-    start = PI(60.0, 300.0, dt)
+    start = PI(60.0, 300.0, dt=dt)
     common = dict(reference_model=tdm, weight_u=lam, trust_region=1.0)
     it = cfg["iterations"]
     classical = IFTTuner(rig, start, r, gradient="classical", **common).fit(it)
@@ -328,7 +329,8 @@ def _mismatch_case(size: str, setup: dict) -> dict:
     return out
 
 
-def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
+@renamed_keywords(seed="random_state")
+def run_crosscheck(size: str = "ci", random_state: int | np.random.Generator = 0) -> dict:
     """Run the whole cross-check and return its figures as a JSON-ready dict.
 
     Parameters
@@ -336,8 +338,8 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     size : {"ci", "full"}, optional
         "ci": ~200 noisy runs, a 2 s IPMC record at 100 Hz with 6 segments;
         "full": 2000 runs, 4 s at 200 Hz, 10 segments.
-    seed : int, optional
-        Seed of the noisy runs.
+    random_state : int or numpy.random.Generator, optional
+        Seed of the noisy runs (``seed=`` is its deprecated alias).
 
     Returns
     -------
@@ -350,10 +352,7 @@ def run_crosscheck(size: str = "ci", seed: int = 0) -> dict:
     """
     if size not in _SIZES:
         raise InputError(f"size = {size!r}; choose one of {', '.join(_SIZES)}")
-    try:
-        seed = int(seed)
-    except (TypeError, ValueError):
-        raise InputError(f"seed = {seed!r} is not an integer") from None
+    seed = integer_seed(random_state)
     t0 = time.perf_counter()
     lti, noise = _lti_case(size, seed)
     ipmc, setup = _ipmc_case(size)

@@ -37,13 +37,15 @@ so a slowly drifting plant (a drying strip) is tracked as it drifts.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
 from ipmc_opt import InputError
+from ipmc_opt.api import renamed_keywords
+from ipmc_opt.fileio import JSONResultMixin
+from ipmc_opt.progress import report_step
 
 from .controllers import Controller, q_filter, q_from_z
 from .criterion import CriterionSettings, criterion, criterion_gradient
@@ -123,7 +125,7 @@ class _Running:
         self.controller = controller
 
 
-class OnlineIFT(TunerCore):
+class OnlineIFT(TunerCore, JSONResultMixin):
     """Online Iterative Feedback Tuning of a 1-DOF controller on a periodic reference.
 
     Parameters
@@ -270,21 +272,23 @@ class OnlineIFT(TunerCore):
             return self.controller.with_parameters(rho), np.zeros_like(rho)
         return cand, d
 
-    def fit(self, updates: int = 5) -> "OnlineIFT":
-        """Run the loop for ``updates`` gain updates (``3 + 3 s`` periods each) after the warm-up.
+    @renamed_keywords(updates="max_iter")
+    def fit(self, max_iter: int = 5) -> "OnlineIFT":
+        """Run the loop for ``max_iter`` gain updates (``3 + 3 s`` periods each) after the warm-up.
 
         Parameters
         ----------
-        updates : int, optional
-            Number of gain updates (>= 0).
+        max_iter : int, optional
+            Number of gain updates (>= 0); ``updates=`` is its deprecated alias.
 
         Returns
         -------
         OnlineIFT
             self, with ``controller_``, ``history_``, ``periods_``, ``criterion_trace_``.
         """
+        updates = max_iter
         if not isinstance(updates, (int, np.integer)) or updates < 0:
-            raise InputError(f"updates = {updates!r} must be an integer >= 0")
+            raise InputError(f"max_iter = {updates!r} must be an integer >= 0 (the number of gain updates)")
         self._validate()
         self._rng = resolve_random_state(self.random_state, self.seed, None, "OnlineIFT")
         self._reset_status()
@@ -345,6 +349,7 @@ class OnlineIFT(TunerCore):
             ctrl, d = self._propose_online(rho, cg.gradient, cg.gauss_newton, gamma, flags)
             history.append(OnlineRecord(it, start, rho, JA, JC, cg.gradient, d, gamma, self.periods_, flags))
             self._loop.retune(ctrl)
+            report_step(f"online IFT update {it}: J = {float(JC):.4g}, {self.periods_} periods")
         # One more normal period at the final gains: the criterion the tuning ends with.
         final = self._normal(trace)
         self.final_period_ = final
@@ -364,10 +369,6 @@ class OnlineIFT(TunerCore):
                 "final_criterion": self.criterion_,
                 "periods": self.periods_, "controller": self.controller_.to_dict(),
                 "criterion_trace": self.criterion_trace_.tolist(), "history": [h.to_dict() for h in self.history_]}
-
-    def to_json(self, indent: int = 2) -> str:
-        """`to_dict` as JSON."""
-        return json.dumps(self.to_dict(), indent=indent)
 
     def __str__(self) -> str:
         if not hasattr(self, "history_"):

@@ -32,6 +32,9 @@ from . import CaseResult
 from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
 
+__all__ = ["DT", "RAMP", "TF", "NOISE", "TAU_D", "START", "BOUNDS", "SIZES", "make_joint", "make_rig",
+           "step_reference", "reference_model", "run"]
+
 DT = 0.02                 # sampling period [s] (50 Hz)
 RAMP = 0.6                # duration of the smoothed reference step [s]
 TF = 0.1                  # derivative filter time constant [s] (limits the derivative kick on steps)
@@ -84,7 +87,7 @@ def make_rig(seed: int, segments: int = 6, drift=None, design: dict | None = Non
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
-    return device_plant(joint, DT, "angle", rig=True, noise_std=NOISE, seed=seed, drift={} if drift is None else drift)
+    return device_plant(joint, DT, "angle", rig=True, noise_std=NOISE, random_state=seed, drift={} if drift is None else drift)
 
 
 def step_reference(amplitude: float, seconds: float) -> np.ndarray:

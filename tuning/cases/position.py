@@ -23,6 +23,7 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import InputError
+from ipmc_opt.api import integer_seed, renamed_keywords
 
 from ..controllers import PI, PID
 from ..criterion import criterion
@@ -31,6 +32,9 @@ from ..plants import IPMCPlant
 from ..rig import VirtualRig
 from . import CaseResult, noise_free, tuner_summary, worst_status
 from ._references import first_order_model
+
+__all__ = ["DT", "NOISE", "STEP", "SINE", "TAU_D", "START", "BOUNDS", "SIZES", "reference", "reference_model",
+           "make_rig", "run", "stability_study"]
 
 DT = 0.01            # sampling period [s] (100 Hz)
 NOISE = 2e-6         # laser noise [m]
@@ -99,7 +103,7 @@ def make_rig(seed: int, segments: int = 8, noise_std: float = NOISE, **kwargs) -
     VirtualRig
     """
     return VirtualRig(ipmc_opt.IPMCModel(n_segments=segments), dt=DT, output="displacement",
-                      noise_std=noise_std, seed=seed, **kwargs)
+                      noise_std=noise_std, random_state=seed, **kwargs)
 
 
 def _tuner(rig: VirtualRig, r: np.ndarray, seed: int, start=START, controller=None) -> IFTTuner:
@@ -184,9 +188,10 @@ def _desired(r: np.ndarray) -> np.ndarray:
     return q_filter(*q_from_z(*reference_model()), r)
 
 
-def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6, seed: int = 0,
-                    segments: int = 8, scheduler: str | None = "none", workers: int | None = None,
-                    progress: bool = False) -> dict:
+@renamed_keywords(iterations="max_iter", seed="random_state")
+def stability_study(n_runs: int = 50, seconds: float = 3.0, max_iter: int = 6,
+                    random_state: int | np.random.Generator = 0, segments: int = 8,
+                    scheduler: str | None = "none", workers: int | None = None, progress: bool = False) -> dict:
     """Classical IFT on ``n_runs`` seeded noisy, drifting rigs: is the loop ever destabilised?
 
     Each run draws its own strip (perturbation) and noise from ``seed + run``
@@ -203,10 +208,10 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         Number of seeded runs (default 50).
     seconds : float, optional
         Record length [s] (>= 2.5).
-    iterations : int, optional
-        IFT iterations per run.
-    seed : int, optional
-        First seed.
+    max_iter : int, optional
+        IFT iterations per run (``iterations=`` is its deprecated alias).
+    random_state : int or numpy.random.Generator, optional
+        First seed (``seed=`` is its deprecated alias).
     segments : int, optional
         Strip segments.
     scheduler : str, optional
@@ -224,12 +229,13 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
         ``runs_with_rejected_steps``, ``rejected_unstable_steps`` (steps the
         safeguard caught before they reached the rig), ``improvement_ratio``
         (min / median / max of J_initial/J_final), ``experiments_per_run``,
-        ``seconds``.
+        ``run_seeds`` and ``improvement_ratios`` (per run), ``seconds``.
     """
     from ipmc_opt.parallel import Runner
 
     if not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise InputError(f"n_runs = {n_runs!r} must be an integer >= 1")
+    seed, iterations = integer_seed(random_state), max_iter
     t0 = time.perf_counter()
     runs: list[dict | None] = [None] * int(n_runs)
     with Runner(scheduler=scheduler, workers=workers, label="ipmc tune stability", progress=progress) as run:
@@ -248,7 +254,9 @@ def stability_study(n_runs: int = 50, seconds: float = 3.0, iterations: int = 6,
             "runs_with_rejected_steps": int(rejected_runs), "rejected_unstable_steps": int(rejected_steps),
             "improvement_ratio": {"min": float(ratios.min()), "median": float(np.median(ratios)),
                                   "max": float(ratios.max())},
-            "experiments_per_run": int(max(experiments)), "seconds": time.perf_counter() - t0}
+            "experiments_per_run": int(max(experiments)),
+            "run_seeds": [seed + k for k in range(int(n_runs))], "improvement_ratios": ratios.tolist(),
+            "seconds": time.perf_counter() - t0}
 
 
 def _stability_run(s: int, seconds: float, iterations: int, segments: int) -> dict:

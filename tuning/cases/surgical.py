@@ -32,6 +32,9 @@ from . import CaseResult
 from ._scheduling import schedule_case
 from ._references import first_order_model, cosine_step
 
+__all__ = ["DT", "NOISE", "RAMP", "TAU_D", "START", "BOUNDS", "SIZES", "make_tool", "make_rig", "contact_model",
+           "force_reference", "reference_model", "run"]
+
 DT = 0.01                   # sampling period [s] (100 Hz)
 NOISE = 2e-6                # force sensor noise [N]
 RAMP = 0.5                  # duration of the smoothed force step [s]
@@ -84,7 +87,7 @@ def make_rig(seed: int, segments: int = 6, drift=None, design: dict | None = Non
     # No drying by default: the gains tuned at different amplitudes (run one after the
     # other) must differ because of the operating point, not because the strip dried
     # in between (a drifting strip is the online-IFT case, `pump`).
-    return device_plant(tool, DT, "measured_force", rig=True, noise_std=NOISE, seed=seed,
+    return device_plant(tool, DT, "measured_force", rig=True, noise_std=NOISE, random_state=seed,
                         drift={} if drift is None else drift)
 
 
