@@ -36,6 +36,9 @@ from ipmc_opt.sensing_cli import read_sensing_table
 
 from .least_squares import covariance_from_jacobian, identifiability, levenberg_marquardt
 
+__all__ = ["SENSING_CHANNELS", "FIT_NAMES", "SensingRecord", "read_sensing_record", "SensingFit", "fit_sensing",
+           "simulate_record"]
+
 #: Measured channels of a sensing record: column -> simulator output.
 SENSING_CHANNELS = {"current_A": "current", "terminal_voltage_V": "voltage", "reaction_force_N": "force"}
 #: Parameters a sensing fit may free: the 13 strip parameters and gamma_s.

@@ -31,6 +31,8 @@ import scipy.linalg
 from .errors import InputError, as_real_array, check_positive
 from .linear import LinearModel
 
+__all__ = ["SelfSensingEstimator", "perturbed_parameters"]
+
 
 @dataclass
 class SelfSensingEstimator:

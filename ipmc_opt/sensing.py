@@ -77,6 +77,11 @@ from .errors import InputError, as_real_array, check_real
 from .parameters import PARAM_NAMES, Parameters
 from .statics import STEADY_ITERATIONS
 
+__all__ = ["SENSING_OUTPUTS", "SENSING_INPUTS", "LOAD_KINDS", "SMALL_DEFLECTION_WARN", "SMALL_DEFLECTION_MAX",
+           "QUASI_STATIC_FRACTION", "SensingResult", "sensing_step_function", "sensing_steady_function",
+           "sensing_simulator", "parse_load", "split_parameters", "dominant_frequency", "simulate_sensing",
+           "sensing_steady_state"]
+
 #: Rows of the sensing simulator's output.
 SENSING_OUTPUTS = ("current", "voltage", "charge", "force", "displacement", "newton_update")
 #: Entries of the sensing-parameter vector ``sp`` the CasADi functions take.

@@ -24,6 +24,10 @@ from .geometry import Geometry
 from .model import IPMCModel
 from .sensing import SensingResult, parse_load
 
+__all__ = ["DISPLACEMENT_WAVEFORMS", "DEFAULT_AMPLITUDE", "add_arguments", "SENSING_COLUMNS",
+           "read_sensing_table", "read_displacement_csv", "read_metadata", "write_sensing_csv", "plot_sensing",
+           "run"]
+
 #: Imposed-displacement waveforms of ``ipmc simulate sense``.
 DISPLACEMENT_WAVEFORMS = ("sine", "step", "csv")
 #: Amplitude when --amplitude is not given for 'sense' [m].

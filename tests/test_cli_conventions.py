@@ -65,17 +65,18 @@ def test_progress_writes_one_line_per_step_without_a_terminal_and_nothing_when_q
 
 def test_tune_stability_prints_a_table_writes_a_plot_and_reports_progress(tmp_path, capsys):
     out, fig = tmp_path / "st.json", tmp_path / "st.png"
-    assert ipmc_cli.main(["tune", "stability", "--runs", "2", "--out", str(out), "--plot", str(fig)]) == 0
+    assert ipmc_cli.main(["tune", "stability", "--runs", "2", "--scheduler", "none", "--out", str(out),
+                          "--plot", str(fig)]) == 0
     captured = capsys.readouterr()
     assert "destabilised runs                0" in captured.out and "improvement J_initial/J_final" in captured.out
-    progress = [ln for ln in captured.err.splitlines() if ln.startswith("ipmc tune stability: step ")]
-    assert any("IFT iteration" in ln for ln in progress) and progress[-1].endswith("stability run 2/2 (seed 1): "
-                                                                                   + progress[-1].split(": ")[-1])
+    # the runs are tasks of ipmc_opt.parallel's runner: one progress line per finished run, without a terminal
+    progress = [ln for ln in captured.err.splitlines() if ln.startswith("ipmc tune stability: [")]
+    assert len(progress) == 2 and progress[-1].startswith("ipmc tune stability: [2/2] seed 1: done")
     assert fig.stat().st_size > 10_000 and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     data = json.loads(out.read_text())
     assert len(data["improvement_ratios"]) == 2 and min(data["improvement_ratios"]) > 1
     quiet = tmp_path / "q.json"
-    assert ipmc_cli.main(["tune", "stability", "--runs", "1", "--quiet", "--out", str(quiet)]) == 0
+    assert ipmc_cli.main(["tune", "stability", "--runs", "1", "--scheduler", "none", "--quiet", "--out", str(quiet)]) == 0
     assert capsys.readouterr().err == ""
 
 
@@ -90,7 +91,7 @@ def test_tune_case_prints_human_units_and_keeps_si_in_the_file(tmp_path, capsys)
 
 def test_design_prints_human_units_and_progress(tmp_path, capsys):
     out = tmp_path / "man.json"
-    assert ipmc_cli.main(["design", "manipulator", "--no-derivative-free", "--out", str(out)]) == 0
+    assert ipmc_cli.main(["design", "manipulator", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     assert " mm  (bounds " in captured.out and " deg " in captured.out and " mN " in captured.out
     assert captured.err.startswith("ipmc design manipulator: stage 1 (") and "IPOPT solve" in captured.err

@@ -19,6 +19,8 @@ import ipmc_opt
 from ipmc_opt.errors import InputError
 from ipmc_opt.self_sensing import SelfSensingEstimator
 
+__all__ = ["FEEDBACK", "LoopResult", "position_loop"]
+
 #: Feedback signals of `position_loop`.
 FEEDBACK = ("laser", "self-sensing")
 
