@@ -93,7 +93,7 @@ def test_a_stalled_tuning_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
                      status_message="IFTTuner stalled: the measured criterion rose after every step (5 rejections)",
                      comparison={"tuned": {"name": "PID", "J": 0.5}, "alternative": {"name": "PI", "J": 0.6},
                                  "start": {"name": "start", "J": 1.0}})
-    monkeypatch.setattr(cli, "run_case", lambda case, size, seed: res)
+    monkeypatch.setattr(cli, "run_case", lambda case, size, seed, design=None: res)  # the CLI passes --design
     out = tmp_path / "r.json"
     code, stdout, err = _run(["tune", "position", "--out", str(out)], capsys)
     assert code == 1

@@ -433,11 +433,13 @@ def ift_gradient(controller: Controller, experiments: Sequence[ExperimentData], 
 
 
 def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: float, lower: np.ndarray,
-                     upper: np.ndarray) -> np.ndarray:
+                     upper: np.ndarray, rows: np.ndarray | None = None, limits: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Gauss-Newton step as a box-constrained QP (OSQP).
 
-    Solves ``min_d 1/2 d^T R d + gamma g^T d`` subject to ``lower <= d <= upper``;
-    without active constraints this is ``d = -gamma R^-1 g`` exactly.
+    Solves ``min_d 1/2 d^T R d + gamma g^T d`` subject to ``lower <= d <= upper``
+    (and ``rows @ d <= limits`` when given); without active constraints this
+    is ``d = -gamma R^-1 g`` exactly.
 
     Parameters
     ----------
@@ -449,6 +451,11 @@ def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: floa
         Step size.
     lower, upper : ndarray
         Bounds on the step (``-inf``/``inf`` allowed), ``lower <= 0 <= upper``.
+    rows, limits : ndarray, optional
+        Linear inequalities on the step, ``rows @ d <= limits`` (m x n and m
+        values, ``limits >= 0`` so that d = 0 is feasible), e.g. a bound on
+        the integral time of a PID (`TunerCore` builds them from the tuner's
+        ``constraints``).
 
     Returns
     -------
@@ -466,12 +473,14 @@ def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: floa
     zs = -np.linalg.solve(Rs, gs)
     lo = np.asarray(lower, float) * scale
     hi = np.asarray(upper, float) * scale
-    if np.all(zs >= lo) and np.all(zs <= hi):
+    As = np.zeros((0, n)) if rows is None else np.asarray(rows, float).reshape(-1, n) / scale
+    bl = np.zeros(0) if rows is None else np.asarray(limits, float).reshape(-1)
+    if np.all(zs >= lo) and np.all(zs <= hi) and np.all(As @ zs <= bl):
         return zs / scale
     solver = osqp.OSQP()
-    opts = dict(P=sparse.csc_matrix(np.triu(Rs)), q=gs, A=sparse.identity(n, format="csc"),
-                l=np.maximum(lo, -1e30), u=np.minimum(hi, 1e30), eps_abs=1e-12, eps_rel=1e-12,
-                max_iter=20000, verbose=False)
+    opts = dict(P=sparse.csc_matrix(np.triu(Rs)), q=gs, A=sparse.csc_matrix(np.vstack([np.eye(n), As])),
+                l=np.r_[np.maximum(lo, -1e30), np.full(bl.size, -1e30)], u=np.r_[np.minimum(hi, 1e30), bl],
+                eps_abs=1e-12, eps_rel=1e-12, max_iter=20000, verbose=False)
     try:  # osqp >= 1.0 renamed the option
         solver.setup(polishing=True, **opts)
     except (TypeError, ValueError):
@@ -484,7 +493,16 @@ def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: floa
     z = np.asarray(res.x, dtype=float)
     if not np.all(np.isfinite(z)):
         raise RuntimeError(f"OSQP failed on the step QP (status {res.info.status})")
-    return np.clip(z, lo, hi) / scale
+    z = np.clip(z, lo, hi)
+    if bl.size:
+        # OSQP meets the rows to its tolerance only; scale back into them so an inequality (a hard limit such as
+        # an integral time) is never crossed by rounding (d = 0 is feasible, so the scaled step is too).
+        over = As @ z - bl
+        if np.any(over > 0):
+            act = As @ z > 0
+            shrink = np.min(np.where(act, bl / np.where(act, As @ z, 1.0), 1.0))
+            z = z * max(min(shrink, 1.0), 0.0)
+    return z / scale
 
 
 @dataclass
@@ -640,6 +658,11 @@ class IFTTuner(TunerCore):
         Noise source passed to the plant's experiments.
     seed, rng : optional
         Deprecated aliases of ``random_state``.
+    constraints : sequence of ({name: coefficient}, upper), optional
+        Linear inequalities ``sum(coefficient * parameter) <= upper`` every
+        step keeps (solved in the step QP, so a binding one costs no rejected
+        proposal), e.g. ``({"ki": tau, "kp": -1.0}, 0.0)``: an integral time
+        kp/ki of at least tau. The start must meet them.
 
     Attributes
     ----------
@@ -668,7 +691,7 @@ class IFTTuner(TunerCore):
                  free: Sequence[str] | None = None, measure_on_plant: bool = True, max_halvings: int = 8,
                  gradient_experiment: str = "auto", tol: float = 1e-9, patience: int = 5,
                  noise_ratio: float = 0.01, gamma_floor: float = 1e-3, noise_estimate: str = "data",
-                 random_state=None, seed=None, rng=None) -> None:
+                 random_state=None, seed=None, rng=None, constraints=None) -> None:
         self.plant = plant
         self.controller = controller
         self.reference = reference
@@ -695,6 +718,7 @@ class IFTTuner(TunerCore):
         self.random_state = random_state
         self.seed = seed
         self.rng = rng
+        self.constraints = constraints
 
     # ---- configuration checks (in fit) ------------------------------------------------
     def _validate(self) -> None:
@@ -755,7 +779,7 @@ class IFTTuner(TunerCore):
             if unknown or not list(self.free):
                 raise InputError(f"free = {list(self.free)!r}: choose a non-empty subset of {names}")
             self._free = [names.index(n) for n in self.free]
-        self._setup_core(self.controller, self.bounds, self.trust_region)
+        self._setup_core(self.controller, self.bounds, self.trust_region, self.constraints)
 
     # ---- helpers ----------------------------------------------------------------------
     def _checker(self):
@@ -970,8 +994,9 @@ class IFTTuner(TunerCore):
                 flags.append("noisy")
             # Kesten's rule under noise: count reversals of the step direction, gamma_0 / (1 + k/2).
             lo, hi = self._step_box(rho, self._free)
+            rows, lim = self._step_rows(rho, self._free)
             if noisy and last_step is not None:
-                probe = damped_step(cg.gradient, cg.gauss_newton, 1.0, mu, lo, hi)
+                probe = damped_step(cg.gradient, cg.gauss_newton, 1.0, mu, lo, hi, rows, lim)
                 if float(probe @ last_step) < 0:
                     n_reversals += 1
             gamma = gamma0 / (1.0 + 0.5 * n_reversals) if noisy else gamma0
@@ -986,7 +1011,7 @@ class IFTTuner(TunerCore):
                 break
             df = d[self._free]
             # Convergence is judged on the full Gauss-Newton step (gamma = 1, no damping) in the box.
-            dgn = damped_step(cg.gradient, cg.gauss_newton, 1.0, 0.0, lo, hi)
+            dgn = damped_step(cg.gradient, cg.gauss_newton, 1.0, 0.0, lo, hi, rows, lim)
             predicted = -(float(cg.gradient @ dgn) + 0.5 * float(dgn @ cg.gauss_newton @ dgn))
             if not noisy and (predicted <= float(self.tol) * J if self.tol > 0 else predicted <= 0.0):
                 flags.append("converged")

@@ -140,7 +140,7 @@ def resolve_random_state(random_state=None, seed=None, rng=None, owner: str = "t
 
 
 def damped_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: float, damping: float, lower: np.ndarray,
-                upper: np.ndarray) -> np.ndarray:
+                upper: np.ndarray, rows: np.ndarray | None = None, limits: np.ndarray | None = None) -> np.ndarray:
     """Levenberg-Marquardt-damped Gauss-Newton step in a box.
 
     Solves ``min_d 1/2 d^T (R + mu diag(R)) d + gamma g^T d`` subject to
@@ -159,6 +159,8 @@ def damped_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: float, da
         mu >= 0 (0: the Gauss-Newton step).
     lower, upper : ndarray
         Box on the step, ``lower <= 0 <= upper``.
+    rows, limits : ndarray, optional
+        Linear inequalities ``rows @ d <= limits`` on the step.
 
     Returns
     -------
@@ -171,7 +173,7 @@ def damped_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: float, da
         dg = np.diag(R).copy()
         dg[dg <= 0] = max(float(np.max(dg)), 1.0) if dg.size else 1.0
         R = R + damping * np.diag(dg)
-    return constrained_step(gradient, R, gamma, lower, upper)
+    return constrained_step(gradient, R, gamma, lower, upper, rows, limits)
 
 
 def output_noise(y: np.ndarray) -> float:
@@ -246,7 +248,7 @@ class TunerCore:
     DAMPING_START = 1e-3
 
     # ---- inputs -----------------------------------------------------------------------
-    def _setup_core(self, controller: Controller, bounds, trust_region) -> None:
+    def _setup_core(self, controller: Controller, bounds, trust_region, constraints=None) -> None:
         check_real("bounds", bounds)
         check_real("trust_region", trust_region)
         names = controller.parameter_names
@@ -255,6 +257,35 @@ class TunerCore:
         if np.any(rho0 < self._lower) or np.any(rho0 > self._upper):
             raise InputError(f"the starting parameters {dict(zip(names, rho0))} lie outside the bounds")
         self._trust = self._parse_trust(trust_region, rho0)
+        self._rows, self._limits = self._parse_constraints(constraints, names)
+        if self._rows.size and np.any(self._rows @ rho0 > self._limits * (1 + 1e-12) + 1e-300):
+            raise InputError(f"the starting parameters {dict(zip(names, rho0))} violate the constraints "
+                             f"{constraints!r}; start from a controller that meets them")
+
+    @staticmethod
+    def _parse_constraints(constraints, names: Sequence[str]):
+        """``[({name: coefficient}, upper), ...]`` -> rows A, limits b of ``A rho <= b``."""
+        n = len(names)
+        if not constraints:
+            return np.zeros((0, n)), np.zeros(0)
+        rows, limits = [], []
+        for item in constraints:
+            try:
+                coef, upper = item
+                coef, upper = {k: float(v) for k, v in dict(coef).items()}, float(upper)
+            except (TypeError, ValueError):
+                raise InputError(f"constraint {item!r} must be ({{name: coefficient}}, upper), meaning "
+                                 "sum(coefficient * parameter) <= upper") from None
+            row = np.zeros(n)
+            for k, v in coef.items():
+                if k not in names:
+                    raise InputError(f"constraint name {k!r} is not a parameter; choose from {names}")
+                row[names.index(k)] = v
+            if not (np.all(np.isfinite(row)) and np.isfinite(upper)):
+                raise InputError(f"constraint {item!r} must have finite coefficients and bound")
+            rows.append(row)
+            limits.append(upper)
+        return np.array(rows), np.array(limits)
 
     @staticmethod
     def _parse_bounds(b, names: Sequence[str]):
@@ -309,6 +340,12 @@ class TunerCore:
             lo, hi = np.maximum(lo, -lim), np.minimum(hi, lim)
         return lo[free], hi[free]
 
+    def _step_rows(self, rho: np.ndarray, free: Sequence[int]):
+        """The linear constraints as rows on the free part of the step: ``A[:, free] d <= b - A rho``."""
+        if not getattr(self, "_rows", np.zeros((0, 0))).size:
+            return None, None
+        return self._rows[:, free], np.maximum(self._limits - self._rows @ rho, 0.0)
+
     def _admissible(self, ctrl: Controller, need_minimum_phase: bool, checker) -> str | None:
         if need_minimum_phase and not ctrl.is_minimum_phase():
             return "rejected_nonminimum_phase"
@@ -325,9 +362,10 @@ class TunerCore:
         any of the rejected proposals).
         """
         lo, hi = self._step_box(rho, free)
+        rows, lim = self._step_rows(rho, free)
         for _ in range(tries + 1):
             d = np.zeros_like(rho)
-            d[free] = damped_step(grad, R, gamma, mu, lo, hi)
+            d[free] = damped_step(grad, R, gamma, mu, lo, hi, rows, lim)
             cand = self.controller.with_parameters(rho + d)
             why = self._admissible(cand, need_minimum_phase, checker)
             if why is None:

@@ -30,17 +30,22 @@ Procedure (tuning.md, micromanipulator):
 2b. the same C_y with a free set-point numerator (`PIDSetPointFilter`)
     instead of the weights, tuned on the same set-point record.
 
-Why b and c used to end at 0 and 2.2 (the bound of b and a large c): the DR
-criterion alone has its optimum at an integral gain as large as the loop
-tolerates (ki ~ 270 V/(rad s), a sensitivity peak Ms ~ 5.6 on the nominal
-model, caused by the strip's rising response near 10 Hz). Such a C_y gives a
-large overshoot on any set-point move (its integral acts on r - y), and the
-only thing the weights can do against it is to remove the proportional kick
-(b -> 0). That DR criterion is ill posed for a real rig. The fix is the
-robustness term the book's DR stage needs: every proposal of the DR stage
-(and of the 1-DOF tuning, for a fair comparison) must keep ``Ms <= 2`` on the
-nominal model (`tuning.tuner.SensitivityLimit`, checked before any
-experiment). Every criterion has the same small input-increment term
+Why b and c used to end at 0: the DR criterion alone has its optimum at an
+integral gain as large as the loop tolerates. A sensitivity-peak limit
+``Ms <= 2`` on the nominal model (`tuning.tuner.SensitivityLimit`, checked
+before any experiment, for the DR stage and the 1-DOF tuning alike) keeps
+the loop robust, but on the designed axis it does not bind (ki ~ 2283,
+kp ~ 76, Ms = 1.43): the integral time ``Ti = kp / ki`` ends at 0.03 s. Where
+the loop gain is high the weighted PID's set-point response is ``C_r / C_y
+-> (b kp s + ki) / (kp s + ki)``, a lag of time constant Ti for ``b = 0`` and
+faster for ``b > 0``: no weight can slow it to the reference model's 0.2 s,
+so b went to its bound 0 and the 2-DOF PID lost to the 1-DOF one on the SP
+record. The DR stage therefore also keeps ``Ti >= Ti_min``, the integral time
+that puts the pole of ``C_r / C_y`` (b = 0) on the reference model's pole
+(`integral_time_limit`, a linear constraint solved in the step QP). It binds:
+the DR stage ends at ``Ti = Ti_min`` with the largest gains Ms allows, and the
+SP stage then needs only a small b.
+Every criterion has the same small input-increment term
 ``lambda (L_u u)^2`` with ``L_u = 1 - q^-1``. The comparison evaluates the
 start, the 2-DOF and the 1-DOF controllers on the same noise-free records: a
 DR record (r = 0, the disturbance step) and an SP record (the set-point move),
@@ -78,6 +83,13 @@ WEIGHT_U_LOOP = 0.0564      # lambda / G^2 [1]
 TF = 0.1                    # derivative filter [s]
 L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1: penalise voltage increments, not the held voltage
 MS_MAX = 2.0                # largest sensitivity peak on the nominal model (gain margin >= 2, phase margin >= 29 deg)
+# The SP stages stop once the next Gauss-Newton step promises less than 0.1 % of J, and they do not declare a
+# stall on rises of the measured criterion: near their optimum the encoder noise, amplified by the high-gain C_y
+# into the voltage-increment term of J (which the tuner's noise estimate, built from the output only, does not
+# see), and the drying strip change J between two experiments by more than a step of b gains; every step would
+# then "fail" and a converged run would end as stalled (it did at --size full, seed 2). The last accepted
+# controller is returned either way.
+SP_TOL = 1e-3
 SIZES = {"ci": {"seconds": 3.0, "iterations": 10, "segments": 6},
          "full": {"seconds": 5.0, "iterations": 16, "segments": 8}}
 
@@ -132,6 +144,36 @@ class PIDSetPointFilter(PID):
         num, den : ndarray
         """
         return super().transfer_function()
+
+
+def integral_time_limit(tau: float = TAU_D, dt: float = DT) -> tuple[dict, float]:
+    """The DR stage's linear constraint ``Ti_min * ki - kp <= 0``: an integral time ``kp / ki >= Ti_min``.
+
+    Why: with ``b = 0`` and no derivative term the set-point part of the
+    weighted 2-DOF PID sees ``C_r / C_y = ki dt / (kp (1 - q^-1) + ki dt)``, a
+    first-order lag with its pole at ``1 / (1 + dt / Ti)``, ``Ti = kp / ki``;
+    where the loop gain is high this *is* the set-point response, and a
+    weight ``b > 0`` only makes it faster. A C_y whose Ti is shorter than the
+    reference model's lag (the unconstrained DR optimum has ``Ti ~ 0.03 s``
+    against ``tau = 0.2 s``) leaves the SP stage unable to reach ``T_d``.
+    Pure disturbance rejection wants Ti as short as the loop tolerates, so
+    the limit binds; it is set where that pole equals the reference model's
+    pole ``exp(-dt / tau)``: ``Ti_min = dt / (exp(dt / tau) - 1)`` (0.190 s
+    for 0.2 s at 50 Hz).
+
+    Parameters
+    ----------
+    tau : float, optional
+        Reference-model time constant [s].
+    dt : float, optional
+        Sampling period [s].
+
+    Returns
+    -------
+    tuple
+        ``({"ki": Ti_min, "kp": -1.0}, 0.0)`` for `IFTTuner` ``constraints``.
+    """
+    return ({"ki": float(dt / np.expm1(dt / tau)), "kp": -1.0}, 0.0)
 
 
 def make_axis(segments: int = 6, design: dict | None = None):
@@ -240,16 +282,21 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
     rig.input_disturbance = step(DISTURBANCE, 0.2, T)
     c0 = PID2DOF(*START, b=1.0, c=0.0, dt=DT, tf=TF)
     dr = IFTTuner(rig, c0, np.zeros(_n(T)), reference_model=None, free=("kp", "ki", "kd"), random_state=seed,
-                  **{**common, "bounds": BOUNDS, "model": robust}).fit(it)
+                  constraints=[integral_time_limit(TAU_D)], **{**common, "bounds": BOUNDS, "model": robust}).fit(it)
     # 2. Set point: (b, c) for the step, no disturbance (C_y, hence Ms, unchanged).
     rig.input_disturbance = None
-    sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("b", "c"),
-                  random_state=seed + 1, **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
+    # c weighs the derivative term only: where the DR stage removed it (kd -> 0, its lower bound) c has no effect
+    # on any experiment, its gradient is rounding noise, and it stays at its start.
+    kp_dr, _, kd_dr = dr.controller_.parameters[:3]
+    sp_free = ("b", "c") if kd_dr / TF > 1e-6 * kp_dr else ("b",)
+    sp = IFTTuner(rig, dr.controller_, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=sp_free,
+                  random_state=seed + 1, tol=SP_TOL, patience=it + 1,
+                  **{**common, "bounds": BOUNDS}).fit(max(it // 2, 1))
     two = sp.controller_
     # 2b. The same C_y with a free set-point numerator instead of the weights.
     cf = PIDSetPointFilter(*dr.controller_.parameters[:3], dt=DT, tf=TF)
     spf = IFTTuner(rig, cf, step(STEP, 0.1, T, RAMP), reference_model=reference_model(), free=("r0", "r1"),
-                   random_state=seed + 3, **common).fit(it)
+                   random_state=seed + 3, tol=SP_TOL, patience=it + 1, **common).fit(it)
     # 3. The 1-DOF PID on the combined criterion, same robustness limit.
     r, d = combined(T)
     rig.input_disturbance = d
@@ -267,13 +314,14 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
     yd_sp = q_filter(*q_from_z(*reference_model()), r_sp)
     d_dr = step(DISTURBANCE, 0.2, T)
     evals = {}
+    t_eval = bench.clock  # every controller meets the same (drifted) strip: the clock is reset before each run
     for label, ctrl in (("2-DOF start", c0), ("2-DOF tuned", two), ("1-DOF tuned", one),
                         ("2-DOF set-point filter tuned", spf.controller_)):
-        bench.input_disturbance = d
+        bench.input_disturbance, bench.clock = d, t_eval
         e = bench.run(r, ctrl)
-        bench.input_disturbance = d_dr
+        bench.input_disturbance, bench.clock = d_dr, t_eval
         e_dr = bench.run(np.zeros(_n(T)), ctrl)
-        bench.input_disturbance = None
+        bench.input_disturbance, bench.clock = None, t_eval
         e_sp = bench.run(r_sp, ctrl)
         evals[label] = {"J": criterion(e.y, e.u, yd, **w), "J_set_point": criterion(e.y, e.u, yd, window=~half, **w),
                         "J_disturbance": criterion(e.y, e.u, yd, window=half, **w),
@@ -316,11 +364,12 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
         "start_gains": dict(zip(("kp", "ki", "kd"), START)), "bounds": BOUNDS, "weight_u": WEIGHT_U,
         "dt_s": DT, "noise_std_rad": NOISE, "set_point_step_rad": STEP, "input_disturbance_V": DISTURBANCE,
         "desired_time_constant_s": TAU_D, "sensitivity_peak_limit": MS_MAX,
+        "dr_integral_time_min_s": integral_time_limit()[0]["ki"],
         "stages": {
             "disturbance_rejection": {"free": ["kp", "ki", "kd"], "criterion_initial": s_dr["criterion_initial"],
                                       "criterion_final": s_dr["criterion_final"], "experiments": s_dr["experiments"],
                                       "status": s_dr["status"]},
-            "set_point": {"free": ["b", "c"], "criterion_initial": s_sp["criterion_initial"],
+            "set_point": {"free": list(sp_free), "criterion_initial": s_sp["criterion_initial"],
                           "criterion_final": s_sp["criterion_final"], "experiments": s_sp["experiments"],
                           "status": s_sp["status"]},
             "one_dof": {"criterion_initial": s_one["criterion_initial"], "criterion_final": s_one["criterion_final"],
