@@ -80,6 +80,8 @@ SCHEMAS: dict[str, dict[str, dict[str, str]]] = {
         "variables": {"strip_width": "length"},
         "requirements": {"force_min": "force", "force_max": "force", "size_min": "length", "size_max": "length",
                          "margin": "dimensionless"},
+        # The objects the grip-force loop is tuned and evaluated on (`ipmc tune gripper`): parallel lists.
+        "objects": {"size": "length", "stiffness": "stiffness"},
     },
     "surgical": {
         "strip": {"length": "length", "width": "length", "thickness": "length", "segments": "dimensionless"},
@@ -136,6 +138,8 @@ PHYSICAL: dict[tuple[str, str], Any] = {
     ("requirements", "max_deflection_ratio"): (0.0, _INF, True, True),
     ("requirements", "bandwidth_ratio"): (0.0, _INF, True, True),
     ("requirements", "min_efficiency"): (0.0, 1.0, False, False),
+    ("objects", "size"): (0.0, _INF, False, True),
+    ("objects", "stiffness"): (0.0, _INF, True, True),
 }
 
 
@@ -178,7 +182,8 @@ def _check_rule(rule: Any, value: float, name: str, source: str) -> None:
 
 _VARIABLE_FIELDS = ("min", "max", "start")
 #: Keys that may hold a list of quantities (a discrete choice), as (kind, section, key).
-LIST_KEYS = {("manipulator", "strip", "thickness")}
+LIST_KEYS = {("manipulator", "strip", "thickness"), ("gripper", "objects", "size"),
+             ("gripper", "objects", "stiffness")}
 _QUANTITY = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(\S*)\s*$")
 
 

@@ -140,7 +140,7 @@ def test_unknown_case_and_bad_size():
         run_case("position", size="huge")
     with pytest.raises(InputError, match="seed"):
         run_case("position", seed=-1)
-    assert set(CASES) == {"position", "finger", "pump", "manipulator", "manipulator2d", "surgical"}
+    assert set(CASES) == {"position", "finger", "pump", "manipulator", "manipulator2d", "surgical", "gripper"}
 
 
 def test_write_json_is_atomic_and_checks_the_folder(tmp_path):

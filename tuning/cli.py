@@ -7,14 +7,14 @@
     ipmc tune stability --out stability.json [--runs 50] [--size ci|full] [--seed N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical, manipulator2d). Every case prints and writes (under ``comparison``) the tuned
+surgical, manipulator2d, gripper). Every case prints and writes (under ``comparison``) the tuned
 controller against the best simpler alternative and the start on the same
 noise-free evaluation experiments. ``--design`` (pump, manipulator,
-manipulator2d, finger, surgical) tunes the device of a design file of
+manipulator2d, finger, surgical, gripper) tunes the device of a design file of
 ``ipmc design``; without it they tune the shipped default design. Exit status
 0 when the tuned controller improved the criterion and the loop stayed stable
-(for ``stability``: no run destabilised), 1 otherwise or when a tuner stalled
-(with a one-line message),
+(for ``stability``: no run destabilised), 1 otherwise, when a tuner stalled
+or (gripper) a tuned controller left the safe force band (with a one-line message),
 2 for bad input (the dispatcher prints the one-line message).
 """
 
@@ -140,6 +140,9 @@ def handler(args: argparse.Namespace) -> int:
     print(result)
     if result.status == "stalled":
         print(f"ipmc tune {case}: {result.status_message or 'the tuning stalled'}", file=sys.stderr)
+        return 1
+    if result.details.get("band_respected") is False:  # the gripper's hard force limit
+        print(f"ipmc tune {case}: a tuned controller left the safe force band (see details.objects)", file=sys.stderr)
         return 1
     ok = result.stable and math.isfinite(result.criterion_final) and result.criterion_final < result.criterion_initial
     return 0 if ok else 1

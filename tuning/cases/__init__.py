@@ -22,6 +22,9 @@ manipulator    2-DOF PID tuned for disturbance rejection, then set point,
 manipulator2d  both axes of the designed manipulator tracking a square and a
                circle of the tool tip, one IFT-tuned 2-DOF PID per axis
 surgical       cutting-force PI with a gain schedule over the commanded force
+gripper        grip force of the designed microgripper on the spec's objects:
+               2-DOF PID (DR: a slipping object, then SP) against a 1-DOF PID,
+               the band's upper edge a hard limit
 =============  ================================================================
 """
 
@@ -52,6 +55,8 @@ CASES = {
     "manipulator2d": ("tuning.cases.manipulator2d",
                       "two-axis micromanipulator: square and circle tip path, one 2-DOF PID per axis by IFT"),
     "surgical": ("tuning.cases.surgical", "cutting tool: gain-scheduled PI force control against tissue"),
+    "gripper": ("tuning.cases.gripper", "microgripper grip force: 2-DOF PID (slip, then set point) vs 1-DOF, "
+                                        "10 uN hard limit"),
 }
 #: Problem sizes every case accepts.
 SIZES = ("ci", "full")
@@ -332,7 +337,7 @@ def _module(name: str):
 
 #: Cases that tune a designed device, and the device kind their design file must hold.
 DESIGNED = {"pump": "pump", "manipulator": "manipulator", "manipulator2d": "manipulator", "finger": "finger",
-            "surgical": "surgical"}
+            "surgical": "surgical", "gripper": "gripper"}
 
 
 def run_case(name: str, size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
