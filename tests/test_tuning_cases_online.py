@@ -43,6 +43,37 @@ def test_online_gradient_equals_the_periodic_gradient_on_an_lti_loop():
     assert tuner.normal_periods_ == [0, 1, 2, 6, 7, 8, 9]
 
 
+def _periodic_J2(rho, yd, periods=10):
+    plant = _plant()
+    e = plant.run(np.tile(R, periods), PID2DOF(*rho, dt=1.0, tf=2.0))
+    return criterion(e.y[-N:], e.u[-N:], yd, weight_u=0.01)
+
+
+def test_online_2dof_gradient_equals_the_periodic_gradient_on_an_lti_loop():
+    # Feedback and set-point part together: B runs y_A as reference, C repeats r.
+    rho = np.array([0.2, 0.1, 0.05, 0.6, 0.3])
+    tuner = OnlineIFT(_plant(), PID2DOF(*rho, dt=1.0, tf=2.0), R, reference_model=TD, weight_u=0.01,
+                      warmup_periods=0, settle_periods=3, backtracking=False).fit(1)
+    est = tuner.history_[0].gradient
+    yd = tuner.y_desired
+    fd = np.zeros(5)
+    for i in range(5):
+        h = 1e-6 * max(abs(rho[i]), 1.0)
+        d = np.zeros(5)
+        d[i] = h
+        fd[i] = (_periodic_J2(rho + d, yd) - _periodic_J2(rho - d, yd)) / (2 * h)
+    assert np.all(np.abs(fd) > 1e-6)
+    assert np.max(np.abs(est - fd)) / np.max(np.abs(fd)) < 1e-6
+
+
+def test_online_2dof_ift_lowers_the_criterion_under_noise():
+    tuner = OnlineIFT(_plant(noise=0.01), PID2DOF(0.2, 0.1, 0.0, b=1.0, c=0.0, dt=1.0, tf=2.0), R,
+                      reference_model=TD, step_size=1.0, trust_region=1.0, random_state=2).fit(8)
+    assert tuner.criterion_ < 0.2 * tuner.initial_criterion_
+    b, c = tuner.controller_.parameters[3:]
+    assert (b, c) != (1.0, 0.0)   # the set-point part was retuned too
+
+
 def test_online_ift_lowers_the_criterion_on_an_lti_loop():
     tuner = OnlineIFT(_plant(noise=0.01), PI(0.2, 0.1, dt=1.0), R, reference_model=TD, step_size=1.0,
                       trust_region=1.0, random_state=2).fit(6)
@@ -64,8 +95,8 @@ def test_online_ift_tracks_a_drying_strip():
 
 def test_online_bad_input():
     # Validation happens in fit() (the constructor only stores its arguments).
-    with pytest.raises(InputError, match="1-DOF"):
-        OnlineIFT(_plant(), PID2DOF(0.2, 0.1, 0.0, dt=1.0), R).fit(1)
+    with pytest.raises(InputError, match="tuning controller"):
+        OnlineIFT(_plant(), object(), R).fit(1)
     with pytest.raises(InputError, match="trust_region"):
         OnlineIFT(_plant(), PI(0.2, 0.1, dt=1.0), R, trust_region=0).fit(1)
     with pytest.raises(InputError, match="sampling periods"):

@@ -15,6 +15,17 @@ gradient experiment; C's noise is independent of A's, so the estimate
 ``(1/C)(dC/drho) (y_B - y_C)`` is unbiased. (Subtracting A instead would
 correlate the estimate's noise with the error's and bias it.)
 
+**2-DOF controllers** (``u = C_r r - C_y y``, e.g. `PID2DOF`: the feedback
+and the set-point part retuned together) need the classical 2-DOF
+experiments (Hjalmarsson et al. 1998): a repeat at r and a run with the
+measured output as reference. Online, period B runs the reference ``y_A``
+(close to r while the loop tracks, so the task carries on) and C repeats r:
+``dy/drho = (1/C_r) [(dC_r/drho) y_C - (dC_y/drho) y_B]``, likewise for u.
+For an LTI loop in periodic steady state ``y_B = G S C_r y_A`` and
+``y_C = G S C_r r``, so this is exactly ``G S (dC_r/drho r - dC_y/drho y)``,
+the derivative of the periodic output; both periods carry noise independent
+of A's.
+
 Slow loop modes leave tails across period boundaries: the response to e
 spills from B into C, and a gain change leaves a transient in the next A.
 With ``settle_periods = s > 0`` each update runs ``s`` settling periods after
@@ -124,7 +135,7 @@ class _Running:
 
 
 class OnlineIFT(TunerCore):
-    """Online Iterative Feedback Tuning of a 1-DOF controller on a periodic reference.
+    """Online Iterative Feedback Tuning of a 1-DOF or 2-DOF controller on a periodic reference.
 
     Parameters
     ----------
@@ -132,7 +143,9 @@ class OnlineIFT(TunerCore):
         Needs ``dt`` and ``run(reference, controller, rng=None, experiment=..., initial_state=...)``
         returning `ExperimentData` with ``final_state`` (`IPMCPlant`, `VirtualRig`).
     controller : Controller
-        Starting 1-DOF controller (minimum phase, stabilising).
+        Starting controller (minimum phase, stabilising): 1-DOF, or 2-DOF
+        (`PID2DOF`, ...; all its parameters, feedback and set-point part, are
+        tuned, see the module notes for the periods it needs).
     period_reference : array_like
         One period of the reference (N samples); it repeats.
     reference_model : (num, den), optional
@@ -203,8 +216,8 @@ class OnlineIFT(TunerCore):
         self.seed = seed
 
     def _validate(self) -> None:
-        if not isinstance(self.controller, Controller) or self.controller.two_dof:
-            raise InputError("online IFT tunes a 1-DOF controller (PI, PID, LinearController); "
+        if not isinstance(self.controller, Controller):
+            raise InputError("online IFT tunes a tuning controller (PI, PID, PID2DOF, LinearController); "
                              f"got {type(self.controller).__name__}")
         check_same_dt(self.plant, self.controller)
         self._r = check_reference(self.period_reference, "period_reference")
@@ -312,7 +325,9 @@ class OnlineIFT(TunerCore):
             ns = int(self.settle_periods)
             settle = [self._normal(trace) for _ in range(ns)]
             eA = self._normal(trace)
-            grads = [self._period(self._r + (self._r - eA.y), "gradient") for _ in range(1 + ns)]
+            # 1-DOF: r + (r - y_A), whose response less C's is the loop's response to r - y_A. 2-DOF: y_A itself.
+            ref_B = eA.y.copy() if ctrl.two_dof else self._r + (self._r - eA.y)
+            grads = [self._period(ref_B, "gradient") for _ in range(1 + ns)]
             settle += [self._normal(trace) for _ in range(ns)]
             eC = self._normal(trace)
             eB = grads[-1]
@@ -328,14 +343,20 @@ class OnlineIFT(TunerCore):
                 history.append(OnlineRecord(it, start, rho, JA, JC, None, d, gamma, self.periods_, flags))
                 self._loop.retune(ctrl)
                 continue
-            filters = ctrl.gradient_filters_q()["C_y"]
-            y2 = eB.y - eC.y
-            u2 = eB.u - eC.u
             # The signals are periodic: filter their periodic extension and keep the last
             # period, so the gradient filters start in their periodic steady state too.
-            n = y2.size
-            dy = np.column_stack([q_filter(b, a, np.tile(y2, _FILTER_PERIODS))[-n:] for b, a in filters])
-            du = np.column_stack([q_filter(b, a, np.tile(u2, _FILTER_PERIODS))[-n:] for b, a in filters])
+            n = eB.y.size
+
+            def per(b, a, x):
+                return q_filter(b, a, np.tile(x, _FILTER_PERIODS))[-n:]
+
+            f = ctrl.gradient_filters_q()
+            if ctrl.two_dof:
+                dy = np.column_stack([per(*fr, eC.y) - per(*fy, eB.y) for fr, fy in zip(f["C_r"], f["C_y"])])
+                du = np.column_stack([per(*fr, eC.u) - per(*fy, eB.u) for fr, fy in zip(f["C_r"], f["C_y"])])
+            else:
+                dy = np.column_stack([per(b, a, eB.y - eC.y) for b, a in f["C_y"]])
+                du = np.column_stack([per(b, a, eB.u - eC.u) for b, a in f["C_y"]])
             cg = criterion_gradient(eA.y, eA.u, self._yd, dy, du, settings=self._settings)
             # Backtracking compares the next update's first period with C, the latest
             # period at these gains: adjacent in time, so a drifting plant does not
