@@ -30,3 +30,21 @@ def test_online_2dof_beats_frozen_gains_on_both_axes_of_a_drying_manipulator(tmp
     fig = tmp_path / "online.png"
     plot_traces(res, fig)
     assert fig.stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_online_2dof_beats_frozen_gains_on_the_drying_gripper_inside_the_band(tmp_path):
+    from tuning.cases.online2dof import gripper_online, plot_traces
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res = gripper_online(seed=0, updates=6)
+    on, fr = np.asarray(res["trace_online"]), np.asarray(res["trace_frozen"])
+    assert on.size == fr.size == 14 and on[0] == pytest.approx(fr[0], rel=1e-12)
+    assert fr[-1] > 1.5 * fr[1]                       # the frozen loop degrades as the strip dries
+    assert res["ratio_end_frozen_over_online"] > 2.0  # measured 3.95 (seed 0)
+    # The hard limit holds on every frozen lap and for the final online gains.
+    assert res["band_respected"] and max(res["peak_force_frozen_N"]) <= res["band_upper_N"]
+    assert res["online_status"] != "stalled"
+    plot_traces(res, tmp_path / "g.png")
+    assert (tmp_path / "g.png").stat().st_size > 1000

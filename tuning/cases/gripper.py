@@ -282,7 +282,7 @@ def hold_voltage(gripper, params_vector: np.ndarray, hold: float = HOLD) -> floa
 
 
 def make_rig(obj: dict, seed: int, segments: int = 6, design: dict | None = None, nominal: bool = False,
-             drift=None) -> GripRig:
+             drift=None, drift_time: float = 600.0) -> GripRig:
     """The gripper rig holding ``obj``: hold voltage of the rig's strip, gauge noise, 20 Hz.
 
     Parameters
@@ -295,6 +295,8 @@ def make_rig(obj: dict, seed: int, segments: int = 6, design: dict | None = None
         The engineer's model: nominal strip, no noise (for the checks before experiments).
     drift : mapping, optional
         Strip drift (default none: the hold state is computed once).
+    drift_time : float, optional
+        Time scale of the drift [s].
 
     Returns
     -------
@@ -303,7 +305,7 @@ def make_rig(obj: dict, seed: int, segments: int = 6, design: dict | None = None
     dev = make_gripper(obj, segments, design)
     rig = GripRig(dev.strip.model, dev.strip.params, DT, device=dev, output=ForceDeviation(HOLD),
                   noise_std=0.0 if nominal else GAUGE.force_noise, seed=seed, drift={} if drift is None else drift,
-                  perturbation=0.0 if nominal else 0.1)
+                  perturbation=0.0 if nominal else 0.1, drift_time=drift_time)
     v0 = hold_voltage(dev, rig.parameters_at())
     rig.hold_voltage = rig.operating_voltage = v0
     rig.input_limit = rig.voltage_limit = 3.0 - v0  # the drive stays within +-3 V in total
