@@ -37,7 +37,8 @@ Procedure (as for the manipulator, `tuning.cases.manipulator`):
 2. **SP**: the set-point weights (b, c) for a force step 4 -> 7 uN against a
    first-order reference model (0.5 s);
 3. **1-DOF**: a PID by classical IFT on a record holding both tasks, from the
-   same start, under the same Ms and band limits.
+   same start, under the same Ms and band limits, with as many iterations as
+   the two 2-DOF stages together.
 
 The evaluation runs the start, the 2-DOF and the 1-DOF controllers on the
 same noise-free records (DR: the slip; SP: the step) for every object, the
@@ -76,7 +77,8 @@ START_LOOP = (0.5, 1.0, 0.02)   # integral time 0.5 s, above the DR stage's limi
 BOUNDS_LOOP = {"kp": (0.0, 5.0), "ki": (0.0, 50.0), "kd": (0.0, 0.5)}
 WEIGHT_U_LOOP = 0.0564
 SP_TOL = 1e-3
-DR_FACTOR = 2               # the DR stage gets twice the iterations (three gains from a slow start)
+DR_FACTOR = 4               # DR stage: 4x the iterations (three gains from a slow start); the 1-DOF PID gets as many
+                            # as both 2-DOF stages together
 SIZES = {"ci": {"seconds": 4.0, "iterations": 8, "segments": 6},
          "full": {"seconds": 6.0, "iterations": 12, "segments": 8}}
 
@@ -401,7 +403,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
     two = sp.controller_
     rig.disturbance = d_comb
     one_t = IFTTuner(rig, PID(*START, dt=DT, tf=TF), r_comb, reference_model=Td, random_state=seed + 2,
-                     bounds={k: BOUNDS[k] for k in ("kp", "ki", "kd")}, **common).fit(it)
+                     bounds={k: BOUNDS[k] for k in ("kp", "ki", "kd")}, **common).fit(DR_FACTOR * it + max(it // 2, 1))
     one = one_t.controller_
     rig.disturbance = None
 
