@@ -25,18 +25,22 @@ def _periodic_J(rho, yd, periods=8):
     return criterion(e.y[-N:], e.u[-N:], yd)
 
 
+def _central_difference(f, rho):
+    fd = np.zeros(rho.size)
+    for i in range(rho.size):
+        d = np.zeros(rho.size)
+        d[i] = h = 1e-6 * max(abs(rho[i]), 1.0)
+        fd[i] = (f(rho + d) - f(rho - d)) / (2 * h)
+    return fd
+
+
 def test_online_gradient_equals_the_periodic_gradient_on_an_lti_loop():
     rho = np.array([0.2, 0.1])
     tuner = OnlineIFT(_plant(), PI(*rho, dt=1.0), R, reference_model=TD, warmup_periods=0, settle_periods=2,
                       backtracking=False).fit(1)
     est = tuner.history_[0].gradient
     yd = tuner.y_desired
-    fd = np.zeros(2)
-    for i in range(2):
-        h = 1e-6 * max(abs(rho[i]), 1.0)
-        d = np.zeros(2)
-        d[i] = h
-        fd[i] = (_periodic_J(rho + d, yd) - _periodic_J(rho - d, yd)) / (2 * h)
+    fd = _central_difference(lambda x: _periodic_J(x, yd), rho)
     assert np.max(np.abs(est - fd)) / np.max(np.abs(fd)) < 1e-6
     # S^2 A B^3 S^2 C, then one final period.
     assert tuner.periods_ == 3 + 3 * 2 + 1
@@ -56,12 +60,7 @@ def test_online_2dof_gradient_equals_the_periodic_gradient_on_an_lti_loop():
                       warmup_periods=0, settle_periods=3, backtracking=False).fit(1)
     est = tuner.history_[0].gradient
     yd = tuner.y_desired
-    fd = np.zeros(5)
-    for i in range(5):
-        h = 1e-6 * max(abs(rho[i]), 1.0)
-        d = np.zeros(5)
-        d[i] = h
-        fd[i] = (_periodic_J2(rho + d, yd) - _periodic_J2(rho - d, yd)) / (2 * h)
+    fd = _central_difference(lambda x: _periodic_J2(x, yd), rho)
     assert np.all(np.abs(fd) > 1e-6)
     assert np.max(np.abs(est - fd)) / np.max(np.abs(fd)) < 1e-6
 

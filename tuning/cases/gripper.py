@@ -56,9 +56,9 @@ from ..criterion import criterion
 from ..ift import IFTTuner
 from ..rig import VirtualRig
 from ..tuner import SensitivityLimit
-from . import CaseResult, noise_free, tuner_summary, worst_status
+from . import CaseResult, noise_free, tuner_summary
 from ._references import cosine_step, first_order_model
-from .manipulator import integral_time_limit
+from .manipulator import integral_time_limit, staged_result
 
 DT = 0.05                  # sampling period [s] (20 Hz)
 HOLD = 4e-6                # hold force the jaws settle at before the loop takes over [N]
@@ -451,9 +451,6 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
                   "alternative": crit("1-DOF PID, same tasks", tun["1-DOF tuned"], one),
                   "start": crit("start PID", tun["2-DOF start"], c0)}
     s_dr, s_sp, s_one = (tuner_summary(t, model) for t in (dr, sp, one_t))
-    history = ([{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]])
-    for i, h in enumerate(history):
-        h["iteration"] = i
     t = np.arange(r_sp.size) * DT
     traces = {
         "grip force, set-point step (stiff cell) [uN]": {
@@ -490,19 +487,8 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
         "one_dof_over_two_dof_DR": tun["1-DOF tuned"]["J_DR"] / tun["2-DOF tuned"]["J_DR"],
         "one_dof_over_two_dof_SP": tun["1-DOF tuned"]["J_SP"] / tun["2-DOF tuned"]["J_SP"],
     }
-    summaries = (s_dr, s_sp, s_one)
-    status, message = worst_status(summaries)
-    sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
-    return CaseResult(case="gripper", size=size, seed=seed,
-                      criterion_initial=tun["2-DOF start"]["J_combined"],
-                      criterion_final=tun["2-DOF tuned"]["J_combined"],
-                      experiments=s_dr["experiments"] + s_sp["experiments"],
-                      closed_loop_stable=bool(model.is_closed_loop_stable(two)),
-                      applied_stable=all(s["applied_stable"] for s in summaries),
-                      rejected_iterations=sum(s["rejected_iterations"] for s in summaries),
-                      unstable_iterations=sum(s["unstable_iterations"] for s in summaries),
-                      saturated=bool(sat) or any(s["saturated"] for s in summaries), saturated_iterations=sat,
-                      controller_initial=c0.to_dict(), controller_final=two.to_dict(), history=history,
-                      details=details, traces=traces, status=status, status_message=message, comparison=comparison,
-                      units={"output": "N (grip force deviation from the hold force)",
-                             "criterion": "N^2 (noise-free combined record, stiff cell, band term included)"})
+    return staged_result("gripper", size, seed, (s_dr, s_sp, s_one), model, c0, two,
+                         (tun["2-DOF start"]["J_combined"], tun["2-DOF tuned"]["J_combined"]), details=details,
+                         traces=traces, comparison=comparison,
+                         units={"output": "N (grip force deviation from the hold force)",
+                                "criterion": "N^2 (noise-free combined record, stiff cell, band term included)"})

@@ -252,6 +252,52 @@ def combined(seconds: float):
     return r, d
 
 
+def staged_history(s_dr: dict, s_sp: dict) -> list[dict]:
+    """The DR then SP stages' iteration records as one history (``stage`` tagged, renumbered)."""
+    history = [{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]]
+    for i, h in enumerate(history):
+        h["iteration"] = i
+    return history
+
+
+def staged_result(case: str, size: str, seed: int, stages: tuple[dict, dict, dict], model, start, tuned,
+                  criteria: tuple[float, float], **fields) -> CaseResult:
+    """The `CaseResult` of a DR-then-SP 2-DOF case with its 1-DOF comparison (manipulator, gripper).
+
+    Parameters
+    ----------
+    case, size : str
+    seed : int
+    stages : (dict, dict, dict)
+        `tuner_summary` of the DR stage, the SP stage and the 1-DOF tuning.
+    model : object
+        Model of the stability checks.
+    start, tuned : Controller
+        The starting and the tuned 2-DOF controllers.
+    criteria : (float, float)
+        The start's and the tuned controller's evaluation criterion.
+    **fields
+        ``details``, ``traces``, ``comparison``, ``units``.
+
+    Returns
+    -------
+    CaseResult
+    """
+    s_dr, s_sp, _ = stages
+    history = staged_history(s_dr, s_sp)
+    status, message = worst_status(stages)
+    sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
+    return CaseResult(case=case, size=size, seed=seed, criterion_initial=criteria[0], criterion_final=criteria[1],
+                      experiments=s_dr["experiments"] + s_sp["experiments"],
+                      closed_loop_stable=bool(model.is_closed_loop_stable(tuned)),
+                      applied_stable=all(s["applied_stable"] for s in stages),
+                      rejected_iterations=sum(s["rejected_iterations"] for s in stages),
+                      unstable_iterations=sum(s["unstable_iterations"] for s in stages),
+                      saturated=bool(sat) or any(s["saturated"] for s in stages), saturated_iterations=sat,
+                      controller_initial=start.to_dict(), controller_final=tuned.to_dict(), history=history,
+                      status=status, status_message=message, **fields)
+
+
 def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResult:
     """DR then SP tuning of the 2-DOF PID, the 1-DOF PID on the same criterion, and the comparison.
 
@@ -330,9 +376,6 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
                         "peak_disturbance_deviation_rad": float(np.max(np.abs(e.y - yd)[half])),
                         "saturated": bool(e.saturated or e_dr.saturated or e_sp.saturated), "y": e.y, "u": e.u}
     s_dr, s_sp, s_one, s_spf = (tuner_summary(t, nominal) for t in (dr, sp, one_tuner, spf))
-    history = ([{**h, "stage": "DR"} for h in s_dr["history"]] + [{**h, "stage": "SP"} for h in s_sp["history"]])
-    for i, h in enumerate(history):
-        h["iteration"] = i
     t = np.arange(r.size) * DT
     traces = {
         "axis angle, set-point step then input disturbance [deg]": {
@@ -386,17 +429,8 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
         "one_dof_over_two_dof_set_point_filter": evals["1-DOF tuned"]["J"] / evals["2-DOF set-point filter tuned"]["J"],
         "evaluation_experiments": 3 * len(evals),
     }
-    summaries = (s_dr, s_sp, s_one)
-    status, message = worst_status(summaries)
-    sat = [h["iteration"] for h in history if "saturated" in h["flags"]]
-    return CaseResult(case="manipulator", size=size, seed=seed,
-                      criterion_initial=evals["2-DOF start"]["J"], criterion_final=evals["2-DOF tuned"]["J"],
-                      experiments=s_dr["experiments"] + s_sp["experiments"],
-                      closed_loop_stable=bool(nominal.is_closed_loop_stable(two)),
-                      applied_stable=all(s["applied_stable"] for s in summaries),
-                      rejected_iterations=sum(s["rejected_iterations"] for s in summaries),
-                      unstable_iterations=sum(s["unstable_iterations"] for s in summaries),
-                      saturated=bool(sat) or any(s["saturated"] for s in summaries), saturated_iterations=sat,
-                      controller_initial=c0.to_dict(), controller_final=two.to_dict(), history=history,
-                      details=details, traces=traces, status=status, status_message=message, comparison=comparison,
-                      units={"output": "rad", "criterion": "rad^2 (noise-free combined set-point + disturbance record)"})
+    return staged_result("manipulator", size, seed, (s_dr, s_sp, s_one), nominal, c0, two,
+                         (evals["2-DOF start"]["J"], evals["2-DOF tuned"]["J"]), details=details, traces=traces,
+                         comparison=comparison,
+                         units={"output": "rad",
+                                "criterion": "rad^2 (noise-free combined set-point + disturbance record)"})
