@@ -333,7 +333,7 @@ def _n(seconds):
 
 
 def records(seconds: float):
-    """SP record (the step), DR disturbance (the slip) and the combined record of the 1-DOF tuning.
+    """SP record (the step), DR disturbance (the slip) and the combined record (step up, down, slip) of the 1-DOF.
 
     Returns
     -------
@@ -343,8 +343,10 @@ def records(seconds: float):
     n = _n(seconds)
     r_sp = cosine_step(STEP, 0.1, n, DT)
     d_dr = cosine_step(SLIP, 0.5, n, DT)
-    r_comb = cosine_step(STEP, 0.1, 2 * n, DT)
-    d_comb = cosine_step(SLIP, seconds, 2 * n, DT)
+    # Both tasks on one record: the step up, back to the hold force at the middle, then the slip. (A slip at
+    # the stepped-up force would need about 8.5 uN of jaw deflection, beyond the 3 V drive on weaker strips.)
+    r_comb = cosine_step(STEP, 0.1, 2 * n, DT) - cosine_step(STEP, seconds, 2 * n, DT)
+    d_comb = cosine_step(SLIP, 1.5 * seconds, 2 * n, DT)
     return r_sp, d_dr, r_comb, d_comb
 
 
