@@ -21,9 +21,10 @@ upper edge would leave the band: the force loop is what keeps the object
 safe.
 
 **Hard limit.** The force must never exceed the band's upper edge F_max
-(10 uN). Every proposal of every tuning stage is simulated on the nominal
-model for the set-point record before it is run (`BandLimit`, like the
-sensitivity-peak limit); the evaluation reports the peak force on every
+(10 uN). Every proposal of the SP stage and of the 1-DOF tuning is
+simulated on the nominal model for the set-point record before it is run
+(`BandLimit`, like the sensitivity-peak limit; the DR record, r = 0, has no
+set-point move to overshoot); the evaluation reports the peak force on every
 object and record, adds ``BAND_WEIGHT * mean(max(0, F - F_max)^2) / 2`` to
 the criterion (so a violation dominates it) and ``details["band_respected"]``
 is False (``ipmc tune gripper`` then exits 1) if any record leaves the band.
@@ -32,11 +33,12 @@ Procedure (as for the manipulator, `tuning.cases.manipulator`):
 
 1. **DR**: C_y (kp, ki, kd of `PID2DOF`) by classical IFT against an object
    that slips (``SLIP``: the jaws lose 1.5 uN at once), r = 0, under
-   ``Ms <= 2``, the band limit and the integral-time limit the set-point
-   weights need (`tuning.cases.manipulator.integral_time_limit`);
+   ``Ms <= 2`` and the integral-time limit the set-point weights need
+   (`tuning.cases.manipulator.integral_time_limit`);
 2. **SP**: the set-point weights (b, c) for a force step 4 -> 7 uN against a
    first-order reference model (0.5 s);
-3. **1-DOF**: a PID by classical IFT on a record holding both tasks, from the
+3. **1-DOF**: a PID by classical IFT on a record holding both tasks (the
+   step up, back down, then the slip), from the
    same start, under the same Ms and band limits, with as many iterations as
    the two 2-DOF stages together.
 
