@@ -312,7 +312,7 @@ def test_tune_with_a_nan_criterion_exits_1_without_a_file(tmp_path, capsys, monk
     class Result:
         criterion_initial, criterion_final = 1.0, float("nan")
 
-    monkeypatch.setattr(tuning.cli, "run_case", lambda case, size, seed: Result())
+    monkeypatch.setattr(tuning.cli, "run_case", lambda case, size, seed, design=None: Result())  # CLI passes --design
     out = tmp_path / "r.json"
     status, _, err = run(["tune", "position", "--out", out], capsys)
     assert status == 1 and "criterion" in err and "diverged" in err, err
