@@ -45,7 +45,7 @@ def test_gripper_case_holds_the_band_and_compares_with_the_1dof_pid(result):
     # SP: the 2-DOF PID is better (x2.6 measured); combined: better than the 1-DOF PID, which beats the start.
     assert cmp_["tuned"]["J_SP"] < 0.7 * cmp_["alternative"]["J_SP"]
     assert cmp_["tuned"]["J_combined"] < cmp_["alternative"]["J_combined"] < cmp_["start"]["J_combined"]
-    # DR: the 2-DOF PID's DR stage (Ms and the integral-time limit) beats the 1-DOF PID too.
+    # DR: the 2-DOF PID's DR stage (Ms, integral time held at Ti_min) beats the 1-DOF PID too (x1.6 measured).
     assert cmp_["tuned"]["J_DR"] < cmp_["alternative"]["J_DR"] < cmp_["start"]["J_DR"]
     stages = det["stages"]
     assert stages["disturbance_rejection"]["criterion_final"] < stages["disturbance_rejection"]["criterion_initial"]

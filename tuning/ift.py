@@ -497,7 +497,8 @@ def constrained_step(gradient: np.ndarray, gauss_newton: np.ndarray, gamma: floa
     if bl.size:
         # OSQP meets the rows to its tolerance only; scale back into them so an inequality (a hard limit such as
         # an integral time) is never crossed by rounding (d = 0 is feasible, so the scaled step is too).
-        over = As @ z - bl
+        # A relative excess of 1e-9 is rounding (an equality written as two rows meets both only that well).
+        over = As @ z - bl - 1e-9 * np.maximum(np.abs(As) @ np.abs(z), bl)
         if np.any(over > 0):
             act = As @ z > 0
             shrink = np.min(np.where(act, bl / np.where(act, As @ z, 1.0), 1.0))

@@ -258,7 +258,8 @@ class TunerCore:
             raise InputError(f"the starting parameters {dict(zip(names, rho0))} lie outside the bounds")
         self._trust = self._parse_trust(trust_region, rho0)
         self._rows, self._limits = self._parse_constraints(constraints, names)
-        if self._rows.size and np.any(self._rows @ rho0 > self._limits * (1 + 1e-12) + 1e-300):
+        scale = np.abs(self._rows) @ np.abs(rho0) if self._rows.size else 0.0
+        if self._rows.size and np.any(self._rows @ rho0 > self._limits + 1e-9 * np.maximum(scale, np.abs(self._limits))):
             raise InputError(f"the starting parameters {dict(zip(names, rho0))} violate the constraints "
                              f"{constraints!r}; start from a controller that meets them")
 
@@ -366,6 +367,8 @@ class TunerCore:
         for _ in range(tries + 1):
             d = np.zeros_like(rho)
             d[free] = damped_step(grad, R, gamma, mu, lo, hi, rows, lim)
+            # The QP works in scaled variables: keep rounding from crossing a bound (a gain of -1e-36 is negative).
+            d = np.clip(rho + d, self._lower, self._upper) - rho
             cand = self.controller.with_parameters(rho + d)
             why = self._admissible(cand, need_minimum_phase, checker)
             if why is None:

@@ -33,8 +33,9 @@ Procedure (as for the manipulator, `tuning.cases.manipulator`):
 
 1. **DR**: C_y (kp, ki, kd of `PID2DOF`) by classical IFT against an object
    that slips (``SLIP``: the jaws lose 1.5 uN at once), r = 0, under
-   ``Ms <= 2`` and the integral-time limit the set-point weights need
-   (`tuning.cases.manipulator.integral_time_limit`);
+   ``Ms <= 2``, with the integral time held *at* the limit the set-point
+   weights need (`tuning.cases.manipulator.integral_time_rows`, exact: a
+   longer Ti leaves a slow set-point pole no weight moves), from a start on it;
 2. **SP**: the set-point weights (b, c) for a force step 4 -> 7 uN against a
    first-order reference model (0.5 s);
 3. **1-DOF**: a PID by classical IFT on a record holding both tasks (the
@@ -60,7 +61,7 @@ from ..rig import VirtualRig
 from ..tuner import SensitivityLimit
 from . import CaseResult, noise_free, tuner_summary
 from ._references import cosine_step, first_order_model
-from .manipulator import integral_time_limit, staged_result
+from .manipulator import integral_time_limit, integral_time_rows, staged_result
 
 DT = 0.05                  # sampling period [s] (20 Hz)
 HOLD = 4e-6                # hold force the jaws settle at before the loop takes over [N]
@@ -75,7 +76,7 @@ L_U = ([1.0, -1.0], [1.0, 0.0])  # L_u = 1 - q^-1 (voltage increments)
 TF = 0.1                   # derivative filter [s]
 # Loop quantities over the static force gain G = dF/dV at the hold point [N/V] (about 4.6 uN/V): starting
 # gains, bounds and the input weight, so every design starts from the same loop gain.
-START_LOOP = (0.5, 1.0, 0.02)   # integral time 0.5 s, above the DR stage's limit
+START_LOOP = (DT / np.expm1(DT / TAU_D), 1.0, 0.02)  # integral time Ti_min (the DR stage keeps it)
 BOUNDS_LOOP = {"kp": (0.0, 5.0), "ki": (0.0, 50.0), "kd": (0.0, 0.5)}
 WEIGHT_U_LOOP = 0.0564
 SP_TOL = 1e-3
@@ -397,7 +398,7 @@ def run(size: str = "ci", seed: int = 0, design: dict | None = None) -> CaseResu
     # The DR record (r = 0) has no set-point move to overshoot: its stage needs Ms only; the band is checked by
     # the SP stage, which can always fall back to b = c = 0, whose response the integral-time limit keeps a lag.
     dr = IFTTuner(rig, c0, np.zeros(r_sp.size), reference_model=None, free=("kp", "ki", "kd"), random_state=seed,
-                  bounds=BOUNDS, constraints=[integral_time_limit(TAU_D, DT)],
+                  bounds=BOUNDS, constraints=integral_time_rows(TAU_D, DT, exact=True),
                   **{**common, "model": SensitivityLimit(model, MS_MAX)}).fit(DR_FACTOR * it)
     rig.disturbance = None
     kp_dr, _, kd_dr = dr.controller_.parameters[:3]

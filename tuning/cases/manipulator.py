@@ -146,6 +146,23 @@ class PIDSetPointFilter(PID):
         return super().transfer_function()
 
 
+def integral_time_rows(tau: float = TAU_D, dt: float = DT, exact: bool = False) -> list[tuple[dict, float]]:
+    """`integral_time_limit` as `IFTTuner` ``constraints``; ``exact`` adds the reverse row: ``kp / ki = Ti_min``.
+
+    Why exact: ``Ti > Ti_min`` leaves the set-point response the lag-lead
+    ``(b Ti s + 1) / (Ti s + 1)``, whose slow pole no weight b moves, so the
+    reference model is reached only at ``Ti = Ti_min``. Where the DR optimum
+    wants a shorter Ti (the manipulator) the inequality binds by itself;
+    where it wants a longer one (the gripper at full size) only the equality
+    keeps the SP stage able to reach T_d.
+    """
+    coef, upper = integral_time_limit(tau, dt)
+    rows = [(coef, upper)]
+    if exact:
+        rows.append(({k: -v for k, v in coef.items()}, -upper))
+    return rows
+
+
 def integral_time_limit(tau: float = TAU_D, dt: float = DT) -> tuple[dict, float]:
     """The DR stage's linear constraint ``Ti_min * ki - kp <= 0``: an integral time ``kp / ki >= Ti_min``.
 
