@@ -42,7 +42,7 @@ def test_online_2dof_beats_frozen_gains_on_the_drying_gripper_inside_the_band(tm
     on, fr = np.asarray(res["trace_online"]), np.asarray(res["trace_frozen"])
     assert on.size == fr.size == 14 and on[0] == pytest.approx(fr[0], rel=1e-12)
     assert fr[-1] > 1.5 * fr[1]                       # the frozen loop degrades as the strip dries
-    assert res["ratio_end_frozen_over_online"] > 2.0  # measured 3.95 (seed 0)
+    assert res["ratio_end_frozen_over_online"] > 2.0  # measured 4.7 (seed 0)
     # The hard limit holds on every frozen lap and for the final online gains.
     assert res["band_respected"] and max(res["peak_force_frozen_N"]) <= res["band_upper_N"]
     assert res["online_status"] != "stalled"

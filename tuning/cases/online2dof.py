@@ -8,7 +8,10 @@ own strips, hence its own rig (seeds ``seed`` and ``seed + 1``).
 
 1. **Offline**: one `PID2DOF` per axis tuned by classical IFT on a fresh
    (not drying) rig over two laps from rest, from the `manipulator` case's
-   loop gains: the "frozen" controller.
+   loop gains: the "frozen" controller. It uses the (1/C_r) gradient route,
+   which admits only minimum-phase C_r, because the online 2-DOF tuner that
+   starts from it needs those filters stable (with input injection the
+   offline tuner drove ki to 0 on seed 1, a C_r the online tuner must refuse).
 2. **Drying run**: two twin rigs per axis (same seed, same strip), whose
    ``alpha_0`` and ``c_A`` fall by `DROP` over the run (the strip dries
    out while it works, far faster than the default 5 % per 10 min, so the
@@ -102,7 +105,7 @@ def manipulator_online(seed: int = 0, updates: int = 6, drop: float = DROP, segm
         c0 = PID2DOF(*start, b=1.0, c=0.0, dt=DT, tf=TF)
         off = IFTTuner(fresh, c0, np.tile(beta, 2), reference_model=Td, step_size=1.0, trust_region=1.0,
                        bounds=bounds, model=fresh.nominal_plant(), weight_u=weight_u,
-                       random_state=seed + i).fit(offline_iterations)
+                       gradient_experiment="reference", random_state=seed + i).fit(offline_iterations)
         frozen = off.controller_
         twins = [_rig(seed + i, segments, design, {"alpha_0": drop, "c_A": drop}, run_time) for _ in range(2)]
         # The online criterion is the tracking error alone (for the frozen laps too): OnlineIFT weighs u, not its
@@ -233,7 +236,7 @@ def gripper_online(seed: int = 0, updates: int = 6, drop: float = GRIP_DROP, seg
     c0 = PID2DOF(*start, b=1.0, c=0.0, dt=G.DT, tf=G.TF)
     off = IFTTuner(fresh, c0, np.tile(r, 2), reference_model=Td, step_size=1.0, trust_region=1.0, bounds=bounds,
                    model=SensitivityLimit(model, G.MS_MAX), weight_u=weight_u, L_u=G.L_U,
-                   random_state=seed).fit(offline_iterations)
+                   gradient_experiment="reference", random_state=seed).fit(offline_iterations)
     frozen = off.controller_
     twins = [G.make_rig(obj, seed, segments, d, drift={"alpha_0": drop, "c_A": drop}, drift_time=run_time)
              for _ in range(2)]
