@@ -94,3 +94,4 @@ def test_ipmc_tune_gripper_writes_the_comparison(tmp_path, capsys):
     d = json.loads(out.read_text())
     assert d["details"]["band_respected"] is True and "alternative" in d["comparison"]
     assert "alternative / tuned" in captured.out and "peak_force_uN" in captured.out
+    assert "safe band 2 .. 10 uN" in captured.out and "respected" in captured.out

@@ -141,6 +141,13 @@ def handler(args: argparse.Namespace) -> int:
     if result.status == "stalled":
         print(f"ipmc tune {case}: {result.status_message or 'the tuning stalled'}", file=sys.stderr)
         return 1
+    band = result.details.get("band_N")
+    if band is not None:  # the gripper's hard force limit, shown with the result
+        peak = max(c["peak_force_N"] for o in result.details["objects"] for k, c in o["controllers"].items()
+                   if k != "2-DOF start")
+        print(f"  safe band {1e6 * band[0]:.3g} .. {1e6 * band[1]:.3g} uN (upper edge a hard limit): largest force "
+              f"of the tuned controllers {1e6 * peak:.3g} uN over {len(result.details['objects'])} objects; "
+              f"{'respected' if result.details['band_respected'] else 'LEFT'}")
     if result.details.get("band_respected") is False:  # the gripper's hard force limit
         print(f"ipmc tune {case}: a tuned controller left the safe force band (see details.objects)", file=sys.stderr)
         return 1
