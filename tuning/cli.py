@@ -8,18 +8,18 @@
                         [--scheduler ADDRESS|local|none] [--workers N]
 
 CASE is one of `tuning.cases.CASES` (position, finger, pump, manipulator,
-surgical, manipulator2d). Every case prints and writes (under ``comparison``) the tuned
+surgical, manipulator2d, gripper). Every case prints and writes (under ``comparison``) the tuned
 controller against the best simpler alternative and the start on the same
 noise-free evaluation experiments; crosscheck prints the gradient agreement,
 the bias and spread under noise and the experiments per route, stability the
 destabilised runs and the spread of the improvement (human units on screen,
 SI in the file). Progress (one line per IFT iteration or stability run, a bar
 on a terminal) goes to stderr; --quiet silences it. ``--design`` (pump, manipulator,
-manipulator2d, finger, surgical) tunes the device of a design file of
+manipulator2d, finger, surgical, gripper) tunes the device of a design file of
 ``ipmc design``; without it they tune the shipped default design. Exit status
 0 when the tuned controller improved the criterion and the loop stayed stable
-(for ``stability``: no run destabilised), 1 otherwise or when a tuner stalled
-(with a one-line message),
+(for ``stability``: no run destabilised), 1 otherwise, when a tuner stalled
+or (gripper) a tuned controller left the safe force band (with a one-line message),
 2 for bad input (the dispatcher prints the one-line message).
 """
 
@@ -164,6 +164,16 @@ def handler(args: argparse.Namespace) -> int:
     print(result)
     if result.status == "stalled":
         print(f"ipmc tune {case}: {result.status_message or 'the tuning stalled'}", file=sys.stderr)
+        return 1
+    band = result.details.get("band_N")
+    if band is not None:  # the gripper's hard force limit, shown with the result
+        peak = max(c["peak_force_N"] for o in result.details["objects"] for k, c in o["controllers"].items()
+                   if k != "2-DOF start")
+        print(f"  safe band {1e6 * band[0]:.3g} .. {1e6 * band[1]:.3g} uN (upper edge a hard limit): largest force "
+              f"of the tuned controllers {1e6 * peak:.3g} uN over {len(result.details['objects'])} objects; "
+              f"{'respected' if result.details['band_respected'] else 'LEFT'}")
+    if result.details.get("band_respected") is False:  # the gripper's hard force limit
+        print(f"ipmc tune {case}: a tuned controller left the safe force band (see details.objects)", file=sys.stderr)
         return 1
     ok = result.stable and math.isfinite(result.criterion_final) and result.criterion_final < result.criterion_initial
     return 0 if ok else 1
