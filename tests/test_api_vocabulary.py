@@ -132,7 +132,7 @@ assert matplotlib.get_backend() == "svg", matplotlib.get_backend()
 
 
 #: Modules rewritten on a parallel branch when this test was written; they get __all__ at the merge.
-_ALL_PENDING = {"tuning.cases.manipulator"}
+_ALL_PENDING: set[str] = set()
 
 
 def test_every_public_module_declares_all_and_every_listed_name_exists():

@@ -63,6 +63,11 @@ from . import CaseResult, noise_free, tuner_summary
 from ._references import cosine_step, first_order_model
 from .manipulator import integral_time_limit, integral_time_rows, staged_result
 
+__all__ = ["DT", "HOLD", "STEP", "SLIP", "TAU_D", "MS_MAX", "BAND_MARGIN", "BAND_WEIGHT", "TUNING_OBJECT", "L_U",
+           "TF", "START_LOOP", "BOUNDS_LOOP", "WEIGHT_U_LOOP", "SP_TOL", "DR_FACTOR", "SIZES", "GAUGE",
+           "ForceDeviation", "GripRig", "BandLimit", "objects_of", "band_of", "make_gripper", "hold_voltage",
+           "make_rig", "loop_constants", "records", "band_criterion", "run"]
+
 DT = 0.05                  # sampling period [s] (20 Hz)
 HOLD = 4e-6                # hold force the jaws settle at before the loop takes over [N]
 STEP = 3e-6                # set-point step 4 -> 7 uN [N]
@@ -309,7 +314,7 @@ def make_rig(obj: dict, seed: int, segments: int = 6, design: dict | None = None
     """
     dev = make_gripper(obj, segments, design)
     rig = GripRig(dev.strip.model, dev.strip.params, DT, device=dev, output=ForceDeviation(HOLD),
-                  noise_std=0.0 if nominal else GAUGE.force_noise, seed=seed, drift={} if drift is None else drift,
+                  noise_std=0.0 if nominal else GAUGE.force_noise, random_state=seed, drift={} if drift is None else drift,
                   perturbation=0.0 if nominal else 0.1, drift_time=drift_time)
     v0 = hold_voltage(dev, rig.parameters_at())
     rig.hold_voltage = rig.operating_voltage = v0

@@ -68,6 +68,11 @@ from ..tuner import SensitivityLimit
 from . import CaseResult, noise_free, tuner_summary, worst_status
 from ._references import first_order_model, cosine_step
 
+__all__ = ["DT", "NOISE", "STEP", "RAMP", "DISTURBANCE", "TAU_D", "START_LOOP", "BOUNDS_LOOP", "WEIGHT_U_LOOP",
+           "TF", "L_U", "MS_MAX", "SP_TOL", "SIZES", "PIDSetPointFilter", "integral_time_rows",
+           "integral_time_limit", "make_axis", "loop_constants", "make_rig", "step", "reference_model",
+           "combined", "staged_history", "staged_result", "run"]
+
 DT = 0.02                   # sampling period [s] (50 Hz)
 NOISE = 1e-4                # encoder noise [rad]
 STEP = np.radians(5.0)      # set-point step [rad]
@@ -124,7 +129,7 @@ class PIDSetPointFilter(PID):
                  r0: float | None = None, r1: float | None = None) -> None:
         self._r01 = (r0, r1)
         self.dt = dt  # the default set-point part needs C_y's coefficients before Controller sets dt
-        super().__init__(kp, ki, kd, dt, tf)
+        super().__init__(kp, ki, kd, dt=dt, tf=tf)
 
     def _initial(self, kp, ki, kd, *rest):
         ny = self._terms(kp, ki, kd)
@@ -238,7 +243,7 @@ def make_rig(seed: int, segments: int = 6, input_disturbance=None, design: dict 
     -------
     VirtualRig
     """
-    return device_plant(make_axis(segments, design), DT, "beta", rig=True, noise_std=NOISE, seed=seed,
+    return device_plant(make_axis(segments, design), DT, "beta", rig=True, noise_std=NOISE, random_state=seed,
                         input_disturbance=input_disturbance)
 
 

@@ -44,6 +44,9 @@ from . import noise_free
 from .manipulator import DT, NOISE, TF, loop_constants, make_axis
 from .manipulator2d import FRACTION, reference_model
 
+__all__ = ["LAP", "DROP", "circle_angles", "manipulator_online", "plot_traces", "GRIP_DROP", "SQUEEZE",
+           "grasp_cycle", "gripper_online", "first_order"]
+
 LAP = 4.0          # one lap of the circle [s]
 DROP = -0.4        # relative change of alpha_0 and c_A over the drying run
 
@@ -66,7 +69,7 @@ def circle_angles(design: dict | None = None, segments: int = 6):
 
 
 def _rig(seed, segments, design, drift=None, drift_time=600.0):
-    return device_plant(make_axis(segments, design), DT, "beta", rig=True, noise_std=NOISE, seed=seed,
+    return device_plant(make_axis(segments, design), DT, "beta", rig=True, noise_std=NOISE, random_state=seed,
                         drift={} if drift is None else drift, drift_time=drift_time)
 
 
