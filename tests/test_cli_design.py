@@ -79,7 +79,7 @@ def test_derivative_free_comparison_reports_progress(capsys):
     from design import micromanipulator as mm
     from design.optimize import solve_derivative_free
 
-    res = solve_derivative_free(mm.Micromanipulator().design_problem(), maxiter=4, polish=False, progress=True)
+    res = solve_derivative_free(mm.Micromanipulator().design_problem(), max_iter=4, polish=False, progress=True)
     err = capsys.readouterr().err
     assert res.evaluations > 0
     assert f"derivative-free comparison: done after" in err and f"{res.evaluations} model evaluations" in err

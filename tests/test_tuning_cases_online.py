@@ -49,14 +49,15 @@ def test_online_gradient_equals_the_periodic_gradient_on_an_lti_loop():
 
 def _periodic_J2(rho, yd, periods=10):
     plant = _plant()
-    e = plant.run(np.tile(R, periods), PID2DOF(*rho, dt=1.0, tf=2.0))
+    kp, ki, kd, b, c = rho
+    e = plant.run(np.tile(R, periods), PID2DOF(kp, ki, kd, b=b, c=c, dt=1.0, tf=2.0))
     return criterion(e.y[-N:], e.u[-N:], yd, weight_u=0.01)
 
 
 def test_online_2dof_gradient_equals_the_periodic_gradient_on_an_lti_loop():
     # Feedback and set-point part together: B runs y_A as reference, C repeats r.
     rho = np.array([0.2, 0.1, 0.05, 0.6, 0.3])
-    tuner = OnlineIFT(_plant(), PID2DOF(*rho, dt=1.0, tf=2.0), R, reference_model=TD, weight_u=0.01,
+    tuner = OnlineIFT(_plant(), PID2DOF(*rho[:3], b=rho[3], c=rho[4], dt=1.0, tf=2.0), R, reference_model=TD, weight_u=0.01,
                       warmup_periods=0, settle_periods=3, backtracking=False).fit(1)
     est = tuner.history_[0].gradient
     yd = tuner.y_desired

@@ -50,13 +50,13 @@ def test_tuner_ends_on_a_binding_constraint_at_the_constrained_optimum():
     plant, r, td, yd = _oracle_loop()
 
     def J(x):
-        e = plant.run(r, PI(x[0], x[1], 1.0))
+        e = plant.run(r, PI(x[0], x[1], dt=1.0))
         return criterion(e.y, e.u, yd)
 
     cons = [({"ki": 1.0, "kp": -0.06}, 0.0)]   # ki <= 0.06 kp; (0.18, 0.02) has ki = 0.111 kp
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        t = IFTTuner(plant, PI(0.1, 0.005, 1.0), r, reference_model=td, constraints=cons).fit(20)
+        t = IFTTuner(plant, PI(0.1, 0.005, dt=1.0), r, reference_model=td, constraints=cons).fit(20)
     kp, ki = t.controller_.parameters
     assert ki <= 0.06 * kp * (1 + 1e-12)
     ref = optimize.minimize(J, [0.1, 0.005], method="SLSQP",
@@ -73,11 +73,11 @@ def test_tuner_ends_on_a_binding_constraint_at_the_constrained_optimum():
 def test_constraints_are_checked():
     plant, r, td, _ = _oracle_loop()
     with pytest.raises(InputError, match="violate the constraints"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), r, reference_model=td, constraints=[({"ki": 1.0}, 0.001)]).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), r, reference_model=td, constraints=[({"ki": 1.0}, 0.001)]).fit(1)
     with pytest.raises(InputError, match="not a parameter"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), r, reference_model=td, constraints=[({"kd": 1.0}, 1.0)]).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), r, reference_model=td, constraints=[({"kd": 1.0}, 1.0)]).fit(1)
     with pytest.raises(InputError, match="must be"):
-        IFTTuner(plant, PI(0.1, 0.01, 1.0), r, reference_model=td, constraints=[(1.0,)]).fit(1)
+        IFTTuner(plant, PI(0.1, 0.01, dt=1.0), r, reference_model=td, constraints=[(1.0,)]).fit(1)
 
 
 def test_integral_time_limit_matches_the_reference_model_pole():

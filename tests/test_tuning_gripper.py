@@ -15,7 +15,7 @@ def result():
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        return run_case("gripper", "ci", seed=0)
+        return run_case("gripper", "ci", random_state=0)
 
 
 def test_gripper_case_holds_the_band_and_compares_with_the_1dof_pid(result):

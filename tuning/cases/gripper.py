@@ -153,7 +153,7 @@ class GripRig(VirtualRig):
         key = (self.hold_voltage, self.parameters_at().tobytes())
         if self._hold is None or self._hold[0] != key:
             th = self.theta(self.parameters_at())
-            x = np.zeros(self.n_state)
+            x = np.zeros(self.n_states)
             for _ in range(int(round(200.0 / self.dt))):
                 x = np.asarray(self._step(x, self.hold_voltage, th)).ravel()
             self._hold = (key, x)
