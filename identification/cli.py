@@ -197,7 +197,10 @@ def identify_main(args: argparse.Namespace) -> int:
     est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
                          max_iterations=args.max_iterations, n_segments=args.n_segments,
                          progress=args.multistart > 1 and not args.quiet, scheduler=runner.scheduler, workers=runner.workers)
-    est.fit(experiments)
+    from ipmc_opt.progress import Progress
+
+    with Progress("ipmc identify", unit="iteration", quiet=args.quiet):
+        est.fit(experiments)
     result = est.result_
     if getattr(args, "verbose", False):
         _print_time_split(timings(), float(result.solver.get("seconds", float("nan"))))

@@ -54,7 +54,7 @@ from .least_squares import (
     solve_ipopt_gauss_newton,
 )
 from .report import IdentificationResult, ParameterEstimate, channel_fit
-from .residuals import ResidualProblem, nrmse
+from .residuals import ResidualProblem
 
 __all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS"]
 
@@ -106,8 +106,19 @@ def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_ite
         # The internal coordinates are already dimensionless (log values, beta), so a unit
         # scale is the natural one; measured on the example set: 14 instead of 18 iterations
         # from the reference start with the default Jacobian-norm scaling.
+        from ipmc_opt.progress import report_step
+
+        previous = [np.asarray(z0, float)]
+
+        def progress(iteration: int, z: np.ndarray, cost: float) -> bool:
+            # One line per LM iteration on stderr when a command opened a Progress (a no-op otherwise).
+            step = float(np.linalg.norm(z - previous[0]))
+            previous[0] = z
+            report_step(f"LM iteration {iteration}: cost {cost:.6g}, step {step:.3g} (internal coordinates)")
+            return False
+
         return levenberg_marquardt(problem, z0, bounds=bounds, x_scale=np.ones(len(z0)), max_iterations=max_iterations,
-                                   ftol=tol, xtol=tol, gtol=tol)
+                                   ftol=tol, xtol=tol, gtol=tol, callback=progress)
     if solver == "ipopt":
         fun, values = problem.casadi_residual()
         return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=tol)

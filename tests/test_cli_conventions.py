@@ -127,3 +127,20 @@ def test_simulate_prints_human_units_and_writes_si(tmp_path, capsys):
     text = capsys.readouterr().out
     assert " mA, peak displacement " in text and " mm, peak blocked force " in text and "uN" in text
     assert "displacement_m" in out.read_text()
+
+
+def test_identify_reports_each_lm_iteration_with_cost_and_step_on_stderr(tmp_path, capsys):
+    # Without a terminal: one line per Levenberg-Marquardt iteration (iteration, cost, step), silent with --quiet.
+    from conftest import EXAMPLE_DATA
+
+    data = [str(EXAMPLE_DATA / "A_step_1V.csv")]
+    out = tmp_path / "r.json"
+    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iterations", "3", "--out", str(out)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("ipmc identify: iteration ")]
+    assert lines and "LM iteration 1: cost " in lines[0] and ", step " in lines[0]
+    costs = [float(ln.split("cost ")[1].split(",")[0]) for ln in lines if "LM iteration" in ln]
+    assert all(c > 0 for c in costs)
+    quiet = tmp_path / "q.json"
+    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iterations", "3", "--quiet", "--out", str(quiet)])
+    assert "LM iteration" not in capsys.readouterr().err
