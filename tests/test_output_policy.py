@@ -462,14 +462,15 @@ def test_interrupt_or_terminate_during_the_work_writes_nothing(signame, status, 
     The child says "ready" once every module is imported; from then on a signal
     anywhere (parsing, checking, simulating, staging) must end the run. CasADi
     finishes its current call before Python sees the signal, so the run can last
-    until the simulation returns (a few seconds).
+    until the simulation returns (a few seconds). The record (10^6 samples) is
+    long enough that the compiled model cannot finish before the signal.
     """
     import signal
     import time
 
     out, fig = tmp_path / "r.csv", tmp_path / "r.png"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    argv = ["simulate", "step", "--duration", "100", "--n-segments", "10", "--out", str(out), "--plot", str(fig)]
+    argv = ["simulate", "step", "--duration", "1000", "--n-segments", "10", "--out", str(out), "--plot", str(fig)]
     # everything imported first: Python drops a KeyboardInterrupt raised inside an import lock callback
     code = ("import sys, ipmc_cli, matplotlib.figure; ipmc_cli.build_parser(); print('ready', flush=True); "
             f"sys.exit(ipmc_cli.main({argv!r}))")

@@ -165,15 +165,13 @@ def plot_traces(result: dict, path) -> None:
     path : str or Path
         Figure file.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: never switches the caller's backend
 
     from ipmc_opt.fileio import save_figure_atomic
 
     panels = result.get("axes", [{**result, "axis": "gripper"}])
-    fig, axs = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.5), squeeze=False)
+    fig = Figure(figsize=(5 * len(panels), 3.5))
+    axs = fig.subplots(1, len(panels), squeeze=False)
     for ax, a in zip(axs[0], panels):
         ax.semilogy(a["time_s"], a["trace_frozen"], "o-", label="frozen offline gains")
         ax.semilogy(a["time_s"], a["trace_online"], "s-", label="online 2-DOF IFT")
@@ -184,7 +182,6 @@ def plot_traces(result: dict, path) -> None:
         ax.legend()
     fig.tight_layout()
     save_figure_atomic(fig, path)
-    plt.close(fig)
 
 
 GRIP_DROP = -0.05  # the gripper's strip: alpha_0 and c_A -5 % each (force gain about -10 %); -10 % each and the
