@@ -38,11 +38,13 @@ ROOT = Path(__file__).resolve().parents[1]
 FREE = ("c_A", "r_c", "alpha_0")
 
 
-def _lot(folder: Path, n: int) -> list[str]:
+def _lot(folder: Path, n: int, seconds: float) -> list[str]:
     spec = importlib.util.spec_from_file_location("make_example_lot", ROOT / "examples" / "make_example_lot.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    mod.write_lot(folder, n_samples=n, outliers={}, corrupt=False, n_segments=10, substeps=1)
+    # one step record of `seconds` at 100 Hz (the lot generator's default is the tests' 3 s)
+    records = (("step", mod.example._steps(seconds, [(0.2, 1.5), (0.55 * seconds, -1.0)])),)
+    mod.write_lot(folder, n_samples=n, outliers={}, corrupt=False, n_segments=10, substeps=1, records=records)
     return sorted(str(p) for p in folder.glob("*.csv"))
 
 
@@ -56,13 +58,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=16, help="strips in the lot (default 16)")
     ap.add_argument("--workers", type=int, default=default_workers(), help="LocalCluster workers (default: all cores)")
     ap.add_argument("--tasks", type=int, default=200, help="trivial tasks for the per-task overhead (default 200)")
+    ap.add_argument("--seconds", type=float, default=30.0,
+                    help="record length per strip [s] at 100 Hz (default 30: a fit of about a second, as in a lab "
+                         "lot; 3 s fits take ~0.1 s and measure mostly the cluster's overhead)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        files = _lot(tmp / "lot", args.samples)
+        files = _lot(tmp / "lot", args.samples, args.seconds)
         start = json.loads((tmp / "lot" / "start.json").read_text())
         options = BatchOptions(free=FREE, start=start)
-        print(f"lot: {args.samples} strips, 1 record of 300 samples each, {len(FREE)} free parameters; "
+        print(f"lot: {args.samples} strips, 1 record of {int(round(args.seconds * 100))} samples each, "
+              f"{len(FREE)} free parameters; "
               f"{os.cpu_count()} cores, {args.workers} workers")
 
         t0 = time.perf_counter()
