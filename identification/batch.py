@@ -637,6 +637,8 @@ def write_output(path: Path, content: str | Any) -> None:
     """
     from ipmc_opt.fileio import save_figure_atomic, write_text_atomic
 
+    # the lot folder is made with its first file: a batch that fails before any result leaves nothing
+    path.parent.mkdir(exist_ok=True)
     if isinstance(content, str):
         write_text_atomic(path, content)
     else:
@@ -691,7 +693,6 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
     tasks = plan_batch(paths, options, group_by)
     batch_hash = hashlib.sha256("".join(t.hash for t in tasks).encode()).hexdigest()
     todo, done = check_outputs(out, tasks, plot_path, force)
-    out.mkdir(exist_ok=True)
     records: dict[str, dict] = {}
     for t in tasks:
         if t.sample in done:

@@ -369,3 +369,16 @@ def test_small_lot_with_a_narrow_mad_flags_only_the_real_outlier():
     pop = population_summary(records)
     assert {r["sample"] for r in records if r["outlier"]} == {"s3"}
     assert 0.03 < pop["parameters"]["c_A"]["spread"] < 0.07
+
+
+@pytest.mark.slow  # the connection attempt times out after 20 s
+def test_a_batch_that_cannot_reach_its_scheduler_leaves_no_lot_folder(tmp_path, capsys):
+    # exit 2 before any fit, and nothing created: not even the empty output folder
+    import ipmc_cli
+
+    data = tmp_path / "d.csv"
+    data.write_text((Path(__file__).resolve().parents[1] / "examples" / "data" / "A_step_1V.csv").read_text())
+    lot = tmp_path / "lot"
+    status = ipmc_cli.main(["identify-batch", str(data), "--out", str(lot), "--scheduler", "tcp://127.0.0.1:9"])
+    assert status == 2 and "cannot connect" in capsys.readouterr().err
+    assert not lot.exists()
