@@ -82,7 +82,7 @@ class _Tracked:
 
 def run_engine(problem: ResidualProblem, solver: str, z0, bounds, max_iterations=200):
     tr = _Tracker()
-    res = solve(_Tracked(problem, tr), solver, z0, bounds, max_iterations=max_iterations, tol=1e-8)
+    res = solve(_Tracked(problem, tr), solver, z0, bounds, max_iter=max_iterations, tol=1e-8)
     if solver == "ipopt":
         tr.trace = [(res.seconds, res.cost)]  # IPOPT evaluates through its own graph: final point only
     label = {"lm": "lm (exact J)", "ipopt": "ipopt-gn (exact J)"}[solver]
@@ -229,7 +229,7 @@ def _scaling_child(records: int, seconds: float) -> None:
     rss_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     tracemalloc.start()
     t0 = time.perf_counter()
-    res = levenberg_marquardt(problem, z0, bounds=problem.bounds(100.0), max_iterations=_SCALING_ITERATIONS,
+    res = levenberg_marquardt(problem, z0, bounds=problem.bounds(100.0), max_iter=_SCALING_ITERATIONS,
                               residual=problem.residual, ftol=0.0, xtol=0.0, gtol=0.0)
     seconds_lm = time.perf_counter() - t0
     peak = tracemalloc.get_traced_memory()[1]

@@ -290,8 +290,8 @@ def fit_sample(task: SampleTask, options: BatchOptions) -> dict[str, Any]:
     try:
         experiments = [read_experiment(f) for f in task.files]
         est = IPMCIdentifier(free=options.free, fixed=dict(options.fixed), start=dict(options.start),
-                             solver=options.solver, sigma=None if options.sigma is None else dict(options.sigma),
-                             multistart=int(options.multistart), max_iterations=int(options.max_iterations),
+                             method=options.solver, sigma=None if options.sigma is None else dict(options.sigma),
+                             multistart=int(options.multistart), max_iter=int(options.max_iterations),
                              tol=float(options.tol), n_segments=int(options.n_segments), random_state=task.seed)
         est.fit(experiments)
         result = est.result_.to_dict()

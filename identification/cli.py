@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 from ipmc_opt.errors import MAX_SEGMENTS, check_finite_result, check_integer, parse_number
+from ipmc_opt.clihelp import renamed_option
 from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
 
 __all__ = ["register", "identify_main", "validate_main", "add_fit_arguments", "fit_settings"]
@@ -79,9 +80,13 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
     p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a previous result file); default: reference strip")
     p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
-    p.add_argument("--solver", choices=("lm", "ipopt"), default="lm", help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton")
+    p.add_argument("--method", "--solver", dest="method", choices=("lm", "ipopt"), default="lm",
+                   action=renamed_option("--solver"),
+                   help="Levenberg-Marquardt (default) or IPOPT Gauss-Newton (--solver: the old spelling)")
     p.add_argument("--n-segments", type=_segments, default=10, metavar="N", help=f"model segments (default 10, at most {MAX_SEGMENTS})")
-    p.add_argument("--max-iterations", type=_nonnegative_int, default=60, metavar="N", help="solver iteration limit (default 60)")
+    p.add_argument("--max-iter", "--max-iterations", dest="max_iter", type=_nonnegative_int, default=60, metavar="N",
+                   action=renamed_option("--max-iterations"),
+                   help="solver iteration limit (default 60; --max-iterations: the old spelling)")
     p.add_argument("--sigma", action="append", default=[], metavar="CHANNEL=VALUE",
                    help="noise sigma of a channel [SI], e.g. current_A=2e-4 (default: estimated from the data)")
 
@@ -194,8 +199,8 @@ def identify_main(args: argparse.Namespace) -> int:
     from .residuals import reset_timings, timings
 
     reset_timings()
-    est = IPMCIdentifier(free=free, fixed=fixed, start=base, solver=args.solver, sigma=sigma, multistart=args.multistart,
-                         max_iterations=args.max_iterations, n_segments=args.n_segments,
+    est = IPMCIdentifier(free=free, fixed=fixed, start=base, method=args.method, sigma=sigma, multistart=args.multistart,
+                         max_iter=args.max_iter, n_segments=args.n_segments,
                          progress=args.multistart > 1 and not args.quiet, scheduler=runner.scheduler, workers=runner.workers)
     from ipmc_opt.progress import Progress
 

@@ -328,7 +328,7 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
     plan += [sd for sd in _RESTARTS if sd not in plan]
     best = last = None
     for strategy, damping in plan:
-        last = levenberg_marquardt(residual, p0, bounds=bounds, max_iterations=max_iterations, strategy=strategy,
+        last = levenberg_marquardt(residual, p0, bounds=bounds, max_iter=max_iterations, strategy=strategy,
                                    damping=damping, **kwargs)
         if last.status == "converged":
             if best is None or last.cost < best.cost:
@@ -400,7 +400,7 @@ def curve_fit(
     full_output : bool, optional
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs
-        Passed to the solver: ``max_iterations`` (alias ``maxfev``; default
+        Passed to the solver: ``max_iter`` (aliases ``max_iterations``, ``maxfev``; default
         ``200 * (n + 1)``, per attempt), ``ftol`` (default 0: off), ``xtol``,
         ``gtol`` (default 1e-15 each), ``x_scale``, ``callback``,
         ``damping``, ``strategy`` (``"trust-region"`` or ``"nielsen"``: the
@@ -500,7 +500,11 @@ def curve_fit(
         raise InputError(f"f(xdata, *p0) or its derivative is not finite at data point {k} (p0 = {list(p0)}); choose a p0 where the "
                          "model is defined, and write f with casadi operations (float() or math.* of a symbol gives NaN or fails)")
 
-    max_iterations = int(kwargs.pop("max_iterations", kwargs.pop("maxfev", 200 * (n + 1) if method != "ipopt" else 500)))
+    given = [k for k in ("max_iter", "max_iterations", "maxfev") if k in kwargs]
+    if len(given) > 1:
+        raise InputError(f"give the iteration cap once: {', '.join(given)} are the same option (max_iter)")
+    default_cap = 200 * (n + 1) if method != "ipopt" else 500
+    max_iterations = int(kwargs.pop(given[0])) if given else default_cap
     if method == "ipopt":
         kind = "none" if sigma is None else ("vector" if np.ndim(sigma) == 1 else "matrix")
         resid = _ipopt_residual(f, fun_model, n, x2.shape, kind)
@@ -511,12 +515,12 @@ def curve_fit(
             args.append(np.linalg.inv(np.linalg.cholesky(np.asarray(sigma, dtype=float))))
         unknown = set(kwargs) - {"tol", "options", "print_level"}
         if unknown:
-            raise InputError(f"unknown keyword(s) {sorted(unknown)} for method 'ipopt'; allowed tol, options, print_level, max_iterations")
-        res = solve_ipopt_gauss_newton(resid, p0, bounds=bounds, args=args, max_iterations=max_iterations, **kwargs)
+            raise InputError(f"unknown keyword(s) {sorted(unknown)} for method 'ipopt'; allowed tol, options, print_level, max_iter")
+        res = solve_ipopt_gauss_newton(resid, p0, bounds=bounds, args=args, max_iter=max_iterations, **kwargs)
     else:
         unknown = set(kwargs) - {"ftol", "xtol", "gtol", "x_scale", "callback", "damping", "strategy"}
         if unknown:
-            raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iterations (maxfev)")
+            raise InputError(f"unknown keyword(s) {sorted(unknown)}; allowed ftol, xtol, gtol, x_scale, callback, damping, max_iter (max_iterations, maxfev)")
 
         ev = traced.evaluator
         if ev is not None:

@@ -55,6 +55,7 @@ from .least_squares import (
 )
 from .report import IdentificationResult, ParameterEstimate, channel_fit
 from .residuals import ResidualProblem
+from ipmc_opt.api import deprecated_attribute, renamed_keywords
 
 __all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS"]
 
@@ -78,7 +79,8 @@ class _StartSpec:
     tol: float
 
 
-def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_iterations: int = 60,
+@renamed_keywords(solver="method", max_iterations="max_iter")
+def solve(problem: ResidualProblem, method: str, z0: np.ndarray, bounds, max_iter: int = 60,
           tol: float = 1e-8) -> LeastSquaresResult:
     """One solve of ``problem`` from internal start ``z0`` with the named solver.
 
@@ -86,15 +88,16 @@ def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_ite
     ----------
     problem : ResidualProblem
         Residual and exact Jacobian.
-    solver : {"lm", "ipopt"}
+    method : {"lm", "ipopt"}
         Levenberg-Marquardt on the exact Jacobian, or IPOPT with a
-        Gauss-Newton Hessian on the CasADi residual graph.
+        Gauss-Newton Hessian on the CasADi residual graph (``solver=`` is its
+        deprecated alias).
     z0 : ndarray
         Start in internal coordinates.
     bounds : (ndarray, ndarray)
         Internal bounds.
-    max_iterations : int, optional
-        Iteration limit.
+    max_iter : int, optional
+        Iteration limit (``max_iterations=`` is its deprecated alias).
     tol : float, optional
         Relative cost / step / gradient tolerance (LM), IPOPT's ``tol``.
 
@@ -102,7 +105,7 @@ def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_ite
     -------
     LeastSquaresResult
     """
-    if solver == "lm":
+    if method == "lm":
         # The internal coordinates are already dimensionless (log values, beta), so a unit
         # scale is the natural one; measured on the example set: 14 instead of 18 iterations
         # from the reference start with the default Jacobian-norm scaling.
@@ -117,12 +120,12 @@ def solve(problem: ResidualProblem, solver: str, z0: np.ndarray, bounds, max_ite
             report_step(f"LM iteration {iteration}: cost {cost:.6g}, step {step:.3g} (internal coordinates)")
             return False
 
-        return levenberg_marquardt(problem, z0, bounds=bounds, x_scale=np.ones(len(z0)), max_iterations=max_iterations,
+        return levenberg_marquardt(problem, z0, bounds=bounds, x_scale=np.ones(len(z0)), max_iter=max_iter,
                                    ftol=tol, xtol=tol, gtol=tol, callback=progress)
-    if solver == "ipopt":
+    if method == "ipopt":
         fun, values = problem.casadi_residual()
-        return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iterations=max_iterations, tol=tol)
-    raise InputError(f"solver = {solver!r}; choose one of {', '.join(SOLVERS)}")
+        return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iter=max_iter, tol=tol)
+    raise InputError(f"method = {method!r}; choose one of {', '.join(SOLVERS)}")
 
 
 def _run_start(z0: np.ndarray, spec: _StartSpec) -> LeastSquaresResult:
@@ -146,8 +149,8 @@ class IPMCIdentifier:
     start : Parameters or mapping or path, optional
         Start values (default: the reference strip); a path or JSON text is
         read with `ipmc_opt.Parameters.from_json` (result files work).
-    solver : {"lm", "ipopt"}, optional
-        Levenberg-Marquardt with the exact Jacobian (default; faster and more
+    method : {"lm", "ipopt"}, optional
+        (``solver=`` is its deprecated alias.) Levenberg-Marquardt with the exact Jacobian (default; faster and more
         robust on the example set, see ``benchmarks/identify.py``) or IPOPT
         with a Gauss-Newton Hessian.
     sigma : mapping or sequence of mappings, optional
@@ -169,8 +172,8 @@ class IPMCIdentifier:
     workers : int, optional
         LocalCluster worker processes (default: `n_jobs` if > 1, else one
         per core).
-    max_iterations : int, optional
-        Iteration limit of each solve.
+    max_iter : int, optional
+        Iteration limit of each solve (``max_iterations=`` is its deprecated alias).
     tol : float, optional
         Relative cost/step tolerance of the solver.
     n_segments : int, optional
@@ -227,22 +230,23 @@ class IPMCIdentifier:
         The final residual problem.
     """
 
+    @renamed_keywords(solver="method", max_iterations="max_iter")
     def __init__(self, free: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
-                 start: Parameters | Mapping | str | os.PathLike | None = None, solver: str = "lm",
+                 start: Parameters | Mapping | str | os.PathLike | None = None, method: str = "lm",
                  sigma: Mapping | Sequence | None = None, multistart: int = 1, multistart_spread: float = 3.0,
-                 n_jobs: int = 1, max_iterations: int = 60, tol: float = 1e-8, n_segments: int = 10,
+                 n_jobs: int = 1, max_iter: int = 60, tol: float = 1e-8, n_segments: int = 10,
                  search_factor: float = 100.0, identifiability_rtol: float = 1e-5, max_internal_stderr: float = 0.5,
                  refine_noise: bool = True, noise_ratio_limit: float = 1.25, misfit_warning: float = 3.0, random_state: int | None = 0, progress: bool = False,
                  scheduler: str | None = None, workers: int | None = None) -> None:
         self.free = free
         self.fixed = fixed
         self.start = start
-        self.solver = solver
+        self.method = method
         self.sigma = sigma
         self.multistart = multistart
         self.multistart_spread = multistart_spread
         self.n_jobs = n_jobs
-        self.max_iterations = max_iterations
+        self.max_iter = max_iter
         self.tol = tol
         self.n_segments = n_segments
         self.search_factor = search_factor
@@ -255,6 +259,18 @@ class IPMCIdentifier:
         self.progress = progress
         self.scheduler = scheduler
         self.workers = workers
+
+    @property
+    def solver(self) -> str:
+        """Deprecated name of `method`."""
+        deprecated_attribute("IPMCIdentifier", "solver", "method")
+        return self.method
+
+    @property
+    def max_iterations(self) -> int:
+        """Deprecated name of `max_iter`."""
+        deprecated_attribute("IPMCIdentifier", "max_iterations", "max_iter")
+        return self.max_iter
 
     # ---- configuration checks ------------------------------------------------------
     def _start_params(self) -> Parameters:
@@ -289,12 +305,12 @@ class IPMCIdentifier:
         return [n for n in PARAM_NAMES if n in names]
 
     def _check_config(self) -> None:
-        if self.solver not in SOLVERS:
-            raise InputError(f"solver = {self.solver!r}; choose one of {', '.join(SOLVERS)}")
-        for name in ("multistart", "n_jobs", "max_iterations", "n_segments"):
+        if self.method not in SOLVERS:
+            raise InputError(f"method = {self.method!r}; choose one of {', '.join(SOLVERS)}")
+        for name in ("multistart", "n_jobs", "max_iter", "n_segments"):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < (0 if name == "max_iterations" else 1):
-                raise InputError(f"{name} = {v!r} must be an integer >= {0 if name == 'max_iterations' else 1}")
+            if not isinstance(v, (int, np.integer)) or v < (0 if name == "max_iter" else 1):
+                raise InputError(f"{name} = {v!r} must be an integer >= {0 if name == 'max_iter' else 1}")
         if not (self.search_factor > 1):
             raise InputError(f"search_factor = {self.search_factor!r} must be > 1")
         if not (self.multistart_spread >= 1):
@@ -342,7 +358,7 @@ class IPMCIdentifier:
         if runner is not None and len(starts) > 1:
             # The data and options go to each worker once; a task is one start vector.
             spec = runner.share(_StartSpec(uuid.uuid4().hex, tuple(experiments), params, tuple(free), int(self.n_segments),
-                                           self.sigma_used_, self.solver, bounds, int(self.max_iterations), float(self.tol)))
+                                           self.sigma_used_, self.method, bounds, int(self.max_iter), float(self.tol)))
             names = [f"start {k + 1}" for k in range(len(starts))]
             for out in runner.map(_run_start, starts, spec, names=names):
                 if not out.ok:
@@ -356,7 +372,7 @@ class IPMCIdentifier:
                 bar = tqdm(total=len(starts), desc="ipmc identify", unit="start", leave=False)
             try:
                 for k, z in enumerate(starts):
-                    results[k] = solve(problem, self.solver, z, bounds, int(self.max_iterations), float(self.tol))
+                    results[k] = solve(problem, self.method, z, bounds, int(self.max_iter), float(self.tol))
                     if bar is not None:
                         bar.update(1)
             finally:
@@ -432,8 +448,8 @@ class IPMCIdentifier:
                     self.sigma_used_ = [{c: max(rms[i][c], b.sigma[c] * 1e-3) for c in b.channels} for i, b in enumerate(problem.blocks)]
                     params = problem.parameters_at(best.x)
                     problem = ResidualProblem(experiments, params, free, n_segments=int(self.n_segments), sigma=self.sigma_used_)
-                    best = solve(problem, self.solver, problem.x0(), problem.coordinates.bounds(start, self.search_factor),
-                                 int(self.max_iterations), float(self.tol))
+                    best = solve(problem, self.method, problem.x0(), problem.coordinates.bounds(start, self.search_factor),
+                                 int(self.max_iter), float(self.tol))
                     total_iter += best.iterations
                     runs += 1
             if not (math.isfinite(best.cost) and np.all(np.isfinite(best.jacobian))):
@@ -523,7 +539,7 @@ class IPMCIdentifier:
             "status": best.status,
             "iterations": int(iterations),
             "seconds": float(seconds),
-            "name": "lm" if self.solver == "lm" else "ipopt-gauss-newton",
+            "name": "lm" if self.method == "lm" else "ipopt-gauss-newton",
             "cost": float(best.cost),
             "message": best.message,
             "n_evaluations": int(best.n_evaluations),

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.linalg
 from scipy.linalg.lapack import dgesdd as _gesdd
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt import InputError
 
 __all__ = [
@@ -223,12 +224,13 @@ def _cosine_optimality(J: np.ndarray, r: np.ndarray, free: np.ndarray) -> float:
     return float(np.max(cos))
 
 
+@renamed_keywords(max_iterations="max_iter")
 def levenberg_marquardt(
     fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
     x0: Sequence[float],
     bounds: tuple = (-np.inf, np.inf),
     x_scale: Sequence[float] | None = None,
-    max_iterations: int = 100,
+    max_iter: int = 100,
     ftol: float = 1e-10,
     xtol: float = 1e-10,
     gtol: float = 1e-10,
@@ -252,8 +254,8 @@ def levenberg_marquardt(
     x_scale : array_like, optional
         Typical magnitude of each variable. By default the scaling follows the
         Jacobian's column norms (invariant to rescaling a variable).
-    max_iterations : int, optional
-        Largest number of linearisations.
+    max_iter : int, optional
+        Largest number of linearisations (``max_iterations=`` is its deprecated alias).
     ftol : float, optional
         Stop when both the actual and predicted relative reduction of the
         cost in a step are below `ftol`. ``0`` switches the test off: the
@@ -292,11 +294,11 @@ def levenberg_marquardt(
     # Overflow at trial points is expected (the step is then shortened): one error
     # state for the whole solve instead of a context manager per evaluation.
     with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
-        return _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+        return _levenberg_marquardt(fun, x0, bounds, x_scale, max_iter, ftol, xtol, gtol, callback, damping, residual,
                                     strategy)
 
 
-def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, gtol, callback, damping, residual,
+def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iter, ftol, xtol, gtol, callback, damping, residual,
                          strategy) -> LeastSquaresResult:
     t_start = time.perf_counter()
     if np.iscomplexobj(x0):
@@ -308,8 +310,8 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
     if not np.all(np.isfinite(x)):
         raise InputError(f"x0 = {x!r} contains non-finite values; the start must be finite")
     lo, hi = _as_bounds(bounds, n)
-    if int(max_iterations) < 0:
-        raise InputError(f"max_iterations = {max_iterations!r} must be >= 0")
+    if int(max_iter) < 0:
+        raise InputError(f"max_iter = {max_iter!r} must be >= 0")
     for name, tol in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
         if not (tol >= 0 and math.isfinite(tol)):
             raise InputError(f"{name} = {tol!r} must be a finite number >= 0")
@@ -354,7 +356,7 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
     # Moré's trust radius in scaled coordinates, as MINPACK (factor 100).
     delta = 100.0 * _norm(D * x) or 100.0
 
-    for iteration in range(1, int(max_iterations) + 1):
+    for iteration in range(1, int(max_iter) + 1):
         g = J.T @ r
         if bounded:
             # Hold a variable at its bound only while the descent direction points out of the box.
@@ -484,7 +486,7 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iterations, ftol, xtol, g
                     return done("failed", "no step reduces the cost (damping overflow)", iteration, active)
         if callback is not None and callback(iteration, x.copy(), cost):
             return done("stopped", "stopped by the callback", iteration, active)
-    return done("max_iterations", f"reached max_iterations={max_iterations} before the convergence tests passed", int(max_iterations), active)
+    return done("max_iterations", f"reached max_iter={max_iter} before the convergence tests passed", int(max_iter), active)
 
 
 def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
@@ -554,12 +556,13 @@ def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, 
     return solver, rj
 
 
+@renamed_keywords(max_iterations="max_iter")
 def solve_ipopt_gauss_newton(
     residual: ca.Function,
     x0: Sequence[float],
     bounds: tuple = (-np.inf, np.inf),
     args: Sequence[Any] = (),
-    max_iterations: int = 100,
+    max_iter: int = 100,
     tol: float = 1e-10,
     print_level: int = 0,
     options: dict | None = None,
@@ -578,8 +581,8 @@ def solve_ipopt_gauss_newton(
         Scalars or arrays of length n.
     args : sequence, optional
         Numeric values for the further inputs of `residual`.
-    max_iterations : int, optional
-        IPOPT's ``max_iter``.
+    max_iter : int, optional
+        IPOPT's ``max_iter`` (``max_iterations=`` is its deprecated alias).
     tol : float, optional
         IPOPT's ``tol``.
     print_level : int, optional
@@ -608,7 +611,7 @@ def solve_ipopt_gauss_newton(
     for i, (a, s) in enumerate(zip(arg_vals, shapes)):
         if a.size != s[0] * s[1]:
             raise InputError(f"args[{i}] has {a.size} values; the residual's input {i + 1} is {s[0]}x{s[1]}")
-    opts = {"ipopt.print_level": int(print_level), "ipopt.sb": "yes", "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tol),
+    opts = {"ipopt.print_level": int(print_level), "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter), "ipopt.tol": float(tol),
             "ipopt.hessian_constant": "no"}
     opts.update(options or {})
     okey = tuple(sorted((k, repr(v)) for k, v in opts.items()))

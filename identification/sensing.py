@@ -27,6 +27,7 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from ipmc_opt.api import renamed_keywords
 from ipmc_opt.errors import InputError, parse_number
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.model import IPMCModel, check_time_and_input
@@ -162,10 +163,11 @@ def _record_function(record: SensingRecord, n: int) -> tuple[ca.Function, list[s
     return ca.Function("sense_fit", [w], [rows, ca.jacobian(rows, w)]), chans
 
 
+@renamed_keywords(max_iterations="max_iter")
 def fit_sensing(records: Sequence[SensingRecord], params: Parameters | None = None,
                 free: Sequence[str] = ("gamma_s", "r_c"), gamma_s: float | None = None,
                 sigma: Mapping[str, float] | None = None, n_segments: int = 10,
-                max_iterations: int = 50) -> SensingFit:
+                max_iter: int = 50) -> SensingFit:
     """Fit ``free`` parameters to sensing records (one parameter set for all of them).
 
     Parameters
@@ -183,7 +185,7 @@ def fit_sensing(records: Sequence[SensingRecord], params: Parameters | None = No
         over all records.
     n_segments : int
         Segments of the fitted model (default 10).
-    max_iterations : int
+    max_iter : int
         Largest number of Gauss-Newton linearisations.
 
     Returns
@@ -220,7 +222,7 @@ def fit_sensing(records: Sequence[SensingRecord], params: Parameters | None = No
             jac.append(s[:, None] * np.asarray(J)[:, idx] * w[idx][None, :])
         return np.concatenate(res), np.vstack(jac)
 
-    sol = levenberg_marquardt(residual_and_jacobian, np.log(w0[idx]), max_iterations=max_iterations)
+    sol = levenberg_marquardt(residual_and_jacobian, np.log(w0[idx]), max_iter=max_iter)
     w = w0.copy()
     w[idx] = np.exp(sol.x)
     m = sum(d.size for d in data)

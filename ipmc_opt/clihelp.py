@@ -8,9 +8,12 @@ texts through it.
 
 from __future__ import annotations
 
+import argparse
+import sys
+
 import re
 
-__all__ = ["plain"]
+__all__ = ["plain", "renamed_option"]
 
 _ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`~?([^`<]+?)(?:\s*<[^>]+>)?`")  # :class:`X`, :func:`~a.b`, :ref:`t <x>`
 _LITERAL = re.compile(r"``([^`]+)``")
@@ -50,3 +53,30 @@ def plain(text: str | None) -> str | None:
             line = line.rstrip()[:-1]
         lines.append(line)
     return "\n".join(lines)
+
+
+def renamed_option(*old: str) -> type[argparse.Action]:
+    """An argparse action storing a value whose option was renamed; the old spellings say so on stderr.
+
+    Use ``p.add_argument("--new", "--old", action=renamed_option("--old"), ...)``:
+    both spellings set the same destination, and the old one prints one line
+    naming the new spelling (the command-line form of a DeprecationWarning).
+
+    Parameters
+    ----------
+    *old : str
+        The deprecated option strings.
+
+    Returns
+    -------
+    type
+        An `argparse.Action` subclass (stores like the default action).
+    """
+
+    class Renamed(argparse._StoreAction):
+        def __call__(self, parser, namespace, values, option_string=None):
+            if option_string in old:
+                print(f"{parser.prog}: {option_string} is deprecated; use {self.option_strings[0]}", file=sys.stderr)
+            super().__call__(parser, namespace, values, option_string)
+
+    return Renamed

@@ -4,6 +4,7 @@ import argparse
 import io
 import json
 
+import numpy as np
 import pytest
 
 import ipmc_cli
@@ -135,12 +136,50 @@ def test_identify_reports_each_lm_iteration_with_cost_and_step_on_stderr(tmp_pat
 
     data = [str(EXAMPLE_DATA / "A_step_1V.csv")]
     out = tmp_path / "r.json"
-    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iterations", "3", "--out", str(out)])
+    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iter", "3", "--out", str(out)])
     err = capsys.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.startswith("ipmc identify: iteration ")]
     assert lines and "LM iteration 1: cost " in lines[0] and ", step " in lines[0]
     costs = [float(ln.split("cost ")[1].split(",")[0]) for ln in lines if "LM iteration" in ln]
     assert all(c > 0 for c in costs)
     quiet = tmp_path / "q.json"
-    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iterations", "3", "--quiet", "--out", str(quiet)])
+    ipmc_cli.main(["identify", *data, "--free", "c_A,r_c", "--max-iter", "3", "--quiet", "--out", str(quiet)])
     assert "LM iteration" not in capsys.readouterr().err
+
+
+def test_renamed_identify_options_keep_working_and_say_so(tmp_path, capsys):
+    # --solver / --max-iterations are the old spellings of --method / --max-iter: same result, one line each
+    from conftest import EXAMPLE_DATA
+
+    data = [str(EXAMPLE_DATA / "A_step_1V.csv")]
+    new, old = tmp_path / "new.json", tmp_path / "old.json"
+    common = ["--free", "c_A", "--quiet"]
+    ipmc_cli.main(["identify", *data, *common, "--method", "lm", "--max-iter", "2", "--out", str(new)])
+    assert "deprecated" not in capsys.readouterr().err
+    ipmc_cli.main(["identify", *data, *common, "--solver", "lm", "--max-iterations", "2", "--out", str(old)])
+    err = capsys.readouterr().err
+    assert "--solver is deprecated; use --method" in err and "--max-iterations is deprecated; use --max-iter" in err
+    a, b = json.loads(new.read_text()), json.loads(old.read_text())
+    assert a["parameters"]["c_A"]["value"] == b["parameters"]["c_A"]["value"]
+
+
+def test_identifier_old_keywords_warn_and_work():
+    import warnings
+
+    from identification import IPMCIdentifier
+    from identification.least_squares import levenberg_marquardt
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = IPMCIdentifier(solver="ipopt", max_iterations=7)
+    messages = [str(w.message) for w in caught if issubclass(w.category, DeprecationWarning)]
+    assert any("use method=" in m for m in messages) and any("use max_iter=" in m for m in messages)
+    assert est.method == "ipopt" and est.max_iter == 7
+    with pytest.warns(DeprecationWarning, match="IPMCIdentifier.solver is deprecated"):
+        assert est.solver == "ipopt"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        IPMCIdentifier(method="lm", max_iter=3)
+    with pytest.warns(DeprecationWarning, match="max_iter"):
+        res = levenberg_marquardt(lambda x: (x - 1.0, np.eye(2)), [0.0, 0.0], max_iterations=5)
+    assert np.allclose(res.x, 1.0)

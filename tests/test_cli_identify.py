@@ -89,7 +89,7 @@ def test_existing_result_needs_force(data_files, tmp_path, capsys):
 def test_not_converged_exits_1_and_says_so(data_files, tmp_path, capsys):
     path, _ = data_files
     out = tmp_path / "result.json"
-    status, _, err = run(["identify", path, "--out", out, "--max-iterations", "1", "--start", _start_file(tmp_path)] + FAST, capsys)
+    status, _, err = run(["identify", path, "--out", out, "--max-iter", "1", "--start", _start_file(tmp_path)] + FAST, capsys)
     assert status == 1
     assert "did not converge" in err
     assert json.loads(out.read_text())["solver"]["status"] == "max_iterations"

@@ -140,8 +140,8 @@ def test_lm_and_ipopt_reach_the_same_optimum():
     t, v = _step(150)
     exps = [_experiment(GEOM_A, t, v, ("current_A", "displacement_m"), noise=NOISE, seed=7)]
     start = TRUE.replace(c_A=40.0, alpha_0=0.14)
-    a = IPMCIdentifier(free=["c_A", "alpha_0"], start=start, n_segments=NSEG, solver="lm").fit(exps)
-    b = IPMCIdentifier(free=["c_A", "alpha_0"], start=start, n_segments=NSEG, solver="ipopt").fit(exps)
+    a = IPMCIdentifier(free=["c_A", "alpha_0"], start=start, n_segments=NSEG, method="lm").fit(exps)
+    b = IPMCIdentifier(free=["c_A", "alpha_0"], start=start, n_segments=NSEG, method="ipopt").fit(exps)
     assert a.result_.converged and b.result_.converged
     for n in ("c_A", "alpha_0"):
         assert a.params_[n] == pytest.approx(b.params_[n], rel=1e-5)
@@ -177,8 +177,8 @@ def test_force_record_makes_alpha_and_E_identifiable():
 def test_bad_configuration_raises_input_error():
     t, v = _step(30)
     exps = [_experiment(GEOM_A, t, v, ("current_A",))]
-    with pytest.raises(ipmc_opt.InputError, match="solver"):
-        IPMCIdentifier(solver="newton").fit(exps)
+    with pytest.raises(ipmc_opt.InputError, match="method"):
+        IPMCIdentifier(method="newton").fit(exps)
     with pytest.raises(ipmc_opt.InputError, match="both free and fixed"):
         IPMCIdentifier(free=["c_A"], fixed={"c_A": 30.0}).fit(exps)
     with pytest.raises(ipmc_opt.InputError, match="unknown parameter"):
@@ -196,7 +196,7 @@ def test_bad_configuration_raises_input_error():
 def test_not_converged_is_reported():
     t, v = _step(100)
     exps = [_experiment(GEOM_A, t, v, ("current_A", "displacement_m"), noise=NOISE, seed=11)]
-    est = IPMCIdentifier(free=["c_A", "r_c"], start=TRUE.replace(c_A=60.0, r_c=10.0), max_iterations=1, n_segments=NSEG).fit(exps)
+    est = IPMCIdentifier(free=["c_A", "r_c"], start=TRUE.replace(c_A=60.0, r_c=10.0), max_iter=1, n_segments=NSEG).fit(exps)
     assert est.result_.solver["status"] == "max_iterations"
     assert not est.result_.converged
 

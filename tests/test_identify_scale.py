@@ -103,7 +103,7 @@ def test_a_million_residuals_through_the_cli_stay_below_the_memory_bound(tmp_pat
         write_hdf5(e, paths[-1])
     out, fig = tmp_path / "big.json", tmp_path / "big.png"
     cmd = [sys.executable, "-m", "ipmc_cli", "identify", *map(str, paths), "--out", str(out), "--plot", str(fig),
-           "--n-segments", "1", "--fix", "E=2e8", "--fix", "R_0=1.0", "--max-iterations", "1", "--quiet"]
+           "--n-segments", "1", "--fix", "E=2e8", "--fix", "R_0=1.0", "--max-iter", "1", "--quiet"]
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: kB

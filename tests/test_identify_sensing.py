@@ -53,7 +53,7 @@ def test_sensing_alone_cannot_separate_gamma_s_from_c_a(tmp_path):
     """Sensing records see gamma_s * c_A: freeing both leaves a weak combination (or a poor conditioning)."""
     records = [read_sensing_record(p) for p in _records(tmp_path, noise=0.0)][:1]
     fit = fit_sensing(records, REF, free=("gamma_s", "c_A", "r_c"), gamma_s=TRUE_GAMMA, n_segments=10,
-                      max_iterations=5)
+                      max_iter=5)
     assert fit.condition_number > 1e2
 
 

@@ -111,7 +111,7 @@ def test_scaling_invariance():
 
 
 def test_max_iterations_and_callback_statuses():
-    res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], max_iterations=2)
+    res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], max_iter=2)
     assert res.status == "max_iterations" and not res.success and res.iterations == 2
     seen = []
     res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], callback=lambda k, x, c: seen.append((k, c)) or k >= 3)
@@ -137,7 +137,7 @@ def test_non_finite_start_fails_and_non_finite_trials_are_rejected():
     ({"bounds": (0.0,)}, "pair"),
     ({"x_scale": [1.0, -1.0]}, "x_scale"),
     ({"ftol": -1.0}, "ftol"),
-    ({"max_iterations": -1}, "max_iterations"),
+    ({"max_iter": -1}, "max_iter"),
     ({"strategy": "dogleg"}, "strategy"),
 ])
 def test_bad_arguments_raise_input_error(kwargs, words):
@@ -154,7 +154,7 @@ def test_complex_start_or_residual_is_refused():
 
 @pytest.mark.parametrize("strategy", ["nielsen", "trust-region"])
 def test_both_strategies_solve_rosenbrock_and_a_rank_deficient_problem(strategy):
-    res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], strategy=strategy, max_iterations=500, ftol=0, xtol=1e-15, gtol=1e-15)
+    res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], strategy=strategy, max_iter=500, ftol=0, xtol=1e-15, gtol=1e-15)
     assert res.success and np.allclose(res.x, [1.0, 1.0], atol=1e-10)
     # r = (x0 + x1 - 2): a line of minima; the step is the minimum-norm one, no failure.
     flat = levenberg_marquardt(lambda x: (np.array([x[0] + x[1] - 2.0]), np.array([[1.0, 1.0]])), [0.0, 0.0], strategy=strategy,
@@ -199,7 +199,7 @@ def test_ipopt_gauss_newton_matches_lm():
     c = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.6], bounds=([0, 0, 0.5], [10, 10, 1.0]), args=[t, y])
     d = levenberg_marquardt(exp_residual, [1.0, 1.0, 0.6], bounds=([0, 0, 0.5], [10, 10, 1.0]))
     np.testing.assert_allclose(c.x, d.x, rtol=1e-5)
-    e = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y], max_iterations=1)
+    e = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y], max_iter=1)
     assert e.status == "max_iterations"
     with pytest.raises(ipmc_opt.InputError, match="inputs"):
         solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t])

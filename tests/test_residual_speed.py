@@ -40,7 +40,7 @@ def test_threaded_evaluation_equals_serial_bit_for_bit():
 def test_identify_verbose_prints_the_time_split(tmp_path, capsys):
     out = tmp_path / "r.json"
     rc = main(["identify", str(DATA / "A_step_1V.csv"), "--out", str(out), "--free", "c_A,r_c",
-               "--max-iterations", "3", "--verbose", "--quiet"])
+               "--max-iter", "3", "--verbose", "--quiet"])
     stdout = capsys.readouterr().out
     assert rc in (0, 1) and out.exists()
     line = next(ln for ln in stdout.splitlines() if ln.startswith("time split"))
