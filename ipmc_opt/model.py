@@ -145,8 +145,20 @@ class IPMCModel:
     # ---- sizes -------------------------------------------------------------------
     @property
     def n_states(self) -> int:
-        """Physical state size: n capacitor voltages, n relaxation states, 8 mode states."""
+        """Length of the state the simulator carries from one record to the next (``x0``, ``x_final``).
+
+        The physical state: n capacitor voltages, n relaxation states, 8 mode
+        states (2n + 8). As for every device (`design.device.SampledDevice`),
+        `n_states` is the state a caller passes in and gets back; the
+        per-interval `step_function` additionally carries warm starts
+        (`n_carry` values in all).
+        """
         return 2 * self.n + 8
+
+    @property
+    def n_carry(self) -> int:
+        """Length of the carry of `step_function`: the `n_states` physical state, warm starts, last beam output (3n + 13)."""
+        return 3 * self.n + 13
 
     def __repr__(self) -> str:
         return f"IPMCModel({self.geometry!r}, n_segments={self.n}, substeps={self.substeps})"
@@ -187,7 +199,7 @@ class IPMCModel:
     def step_function(self, segments: bool = False, laser_at_tip: bool = False) -> ca.Function:
         """CasADi function of one sampling interval.
 
-        ``(carry[3n + 13], u, p[13], g[5], dt) -> (carry_next, y)``. The carry
+        ``(carry[n_carry = 3n + 13], u, p[13], g[5], dt) -> (carry_next, y)``. The carry
         starts with the physical state ``[v (n), r (n), modes (8)]``
         (`n_states`), then holds warm starts and the beam's last quasi-static
         output; build the first one with `initial_carry` (zeros are right for a

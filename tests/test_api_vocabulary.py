@@ -250,3 +250,14 @@ def test_to_json_with_a_number_first_is_the_old_indent_and_warns(tmp_path, monke
     with pytest.warns(DeprecationWarning, match="to_json\\(indent=INDENT\\)"):
         text = s.to_json(4)
     assert text == json.dumps({"a": [1, 2]}, indent=4) + "\n" and list(tmp_path.iterdir()) == []
+
+
+def test_model_n_states_is_the_state_carried_between_records_and_n_carry_the_steps():
+    # n_states: what simulate/simulator take as x0 and give back; n_carry: the step function's carry
+    import ipmc_opt
+
+    model = ipmc_opt.IPMCModel(ipmc_opt.Geometry(30e-3, 5e-3, 0.2e-3), n_segments=7, jit=False)
+    sim = model.simulator(5)
+    assert sim.size1_in(4) == model.n_states == 2 * 7 + 8
+    assert sim.size1_out(1) == model.n_states
+    assert model.step_function().size1_in(0) == model.n_carry == 3 * 7 + 13
