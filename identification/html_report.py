@@ -58,6 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("result", metavar="RESULT.json", help="result file of ipmc identify")
     p.add_argument("data", nargs="+", metavar="DATA", help="the measured files the result was fitted to")
     p.add_argument("--out", required=True, metavar="REPORT.html", help="HTML file to write")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--validate", nargs="+", default=[], metavar="HELD_OUT", help="held-out files to predict")
     p.add_argument("--n-segments", type=int, default=None, metavar="N",
                    help="model segments (default: the value in the result file, else 10)")
@@ -167,8 +168,11 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
         raise InputError(f"--n-segments {n_segments} must be at least 1")
     params = Parameters.from_dict(result)
     free = [n for n in PARAM_NAMES if result["parameters"][n].get("free")]
+    from ipmc_opt.progress import report_step
+
     experiments = [read_experiment(p) for p in data_paths]
     held_out = [read_experiment(p) for p in validate_paths]
+    report_step(f"read {len(experiments)} fitted and {len(held_out)} held-out files")
     notes: list[str] = []
 
     # The residual, its Jacobian and the covariance at the result, from the data (the result file
@@ -195,6 +199,7 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
             if abs(cost - stored_cost) > 0.05 * stored_cost:
                 notes.append(f"the cost at the result on these files is {cost:.6g}, the result file says {stored_cost:.6g}: "
                              "DATA may not be the files of the fit (or the fit used --sigma)")
+        report_step("residual, Jacobian, covariance and identifiability at the result")
     else:
         recomputed = np.zeros(0)
         notes.append("no parameter was fitted: there is no covariance to show")
@@ -212,6 +217,7 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
                      "free": bool(e.get("free")), "description": params.entries[n].description})
 
     predictions = predict(params, experiments, n_segments=n_segments)
+    report_step(f"model predictions of the {len(experiments)} fitted files")
     stored_fit = result.get("fit", {}) if isinstance(result.get("fit"), dict) else {}
     fit_blocks = [_file_block(e, pr, b.sigma, f"{e.name}: data and model")
                   for e, pr, b in zip(experiments, predictions, problem.blocks)]
@@ -345,9 +351,12 @@ def report_main(args: argparse.Namespace) -> int:
     """
     import sys
 
+    from ipmc_opt.progress import Progress
+
     plan = _plan(args)
     try:
-        context = report_context(args.result, args.data, args.validate, args.n_segments)
+        with Progress("ipmc report", unit="stage", quiet=getattr(args, "quiet", False)):
+            context = report_context(args.result, args.data, args.validate, args.n_segments)
     except FloatingPointError as exc:
         print(f"ipmc report: {exc} (nothing written)", file=sys.stderr)
         return 1

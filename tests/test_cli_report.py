@@ -102,9 +102,12 @@ def small_fit(tmp_path_factory):
 
 def test_report_has_every_section_and_reads_offline(small_fit, run_cli):
     out = small_fit / "report.html"
-    code, stdout, _ = run_cli(["report", small_fit / "result.json", small_fit / "step.csv", "--validate", small_fit / "held.csv",
-                               "--out", out])
+    code, stdout, err = run_cli(["report", small_fit / "result.json", small_fit / "step.csv", "--validate",
+                                 small_fit / "held.csv", "--out", out])
     assert code == 0 and "wrote" in stdout
+    # progress without a terminal: one line per stage on stderr
+    stages = [ln for ln in err.splitlines() if ln.startswith("ipmc report: stage ")]
+    assert len(stages) >= 3 and "covariance and identifiability" in err
     html = out.read_text(encoding="utf-8")
     page = _check_page(html, held_out="held.csv")
     # the table shows the result file's numbers
@@ -124,8 +127,8 @@ def test_report_has_every_section_and_reads_offline(small_fit, run_cli):
 
 def test_report_without_held_out_files_says_so(small_fit, run_cli):
     out = small_fit / "no_validation.html"
-    code, _, _ = run_cli(["report", small_fit / "result.json", small_fit / "step.csv", "--out", out])
-    assert code == 0
+    code, _, err = run_cli(["report", small_fit / "result.json", small_fit / "step.csv", "--out", out, "--quiet"])
+    assert code == 0 and "ipmc report: stage" not in err
     _check_page(out.read_text(encoding="utf-8"), held_out=None)
 
 
