@@ -17,7 +17,7 @@ import sys
 import threading
 import traceback
 
-from ipmc_opt.errors import NumericalError
+from ipmc_opt.errors import NumericalError, one_line as _one_line
 
 __all__ = ["build_parser", "main"]
 
@@ -180,10 +180,6 @@ def _main(debug: bool, argv: list[str]) -> int:
         return fail(3, f"error: {_memory_message(exc)}")
     except Exception as exc:  # the last line of defence: never a traceback by default
         return fail(3, f"internal error: {type(exc).__name__}: {_one_line(exc)} - rerun with --debug for the traceback")
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

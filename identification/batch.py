@@ -50,6 +50,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.errors import one_line as _one_line
 
 __all__ = [
     "BatchOptions",
@@ -306,11 +307,6 @@ def fit_sample(task: SampleTask, options: BatchOptions) -> dict[str, Any]:
     result["batch"] = {"hash": task.hash, "seed": task.seed, "options": options.to_dict()}
     return {"status": status, "message": message.strip(), "seconds": time.perf_counter() - t0,
             "cpu_seconds": time.process_time() - c0, "result": result}
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
 
 
 # ---------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ import numpy as np
 __all__ = [
     "InputError", "NumericalError", "LIMITS", "MAX_SAMPLES", "MAX_SEGMENTS", "MAX_SUBSTEPS", "MAX_DRIVE_VOLTAGE",
     "as_real_array", "check_real", "check_positive", "check_range", "check_integer", "check_length", "check_sampling",
-    "check_finite_result", "parse_number",
+    "check_finite_result", "parse_number", "one_line",
 ]
 
 
@@ -384,3 +384,18 @@ def _first_non_finite(value: Any, path: str) -> str | None:
         idx = ", ".join(map(str, k))
         return f"{path}[{idx}] = {arr[k].item()!r}"
     return None
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (white space folded), or its type name when it has none.
+
+    Parameters
+    ----------
+    exc : BaseException
+        The exception to report.
+
+    Returns
+    -------
+    str
+    """
+    return " ".join(str(exc).split()) or type(exc).__name__
