@@ -299,7 +299,8 @@ _BUILDERS = {"pump": _pump, "manipulator": _manipulator, "gripper": _gripper, "f
 
 
 def _finite(v):
-    # Strict JSON: infinities (an unbounded variable, a never-reached time) become None.
+    # Strict JSON: infinities (an unbounded variable, a never-reached time) become None. A NaN is a
+    # failed evaluation, not "no value": it stays, so the strict writer refuses the record (exit 1).
     if isinstance(v, dict):
         return {str(k): _finite(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -309,7 +310,7 @@ def _finite(v):
     if isinstance(v, (int, np.integer)):
         return int(v)
     if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(v) else None
+        return None if math.isinf(v) else float(v)
     if isinstance(v, np.ndarray):
         return _finite(v.tolist())
     return v

@@ -504,3 +504,22 @@ def test_library_writers_are_atomic_strict_and_keep_the_mode(tmp_path):
         write_json_atomic(path, {"x": float("nan")})
     assert Parameters.from_json(path)["c_A"] == Parameters.reference()["c_A"]  # untouched by the failed write
     assert no_temporaries(tmp_path)
+
+
+def test_design_of_an_evaluated_device_with_a_nan_performance_exits_1_without_a_file(tmp_path, capsys, monkeypatch):
+    # an infinity in a design record means "unbounded" (written as null); a NaN is a failed evaluation
+    import design.cli
+    import design.pipeline
+
+    real = design.pipeline._BUILDERS["finger"]
+
+    def spoiled(spec, **kw):
+        record, native = real(spec, **kw)
+        record["performance"] = {**record.get("performance", {}), "spoiled": float("nan")}
+        return record, native
+
+    monkeypatch.setitem(design.pipeline._BUILDERS, "finger", spoiled)
+    out = tmp_path / "f.json"
+    status, _, err = run(["design", "finger", "--out", out], capsys)
+    assert status == 1 and "nan" in err.lower(), err
+    assert not out.exists() and no_temporaries(tmp_path)
