@@ -24,7 +24,7 @@ __all__ = ["build_parser", "main"]
 # Packages that contribute subcommands, in help order. A package whose CLI is not
 # there yet is skipped, so the entry point works while the toolkit grows.
 _CLI_MODULES = ("ipmc_opt.cli", "ipmc_opt.linear_cli", "identification.cli", "identification.batch_cli",
-                "identification.html_report", "design.cli", "tuning.cli")
+                "identification.html_report", "design.cli", "tuning.cli", "ipmc_opt.cache_cli")
 
 
 def _version() -> str:

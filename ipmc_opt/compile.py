@@ -29,6 +29,15 @@ Concurrent processes filling the cache never see a partial entry: each
 compiles in a private temporary folder inside the cache folder and renames the
 finished entry into place (``os.replace`` is atomic), so the loser of a race simply replaces one
 complete library with an identical one.
+
+Size: every edit of the model's source makes new entries, so the cache is
+kept below ``$IPMC_CACHE_MAX_MB`` (default `DEFAULT_CACHE_MAX_MB`): after
+each new entry the least recently used ones are removed until it is back
+under 80 % of the limit (a disk hit marks an entry as used). `cache_entries`,
+`prune_cache` and `clear_cache` (and ``ipmc cache info|prune|clear``) do
+the same by hand. Removing an entry that another process has loaded is
+harmless: the library stays mapped there, and a process that meets a
+missing entry rebuilds it.
 """
 
 from __future__ import annotations
@@ -42,13 +51,15 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Literal, Union
 
 import casadi as ca
 
 __all__ = ["compiled", "compiled_recipe", "cache_dir", "find_compiler", "JitMode", "COMPILE_FLAGS", "check_jit",
-           "last_compile_stats"]
+           "last_compile_stats", "CacheEntry", "PruneResult", "cache_entries", "cache_max_bytes", "prune_cache",
+           "clear_cache", "DEFAULT_CACHE_MAX_MB"]
 
 #: Accepted values of every ``jit`` argument.
 JitMode = Union[bool, Literal["auto"]]
@@ -178,9 +189,14 @@ def _read_entry(path: Path) -> ca.Function | None:
     if not sep or not head.startswith(_MAGIC) or head[len(_MAGIC):].decode(errors="replace") != hashlib.sha256(payload).hexdigest():
         return None
     try:
-        return ca.Function.deserialize(payload.decode())
+        fn = ca.Function.deserialize(payload.decode())
     except Exception:  # noqa: BLE001 - any loader failure means "rebuild"
         return None
+    try:
+        os.utime(path)  # last use, for the least-recently-used pruning
+    except OSError:
+        pass  # a read-only cache is still a cache
+    return fn
 
 
 def _jit_build(fn: ca.Function, cc: str, workdir: str) -> ca.Function:
@@ -306,6 +322,7 @@ def compiled(fn: ca.Function, jit: JitMode = "auto") -> ca.Function:
     _stats.update(route="compiled", path=str(path))
     with _lock:
         _loaded[key] = fast
+    _auto_prune(folder, keep=path)
     return fast
 
 
@@ -391,3 +408,305 @@ def compiled_recipe(recipe: Iterable[object], build: Callable[[], ca.Function], 
         with _lock:
             _by_recipe[rkey] = out
     return out
+
+
+# --------------------------------------------------------------------------- size
+
+
+#: Default size limit of the cache folder [MB] (``IPMC_CACHE_MAX_MB`` overrides).
+DEFAULT_CACHE_MAX_MB = 1024.0
+#: A library folder without its entry is a compile in progress until it is this old [s].
+_ORPHAN_AGE_S = 6 * 3600.0
+
+
+@dataclass(frozen=True)
+class CacheEntry:
+    """One compiled function in the cache.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The serialised function (``NAME-KEY.casadi``).
+    folders : tuple of pathlib.Path
+        Its library folders (normally one).
+    aliases : tuple of pathlib.Path
+        Recipe files that point at it.
+    size_bytes : int
+        Disk use of all of these [bytes].
+    last_used : float
+        Last load or write (POSIX time [s]).
+    """
+
+    path: Path
+    folders: tuple[Path, ...]
+    aliases: tuple[Path, ...]
+    size_bytes: int
+    last_used: float
+
+
+@dataclass(frozen=True)
+class PruneResult:
+    """What `prune_cache` or `clear_cache` removed and left.
+
+    Attributes
+    ----------
+    removed : int
+        Entries removed.
+    freed_bytes : int
+        Disk space freed [bytes], orphans and dangling aliases included.
+    remaining : int
+        Entries left.
+    remaining_bytes : int
+        Disk use of the entries left [bytes].
+    """
+
+    removed: int
+    freed_bytes: int
+    remaining: int
+    remaining_bytes: int
+
+
+def cache_max_bytes() -> int | None:
+    """The cache's size limit [bytes] from ``$IPMC_CACHE_MAX_MB``, or None for no limit.
+
+    Returns
+    -------
+    int or None
+        `DEFAULT_CACHE_MAX_MB` when the variable is unset or unreadable (one
+        line on stderr then), None when it is ``0`` or ``none`` (never prune).
+    """
+    text = os.environ.get("IPMC_CACHE_MAX_MB", "").strip().lower()
+    if not text:
+        return int(DEFAULT_CACHE_MAX_MB * 2**20)
+    if text in ("0", "none", "off", "inf"):
+        return None
+    try:
+        mb = float(text)
+    except ValueError:
+        mb = float("nan")
+    if not (mb > 0 and mb < 1e12):
+        _report(f"IPMC_CACHE_MAX_MB = {text!r} is not a positive number of megabytes; "
+                f"using {DEFAULT_CACHE_MAX_MB:g} MB (0 or 'none' turns pruning off)")
+        return int(DEFAULT_CACHE_MAX_MB * 2**20)
+    return int(mb * 2**20)
+
+
+def _report(line: str) -> None:
+    with _lock:
+        if line in _reported:
+            return
+        _reported.add(line)
+    print(f"ipmc-opt: {line}", file=sys.stderr, flush=True)
+
+
+def _tree_size(path: Path) -> int:
+    try:
+        if path.is_dir() and not path.is_symlink():
+            return sum(_tree_size(p) for p in path.iterdir())
+        return path.lstat().st_size
+    except OSError:
+        return 0
+
+
+def _mentions(payload: bytes, name: str) -> bool:
+    """Whether a serialised function refers to the folder ``name``.
+
+    CasADi's serialiser writes each byte as two letters, low nibble first;
+    the plain text is tried as well in case a later version stops encoding.
+    """
+    raw = name.encode()
+    encoded = "".join(chr(97 + (b & 15)) + chr(97 + (b >> 4)) for b in raw).encode()
+    return raw in payload or encoded in payload
+
+
+def _scan(folder: Path, orphan_age_s: float = _ORPHAN_AGE_S) -> tuple[list[CacheEntry], list[Path]]:
+    """Entries of ``folder`` and removable leftovers (orphan folders, dangling aliases, stale temporaries).
+
+    Folders and temporaries younger than ``orphan_age_s`` are left alone: they
+    may belong to a compile running in another process.
+    """
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return [], []
+    now = time.time()
+    entries_by_name: dict[str, Path] = {n: folder / n for n in names if n.endswith(".casadi") and not n.startswith(".")}
+    aliases: dict[str, list[Path]] = {}
+    junk: list[Path] = []
+    for n in names:
+        p = folder / n
+        if n.startswith("recipe-") and n.endswith(".txt"):
+            try:
+                target = p.read_text(encoding="utf-8").strip()
+            except OSError:
+                target = ""
+            if target in entries_by_name:
+                aliases.setdefault(target, []).append(p)
+            else:
+                junk.append(p)
+        elif n.startswith("."):  # a temporary of an interrupted write
+            try:
+                if now - p.lstat().st_mtime >= orphan_age_s:
+                    junk.append(p)
+            except OSError:
+                pass
+    entries: list[CacheEntry] = []
+    claimed: set[str] = set()
+    for n, p in entries_by_name.items():
+        stem = n[: -len(".casadi")]
+        folders = [folder / d for d in names if d.startswith(stem + ".") and d != n and (folder / d).is_dir()]
+        if len(folders) > 1:  # two processes raced: keep the folder the entry links to
+            try:
+                payload = p.read_bytes()
+            except OSError:
+                payload = b""
+            live = [f for f in folders if _mentions(payload, f.name)]
+            if live:
+                junk.extend(f for f in folders if f not in live)
+                folders = live
+        claimed.update(f.name for f in folders)
+        try:
+            last = p.stat().st_mtime
+        except OSError:
+            continue
+        size = _tree_size(p) + sum(_tree_size(f) for f in folders) + sum(_tree_size(a) for a in aliases.get(n, ()))
+        entries.append(CacheEntry(p, tuple(folders), tuple(aliases.get(n, ())), size, last))
+    for n in names:
+        p = folder / n
+        if n in claimed or n.startswith(".") or n.endswith((".casadi", ".txt")) or not p.is_dir():
+            continue
+        try:
+            if now - p.stat().st_mtime >= orphan_age_s:  # younger: a compile in progress
+                junk.append(p)
+        except OSError:
+            pass
+    return entries, junk
+
+
+def cache_entries(folder: str | os.PathLike | None = None) -> list[CacheEntry]:
+    """The compiled functions in the cache, least recently used first.
+
+    Parameters
+    ----------
+    folder : path-like, optional
+        The cache folder (default `cache_dir`).
+
+    Returns
+    -------
+    list of CacheEntry
+    """
+    entries, _ = _scan(Path(folder) if folder is not None else cache_dir())
+    return sorted(entries, key=lambda e: e.last_used)
+
+
+def _remove(path: Path) -> int:
+    size = _tree_size(path)
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    except FileNotFoundError:
+        return 0
+    except OSError:
+        return 0  # e.g. a library another process holds open on Windows: left for next time
+    return size
+
+
+def _remove_entry(entry: CacheEntry) -> int:
+    # The serialised function first: a reader then sees no entry rather than one without its library.
+    freed = _remove(entry.path)
+    for p in entry.aliases + entry.folders:
+        freed += _remove(p)
+    return freed
+
+
+def prune_cache(max_bytes: int | None = None, older_than_s: float | None = None,
+                folder: str | os.PathLike | None = None, keep: Iterable[str | os.PathLike] = (),
+                _orphan_age_s: float = _ORPHAN_AGE_S) -> PruneResult:
+    """Remove least recently used entries, leftovers of interrupted compiles and dangling aliases.
+
+    Parameters
+    ----------
+    max_bytes : int, optional
+        Remove the least recently used entries until the rest use at most
+        this many bytes (default: no size target).
+    older_than_s : float, optional
+        Also remove every entry not used for this long [s].
+    folder : path-like, optional
+        The cache folder (default `cache_dir`).
+    keep : iterable of path-like, optional
+        Entries (``.casadi`` paths) never removed, e.g. the one just written.
+
+    Returns
+    -------
+    PruneResult
+    """
+    if max_bytes is not None and not max_bytes >= 0:
+        from .errors import InputError
+
+        raise InputError(f"max_bytes = {max_bytes!r}; give a size of at least 0 bytes")
+    if older_than_s is not None and not older_than_s >= 0:
+        from .errors import InputError
+
+        raise InputError(f"older_than_s = {older_than_s!r}; give an age of at least 0 s")
+    entries, junk = _scan(Path(folder) if folder is not None else cache_dir(), _orphan_age_s)
+    kept_paths = {os.path.abspath(k) for k in keep}
+    freed = sum(_remove(p) for p in junk)
+    entries.sort(key=lambda e: e.last_used)
+    now = time.time()
+    left: list[CacheEntry] = []
+    removed = 0
+    for e in entries:
+        if older_than_s is not None and now - e.last_used > older_than_s and os.path.abspath(e.path) not in kept_paths:
+            freed += _remove_entry(e)
+            removed += 1
+        else:
+            left.append(e)
+    total = sum(e.size_bytes for e in left)
+    if max_bytes is not None:
+        rest = []
+        for e in left:  # oldest first
+            if total > max_bytes and os.path.abspath(e.path) not in kept_paths:
+                freed += _remove_entry(e)
+                total -= e.size_bytes
+                removed += 1
+            else:
+                rest.append(e)
+        left = rest
+    return PruneResult(removed, freed, len(left), sum(e.size_bytes for e in left))
+
+
+def clear_cache(folder: str | os.PathLike | None = None) -> PruneResult:
+    """Remove every compiled function from the cache (the next process compiles again).
+
+    Leftovers of compiles are removed whatever their age; a process compiling
+    at that moment loses its entry and compiles again next time (never an error).
+
+    Parameters
+    ----------
+    folder : path-like, optional
+        The cache folder (default `cache_dir`).
+
+    Returns
+    -------
+    PruneResult
+    """
+    with _lock:
+        _loaded.clear()
+        _by_recipe.clear()
+    return prune_cache(max_bytes=0, folder=folder, _orphan_age_s=0.0)
+
+
+def _auto_prune(folder: Path, keep: Path) -> None:
+    """Keep the cache under its limit after a new entry; never an error."""
+    limit = cache_max_bytes()
+    if limit is None:
+        return
+    try:
+        entries, _ = _scan(folder)
+        if sum(e.size_bytes for e in entries) > limit:
+            # down to 80 %, so a steady stream of new entries does not prune on every compile
+            prune_cache(max_bytes=int(0.8 * limit), folder=folder, keep=[keep])
+    except Exception as exc:  # noqa: BLE001 - a cache that cannot be pruned still works
+        _report(f"could not prune the compile cache {folder} ({exc})")
