@@ -173,3 +173,26 @@ def test_ipmc_output_can_be_a_function_of_the_strip_outputs(ipmc):
     assert np.allclose(e1.y, e2.y / lever, rtol=1e-9, atol=1e-15)
     res = closed_loop(angle, c_angle, r.size).simulate(c_angle.parameters, r)
     assert np.allclose(res.y, e1.y, rtol=1e-9, atol=1e-15)
+
+
+def test_closed_loop_sensitivity_step_equals_differentiating_the_record(ipmc):
+    """The propagated dX/drho sample gives the Jacobian of the record itself, saturation included."""
+    import casadi as ca
+
+    ctrl = PID(3000.0, 20000.0, 1.0, dt=0.01)
+    n = 120
+    r = np.r_[np.zeros(5), np.full(60, 1.2e-3), np.full(n - 65, -0.4e-3)]  # drives the loop into the +-3 V limit
+    loop = closed_loop(IPMCPlant(ipmc, dt=0.01), ctrl, n)
+    res = loop.simulate(ctrl.parameters, r, sensitivities=True)
+    W, x0 = loop._inputs(r, None, None)
+    th = loop.plant_model.theta
+    rm, Wm, tm, xm = (ca.MX.sym(k, *s) for k, s in (("rho", (3, 1)), ("W", (3, n)), ("th", (th.size, 1)),
+                                                      ("x0", (x0.size, 1))))
+    Y, _ = loop._sim(rm, Wm, tm, xm)
+    yu = ca.vec(Y.T)
+    ref = ca.Function("ref", [rm, Wm, tm, xm], [yu, ca.jacobian(yu, rm)])
+    yu_ref, J_ref = (np.asarray(v) for v in ref(ctrl.parameters, W, th, x0))
+    assert np.max(np.abs(res.u)) >= 3.0 - 1e-12  # the limit is active somewhere
+    np.testing.assert_allclose(np.r_[res.y, res.u], yu_ref.ravel(), rtol=0, atol=1e-12 * np.abs(yu_ref).max())
+    scale = np.abs(J_ref).max(axis=0)
+    np.testing.assert_allclose(np.vstack([res.dy, res.du]) / scale, J_ref / scale, rtol=0, atol=1e-9)

@@ -7,7 +7,10 @@ and advances the plant. The sample is an expanded SX function repeated over
 the reference with ``mapaccum``; the controller parameters ``rho`` and the
 plant data ``theta`` are inputs, so one graph per structure serves every
 iteration, and the exact sensitivities dy/drho, du/drho (forward AD) give the
-algorithmic IFT gradient and Gauss-Newton matrix.
+algorithmic IFT gradient and Gauss-Newton matrix. They come from a second
+sample function that carries dX/drho with the state (compiled like the first),
+not from differentiating the record, which would run every sample's
+derivative in CasADi's virtual machine.
 """
 
 from __future__ import annotations
@@ -99,7 +102,8 @@ class ClosedLoopResult:
     final_state: np.ndarray | None = None
 
 
-def _build(pm: PlantModel, ctrl: Controller, n: int):
+def _sample(pm: PlantModel, ctrl: Controller):
+    """One closed-loop sample as SX: (X, w, rho, theta) -> (X_next, [y, u])."""
     upd = ctrl.casadi_update()
     nxp = pm.step.size1_in(0)
     nxc = upd.size1_in(0)
@@ -116,21 +120,49 @@ def _build(pm: PlantModel, ctrl: Controller, n: int):
     if pm.input_limit is not None:
         ua = ca.fmin(ca.fmax(u, -pm.input_limit), pm.input_limit)
     xp_next = pm.step(xp, ua + w[2], th)
-    # Compiled (cached per structure) when it is large enough to pay, e.g. an IPMC plant;
-    # its derivatives (the algorithmic gradient) still come from the graph.
-    f = compiled(ca.Function("cl_step", [X, w, rho, th], [ca.vertcat(xp_next, xc_next), ca.vertcat(y, u)]))
+    return X, w, rho, th, ca.vertcat(xp_next, xc_next), ca.vertcat(y, u), nxp, nxc
+
+
+def _symbols(n: int, nrho: int, nth: int, nx: int):
+    return ca.MX.sym("rho", nrho), ca.MX.sym("W", 3, n), ca.MX.sym("theta", nth), ca.MX.sym("x0", nx)
+
+
+def _build(pm: PlantModel, ctrl: Controller, n: int):
+    X, w, rho, th, x_next, yu_k, nxp, nxc = _sample(pm, ctrl)
+    # Compiled (cached per structure) when it is large enough to pay, e.g. an IPMC plant.
+    f = compiled(ca.Function("cl_step", [X, w, rho, th], [x_next, yu_k]))
     acc = f.mapaccum("cl_record", n)
-    Wm = ca.MX.sym("W", 3, n)
-    rm = ca.MX.sym("rho", nrho)
-    tm = ca.MX.sym("theta", nth)
-    x0 = ca.MX.sym("x0", nxp + nxc)
+    rm, Wm, tm, x0 = _symbols(n, rho.numel(), th.numel(), X.numel())
     Xs, Y = acc(x0, Wm, rm, tm)
     sim = ca.Function("cl_sim", [rm, Wm, tm, x0], [Y, Xs[:nxp, -1]], ["rho", "w", "theta", "x0"],
                       ["yu", "x_final"])
-    yu = ca.vec(Y.T)  # [y_0..y_{N-1}, u_0..u_{N-1}]
-    jac = ca.Function("cl_jac", [rm, Wm, tm, x0], [yu, ca.jacobian(yu, rm)], ["rho", "w", "theta", "x0"],
-                      ["yu", "dyu_drho"])
-    return sim, jac, nxc
+    return sim, nxc
+
+
+def _build_sensitivities(pm: PlantModel, ctrl: Controller, n: int) -> ca.Function:
+    """``(rho, W, theta, x0) -> (yu, dyu/drho)`` of the record, built on first use.
+
+    The sensitivities get their own sample, propagating S = dX/drho with the
+    state (S+ = df/dX S + df/drho: one tangent per parameter in the same
+    compiled sample). Differentiating the compiled record instead runs every
+    sample's derivative in the virtual machine: 30-40x one simulation on an
+    IPMC plant, against about 5x with this sample (benchmarks/gradient_modes.py).
+    """
+    X, w, rho, th, x_next, yu_k, _, _ = _sample(pm, ctrl)
+    nx, nrho = X.numel(), rho.numel()
+    S = ca.SX.sym("S", nx, nrho)
+    dx_next = ca.jtimes(x_next, X, S) + ca.jacobian(x_next, rho)
+    dyu_k = ca.jtimes(yu_k, X, S) + ca.jacobian(yu_k, rho)
+    fs = compiled(ca.Function("cl_sens_step", [ca.vertcat(X, ca.vec(S)), w, rho, th],
+                              [ca.vertcat(x_next, ca.vec(dx_next)), ca.vertcat(yu_k, ca.vec(dyu_k))]))
+    acc = fs.mapaccum("cl_sens_record", n)
+    rm, Wm, tm, x0 = _symbols(n, nrho, th.numel(), nx)
+    # x0 does not depend on rho: the sensitivities start at zero.
+    _, O = acc(ca.vertcat(x0, ca.DM.zeros(nx * nrho)), Wm, rm, tm)
+    yu = ca.vec(O[:2, :].T)  # [y_0..y_{N-1}, u_0..u_{N-1}]
+    # rows of O: y, u, then (dy/drho_j, du/drho_j) for j = 0..nrho-1
+    dyu = ca.vertcat(O[2::2, :].T, O[3::2, :].T)
+    return ca.Function("cl_jac", [rm, Wm, tm, x0], [yu, dyu], ["rho", "w", "theta", "x0"], ["yu", "dyu_drho"])
 
 
 class ClosedLoop:
@@ -157,8 +189,17 @@ class ClosedLoop:
         if key not in _GRAPH_CACHE:
             # The key is structural (plant structure and output, controller structure, length); the numbers
             # (theta, rho) are inputs of the graph.
-            _GRAPH_CACHE[key] = _build(plant_model, controller, self.n) + (plant_model,)
-        self._sim, self._jac, self._nxc, _ = _GRAPH_CACHE[key]
+            sim, nxc = _build(plant_model, controller, self.n)
+            _GRAPH_CACHE[key] = {"sim": sim, "nxc": nxc, "plant_model": plant_model}
+        self._graphs = _GRAPH_CACHE[key]
+        self._sim, self._nxc = self._graphs["sim"], self._graphs["nxc"]
+
+    @property
+    def _jac(self) -> ca.Function:
+        """The sensitivity record (built and compiled on the first request, then shared by structure)."""
+        if "jac" not in self._graphs:
+            self._graphs["jac"] = _build_sensitivities(self._graphs["plant_model"], self.controller, self.n)
+        return self._graphs["jac"]
 
     def _inputs(self, reference, v, d, x0=None):
         r = check_reference(reference)
