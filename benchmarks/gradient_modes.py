@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 import ipmc_opt  # noqa: E402
 from tuning import PI, PID, DiscretePlant, IPMCPlant, LinearController  # noqa: E402
-from tuning.closed_loop import closed_loop  # noqa: E402
+from tuning.closed_loop import N_EXOGENOUS, closed_loop  # noqa: E402
 
 
 def _best(fn, repeat: int) -> float:
@@ -51,7 +51,7 @@ def _adjoint(loop, yd: np.ndarray, weight_u: float) -> ca.Function:
     """J(rho) and its reverse-mode gradient over the loop's own record function."""
     n = loop.n
     rm = ca.MX.sym("rho", loop.controller.parameters.size)
-    Wm = ca.MX.sym("W", 3, n)
+    Wm = ca.MX.sym("W", N_EXOGENOUS, n)
     tm = ca.MX.sym("theta", loop.plant_model.theta.size)
     x0 = ca.MX.sym("x0", loop.plant_model.x0.size + loop._nxc)
     ydm = ca.MX.sym("yd", 1, n)
@@ -111,7 +111,23 @@ def main(argv: list[str] | None = None) -> int:
         case(f"LTI, {k}-coefficient integrating controller", lti, ctrl, n, args.repeat)
     print("fwd/adj > 1: the adjoint gradient is cheaper; the tuner's Gauss-Newton matrix still needs the forward "
           "sensitivities")
+    injection(model, n, args.repeat)
     return 0
+
+
+def injection(model, n: int, repeat: int) -> None:
+    """The classical route's input-injection experiment on the IPMC strip: compiled loop vs sample by sample."""
+    from tuning.ift import _Injected
+
+    ctrl = PI(200.0, 2000.0, dt=0.01)
+    w = 0.5 * np.sin(np.arange(n) * 0.05)
+    times = {}
+    for fast in (True, False):
+        plant = IPMCPlant(model, dt=0.01, noise_std=1e-6, random_state=0, fast=fast)
+        plant.run(np.zeros(n), _Injected(ctrl, w), experiment="gradient")  # builds the graphs
+        times[fast] = _best(lambda: plant.run(np.zeros(n), _Injected(ctrl, w), experiment="gradient"), repeat)
+    print(f"input-injection experiment, IPMC strip, N = {n}: compiled loop {1e3 * times[True]:.2f} ms, "
+          f"sample by sample {1e3 * times[False]:.2f} ms ({times[False] / times[True]:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from scipy import signal
 import ipmc_opt
 from ipmc_opt import InputError
 from tuning import PI, PID, DiscretePlant, IPMCPlant, LinearController, closed_loop
+from tuning.closed_loop import ClosedLoop
 
 
 def _dlsim(num, den, x):
@@ -186,7 +187,7 @@ def test_closed_loop_sensitivity_step_equals_differentiating_the_record(ipmc):
     res = loop.simulate(ctrl.parameters, r, sensitivities=True)
     W, x0 = loop._inputs(r, None, None)
     th = loop.plant_model.theta
-    rm, Wm, tm, xm = (ca.MX.sym(k, *s) for k, s in (("rho", (3, 1)), ("W", (3, n)), ("th", (th.size, 1)),
+    rm, Wm, tm, xm = (ca.MX.sym(k, *s) for k, s in (("rho", (3, 1)), ("W", (W.shape[0], n)), ("th", (th.size, 1)),
                                                       ("x0", (x0.size, 1))))
     Y, _ = loop._sim(rm, Wm, tm, xm)
     yu = ca.vec(Y.T)
@@ -196,3 +197,32 @@ def test_closed_loop_sensitivity_step_equals_differentiating_the_record(ipmc):
     np.testing.assert_allclose(np.r_[res.y, res.u], yu_ref.ravel(), rtol=0, atol=1e-12 * np.abs(yu_ref).max())
     scale = np.abs(J_ref).max(axis=0)
     np.testing.assert_allclose(np.vstack([res.dy, res.du]) / scale, J_ref / scale, rtol=0, atol=1e-9)
+
+
+def test_injection_experiment_runs_in_the_compiled_loop_and_equals_sample_by_sample(ipmc):
+    """An IFT input-injection experiment: same record through the compiled loop as sample by sample."""
+    from tuning.ift import _Injected
+
+    ctrl = PI(2000.0, 8000.0, dt=0.01)
+    n = 150
+    w = 2.5 * np.sin(np.arange(n) * 0.2)  # large enough that u + w hits the 3 V limit
+    fast = IPMCPlant(ipmc, dt=0.01, noise_std=1e-6, random_state=4)
+    slow = IPMCPlant(ipmc, dt=0.01, noise_std=1e-6, random_state=4, fast=False)
+    calls = []
+    original = ClosedLoop.simulate
+
+    def spy(self, *args, **kwargs):
+        calls.append(kwargs.get("injection") is not None)
+        return original(self, *args, **kwargs)
+
+    ClosedLoop.simulate = spy
+    try:
+        a = fast.run(np.zeros(n), _Injected(ctrl, w), experiment="gradient")
+    finally:
+        ClosedLoop.simulate = original
+    b = slow.run(np.zeros(n), _Injected(ctrl, w), experiment="gradient")
+    assert calls == [True]  # the compiled loop ran, with the injection as its input
+    assert a.saturated and a.n_saturated == b.n_saturated > 0
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.y, b.y, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.u_applied, b.u_applied, rtol=0, atol=1e-9)

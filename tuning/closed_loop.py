@@ -29,6 +29,8 @@ from .controllers import Controller
 __all__ = ["ClosedLoop", "ClosedLoopResult", "PlantModel", "check_reference", "closed_loop"]
 
 _GRAPH_CACHE: dict = {}
+#: Rows of the closed loop's exogenous input W: reference, output noise, input disturbance, injection.
+N_EXOGENOUS = 4
 
 
 @dataclass
@@ -110,12 +112,15 @@ def _sample(pm: PlantModel, ctrl: Controller):
     nth = pm.step.size1_in(2)
     nrho = upd.size1_in(3)
     X = ca.SX.sym("X", nxp + nxc)
-    w = ca.SX.sym("w", 3)  # r_k, v_k (output noise), d_k (input disturbance)
+    # r_k, v_k (output noise), d_k (input disturbance after the limit), i_k (a signal added to the
+    # controller output before the limit, as an IFT input-injection experiment adds it to the drive command)
+    w = ca.SX.sym("w", N_EXOGENOUS)
     rho = ca.SX.sym("rho", nrho)
     th = ca.SX.sym("theta", nth)
     xp, xc = X[:nxp], X[nxp:]
     y = pm.output(xp, th) + w[1]
     xc_next, u = upd(xc, w[0], y, rho)
+    u = u + w[3]
     ua = u
     if pm.input_limit is not None:
         ua = ca.fmin(ca.fmax(u, -pm.input_limit), pm.input_limit)
@@ -124,7 +129,7 @@ def _sample(pm: PlantModel, ctrl: Controller):
 
 
 def _symbols(n: int, nrho: int, nth: int, nx: int):
-    return ca.MX.sym("rho", nrho), ca.MX.sym("W", 3, n), ca.MX.sym("theta", nth), ca.MX.sym("x0", nx)
+    return ca.MX.sym("rho", nrho), ca.MX.sym("W", N_EXOGENOUS, n), ca.MX.sym("theta", nth), ca.MX.sym("x0", nx)
 
 
 def _build(pm: PlantModel, ctrl: Controller, n: int):
@@ -201,11 +206,11 @@ class ClosedLoop:
             self._graphs["jac"] = _build_sensitivities(self._graphs["plant_model"], self.controller, self.n)
         return self._graphs["jac"]
 
-    def _inputs(self, reference, v, d, x0=None):
+    def _inputs(self, reference, v, d, x0=None, injection=None):
         r = check_reference(reference)
         if r.size != self.n:
             raise InputError(f"reference has {r.size} samples; this closed loop was built for {self.n}")
-        W = np.zeros((3, self.n))
+        W = np.zeros((N_EXOGENOUS, self.n))
         W[0] = r
         for i, (name, s) in enumerate((("v", v), ("d", d)), start=1):
             if s is not None:
@@ -213,13 +218,19 @@ class ClosedLoop:
                 if s.size < self.n or not np.all(np.isfinite(s[:self.n])):
                     raise InputError(f"{name} must hold at least {self.n} finite samples")
                 W[i] = s[:self.n]
+        if injection is not None:
+            s = np.asarray(injection, dtype=float).ravel()[:self.n]  # shorter: nothing injected after its end
+            if not np.all(np.isfinite(s)):
+                raise InputError("the injected signal must be finite")
+            W[3, :s.size] = s
         xp = self.plant_model.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
         if xp.shape != self.plant_model.x0.shape:
             raise InputError(f"x0 has {xp.size} values; the plant state has {self.plant_model.x0.size}")
         return W, np.concatenate([xp, np.zeros(self._nxc)])
 
     def simulate(self, rho, reference, v=None, d=None, sensitivities: bool = False,
-                 theta: np.ndarray | None = None, x0: np.ndarray | None = None) -> ClosedLoopResult:
+                 theta: np.ndarray | None = None, x0: np.ndarray | None = None,
+                 injection=None) -> ClosedLoopResult:
         """Simulate the loop from rest.
 
         Parameters
@@ -236,12 +247,15 @@ class ClosedLoop:
             Plant data (default: the plant model's).
         x0 : ndarray, optional
             Initial plant state (default: rest); the controller starts at rest.
+        injection : array_like, optional
+            Signal added to the controller output before the actuator limit (an
+            IFT input-injection experiment); the returned ``u`` includes it.
 
         Returns
         -------
         ClosedLoopResult
         """
-        W, x0 = self._inputs(reference, v, d, x0)
+        W, x0 = self._inputs(reference, v, d, x0, injection)
         th = self.plant_model.theta if theta is None else np.asarray(theta, float)
         rho = np.asarray(rho, dtype=float).ravel()
         if sensitivities:

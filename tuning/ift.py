@@ -266,6 +266,8 @@ class _Injected:
         self.dt = controller.dt
         self.two_dof = controller.two_dof
         self._w = np.asarray(w, float)
+        #: The injected signal; a plant with a compiled loop (IPMCPlant) takes it as an input.
+        self.injection = self._w
 
     def __getattr__(self, name):
         if name == "controller":  # not set yet (copy/unpickle): no recursion

@@ -527,8 +527,14 @@ class IPMCPlant(_PlantBase):
         x = np.zeros(self.n_states) if initial_state is None else np.asarray(initial_state, float).ravel().copy()
         if x.shape != (self.n_states,):
             raise InputError(f"initial_state has {x.size} values; this plant's state has {self.n_states}")
-        if self.fast and pv.ndim == 1 and isinstance(controller, Controller):
-            return self._simulate_graph(r, v, du, controller, x, pv)
+        # An IFT injection experiment wraps the controller and adds a signal to its output
+        # (`injection`); the compiled loop takes that signal as an input, as it does the noise.
+        inner, injection = controller, None
+        if not isinstance(controller, Controller) and isinstance(getattr(controller, "controller", None), Controller) \
+                and getattr(controller, "injection", None) is not None:
+            inner, injection = controller.controller, controller.injection
+        if self.fast and pv.ndim == 1 and isinstance(inner, Controller):
+            return self._simulate_graph(r, v, du, inner, x, pv, injection)
         if pv.ndim == 1:
             pv = np.repeat(pv[:, None], n, axis=1)
         runner = controller.start()
@@ -550,10 +556,10 @@ class IPMCPlant(_PlantBase):
                              "and the parameters")
         return y, yt, u, ua, x
 
-    def _simulate_graph(self, r, v, du, controller, x, pv):
+    def _simulate_graph(self, r, v, du, controller, x, pv, injection=None):
         # Same loop as the sample-by-sample path, as one compiled CasADi call (tuning.closed_loop).
         loop = ClosedLoop(self.closed_loop_model(), controller, r.size)
-        res = loop.simulate(controller.parameters, r, v=v, d=du, theta=self.theta(pv), x0=x)
+        res = loop.simulate(controller.parameters, r, v=v, d=du, theta=self.theta(pv), x0=x, injection=injection)
         ua = self._clip_array(res.u) + du
         return self._finish(res.y, res.y - v, res.u, ua, res.final_state)
 
