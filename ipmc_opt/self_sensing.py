@@ -23,15 +23,16 @@ deserve; ``R`` is the current noise variance.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 import scipy.linalg
 
-from .errors import InputError, as_real_array, check_positive
+from .errors import InputError, as_real_array, check_integer, check_positive, check_range
 from .linear import LinearModel
+from .parameters import PARAM_NAMES, Parameters
 
-__all__ = ["SelfSensingEstimator", "perturbed_parameters"]
+__all__ = ["SelfSensingEstimator", "draw_parameters", "estimation_error", "perturbed_parameters"]
 
 
 @dataclass
@@ -192,3 +193,98 @@ def perturbed_parameters(params: Mapping[str, float], rel_sigma: Mapping[str, fl
     Parameters
     """
     return params.replace(**{k: params[k] * float(np.exp(rng.normal(0.0, s))) for k, s in rel_sigma.items()})
+
+
+def draw_parameters(params: Parameters, names: Sequence[str], covariance, size: int,
+                    random_state: int | np.random.Generator | None = None) -> list[Parameters]:
+    """Parameter sets drawn from an identification's covariance (multivariate normal in the fit's coordinates).
+
+    The fit estimates ``z = log(p)`` for parameters whose ``transform`` is
+    ``"log"`` and ``z = p`` for the others, and its covariance is that of ``z``
+    (`identification.IPMCIdentifier.covariance_`, in the order of its
+    ``free_names_``). Drawing ``z`` from the joint normal keeps the
+    correlations: alpha_0 and E are each known to about 1 % but their ratio,
+    which sets the deflection per charge, far better, and independent draws
+    with the same standard errors would overstate the error of an estimator
+    built on them.
+
+    Parameters
+    ----------
+    params : Parameters
+        The fitted set (the mean of the draws); names not in ``names`` are kept.
+    names : sequence of str
+        The free parameters, in the order of ``covariance``.
+    covariance : array_like
+        Covariance of the fit's internal coordinates, ``len(names)`` square.
+    size : int
+        Number of draws K.
+    random_state : int or numpy.random.Generator, optional
+        Random source (default seeded 0, reproducible).
+
+    Returns
+    -------
+    list of Parameters
+
+    Raises
+    ------
+    InputError
+        An unknown name, a covariance of the wrong shape, not finite or not
+        positive semi-definite.
+    """
+    names = list(names)
+    unknown = [n for n in names if n not in PARAM_NAMES]
+    if unknown:
+        raise InputError(f"unknown parameter name(s) {', '.join(unknown)}; the covariance must be over {', '.join(PARAM_NAMES)}")
+    size = check_integer("size", size, 1)
+    cov = as_real_array("covariance", covariance)
+    if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
+        raise InputError(f"covariance has shape {cov.shape} for {len(names)} names and must be finite; "
+                         f"pass the fit's covariance_ with its free_names_")
+    cov = 0.5 * (cov + cov.T)
+    w, v = np.linalg.eigh(cov) if names else (np.zeros(0), np.zeros((0, 0)))
+    if w.size and w.min() < -1e-9 * max(w.max(), 0.0):
+        raise InputError(f"covariance is not positive semi-definite (smallest eigenvalue {w.min():.3g}); "
+                         f"pass the fit's covariance_ unchanged")
+    # the symmetric square root handles the near-singular covariances of strongly correlated fits
+    root = v * np.sqrt(np.clip(w, 0.0, None))
+    log = np.array([params.entries[n].transform == "log" for n in names], dtype=bool)
+    z0 = np.array([np.log(params[n]) if lg else params[n] for n, lg in zip(names, log)])
+    rng = random_state if isinstance(random_state, np.random.Generator) else np.random.default_rng(
+        0 if random_state is None else check_integer("random_state", random_state, 0))
+    out = []
+    for _ in range(size):
+        z = z0 + root @ rng.standard_normal(len(names))
+        out.append(params.replace(**{n: float(np.exp(zi) if lg else zi) for n, zi, lg in zip(names, z, log)}))
+    return out
+
+
+def estimation_error(estimate, truth, edge: float = 0.1) -> dict[str, float]:
+    """RMS error of a deflection estimate relative to the true deflection's range, overall and at both ends.
+
+    Parameters
+    ----------
+    estimate, truth : array_like
+        Estimated and true deflection [m], one sample each.
+    edge : float
+        Fraction of the record in the ``first`` and ``last`` windows (default
+        0.1): their ratio measures the drift of a long record.
+
+    Returns
+    -------
+    dict
+        ``rms``, ``first``, ``last``: RMS error / (max - min of the truth) over
+        the record, its first and its last ``edge`` of the samples.
+    """
+    y, x = as_real_array("estimate", estimate).ravel(), as_real_array("truth", truth).ravel()
+    edge = check_range("edge", edge, 0.0, 0.5, low_open=True)
+    if y.shape != x.shape or x.size < 2:
+        raise InputError(f"estimate and truth must be of one length >= 2; got {y.shape} and {x.shape}")
+    span = float(np.ptp(x))
+    if not span > 0:
+        raise InputError("the true deflection is constant; its range cannot scale the error")
+    k = max(1, int(round(edge * x.size)))
+
+    def rel(s: slice) -> float:
+        return float(np.sqrt(np.mean((y[s] - x[s]) ** 2)) / span)
+
+    return {"rms": rel(slice(None)), "first": rel(slice(0, k)), "last": rel(slice(-k, None))}

@@ -8,11 +8,13 @@ linear model driven open loop by the commanded voltage.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from ipmc_opt import InputError, IPMCModel, Parameters
-from ipmc_opt.self_sensing import SelfSensingEstimator, perturbed_parameters
+from ipmc_opt.self_sensing import SelfSensingEstimator, draw_parameters, estimation_error, perturbed_parameters
 
 REF = Parameters.reference()
 DT = 5e-3
@@ -89,3 +91,99 @@ def test_estimator_bad_input(model):
         est.estimate(np.zeros(3), [0.0, np.nan, 0.0])
     with pytest.raises(InputError, match="current_noise"):
         SelfSensingEstimator.design(model.linearize(REF, 0.0), DT, current_noise=0.0)
+
+
+# --- parameter errors of an identification: the shipped example set fitted, draws from its covariance ---
+
+def test_draws_follow_the_covariance_in_the_fit_coordinates():
+    """Log parameters are drawn in log, beta linearly; the sample covariance of z matches the given one."""
+    names = ["alpha_0", "E", "beta"]
+    sd = np.array([0.012, 0.012, 0.004])
+    corr = np.array([[1.0, 0.999, 0.0], [0.999, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    cov = corr * np.outer(sd, sd)
+    draws = draw_parameters(REF, names, cov, 4000, random_state=7)
+    z = np.array([[np.log(p["alpha_0"]), np.log(p["E"]), p["beta"]] for p in draws])
+    assert np.allclose(z.mean(axis=0), [np.log(REF["alpha_0"]), np.log(REF["E"]), REF["beta"]], atol=4 * sd / np.sqrt(4000))
+    assert np.allclose(np.cov(z.T), cov, rtol=0.1, atol=0.1 * sd.min() ** 2)
+    ratio = np.array([p["alpha_0"] / p["E"] for p in draws])
+    assert np.std(ratio) / np.mean(ratio) < 0.1 * sd[0]  # the correlated pair's ratio is far better known
+    assert all(p["rho_s"] == REF["rho_s"] for p in draws[:5])  # names not drawn are kept
+    assert draw_parameters(REF, names, cov, 3, random_state=7)[2]["E"] == draws[2]["E"]  # reproducible
+    with pytest.raises(InputError, match="unknown parameter"):
+        draw_parameters(REF, ["alpha"], [[1.0]], 2)
+    with pytest.raises(InputError, match="shape"):
+        draw_parameters(REF, names, np.eye(2), 2)
+    with pytest.raises(InputError, match="semi-definite"):
+        draw_parameters(REF, ["E"], [[-1.0]], 2)
+
+
+def test_estimation_error_windows():
+    truth = np.linspace(0.0, 1e-3, 1000)
+    est = truth + np.r_[np.zeros(900), np.full(100, 1e-5)]
+    e = estimation_error(est, truth)
+    assert e["first"] == 0.0 and abs(e["last"] - 0.01) < 1e-12 and abs(e["rms"] - 0.01 * np.sqrt(0.1)) < 1e-12
+    with pytest.raises(InputError, match="constant"):
+        estimation_error(np.zeros(4), np.zeros(4))
+
+
+@pytest.fixture(scope="module")
+def identified():
+    """The README's main job: every example record fitted together (all 13 parameters free)."""
+    from conftest import EXAMPLE_DATA
+    from identification.data import read_experiment
+    from identification.fit import IPMCIdentifier
+
+    files = sorted(EXAMPLE_DATA.glob("*.csv"))
+    fit = IPMCIdentifier().fit([read_experiment(f) for f in files])
+    assert fit.result_.converged, fit.result_.solver
+    truth = Parameters.from_dict(json.loads((EXAMPLE_DATA / "TRUE_PARAMETERS.json").read_text()))
+    geometry = read_experiment(EXAMPLE_DATA / "A_step_1V.csv").geometry
+    return fit, truth, IPMCModel(geometry)
+
+
+def _drawn_study(model, truth_params, fitted, names, cov, t, V_true, V_cmd, k, seed=2):
+    truth = model.simulate(t, V_true, truth_params)
+    current = truth.current + np.random.default_rng(seed).normal(0.0, NOISE, t.size)
+    est_err, open_err = [], []
+    for p in draw_parameters(fitted, names, cov, k, random_state=11):
+        est = SelfSensingEstimator.design(model.linearize(p, 0.0), DT, current_noise=NOISE)
+        est_err.append(estimation_error(est.estimate(V_cmd, current), truth.displacement))
+        open_err.append(estimation_error(est.predict_open_loop(V_cmd), truth.displacement))
+    return est_err, open_err
+
+
+@pytest.mark.slow
+def test_covariance_drawn_parameters_of_the_example_fit(identified):
+    """Estimators built on 8 draws from the example fit's covariance, 120 s of +-1 V on the true strip.
+
+    The identification is so precise (alpha_0/E, c_A to 0.1 %) that the open-loop model is better
+    than the filter (0.03 % against 0.2 % of the range): the filter's floor is its linearisation at
+    0 V. What the current buys is the amplifier: 5 % high with 20 mV offset, only self-sensing
+    stays at 0.2 %. Independent draws with the same standard errors overstate the error.
+    """
+    fit, truth, model = identified
+    names, cov = fit.free_names_, fit.covariance_
+    t, V = _drive(120.0, 1.0, seed=4)
+    est, open_loop = _drawn_study(model, truth, fit.params_, names, cov, t, V, V, 8)
+    e = np.array([d["rms"] for d in est])
+    o = np.array([d["rms"] for d in open_loop])
+    assert np.median(e) < 0.004 and np.percentile(e, 90) < 0.005, e
+    assert np.percentile(o, 90) < np.median(e), (o, e)  # an honest finding, see the docstring
+    est_a, open_a = _drawn_study(model, truth, fit.params_, names, cov, t, 1.05 * V + 0.02, V, 8)
+    ea = np.array([d["rms"] for d in est_a])
+    oa = np.array([d["rms"] for d in open_a])
+    assert np.percentile(ea, 90) < 0.005 and np.percentile(ea, 90) < 0.5 * np.median(oa), (ea, oa)
+    sd = np.sqrt(np.diag(cov))
+    est_i, _ = _drawn_study(model, truth, fit.params_, names, np.diag(sd**2), t, V, V, 8)
+    ei = np.array([d["rms"] for d in est_i])
+    assert np.percentile(ei, 90) > 1.5 * np.percentile(e, 90), (ei, e)
+
+
+@pytest.mark.slow
+def test_no_drift_over_600_s_with_the_fitted_parameters(identified):
+    """600 s of +-1 V: the error of the last 10 % equals that of the first within 10 %; no correction needed."""
+    fit, truth, model = identified
+    t, V = _drive(600.0, 1.0, seed=4)
+    (e,), _ = _drawn_study(model, truth, fit.params_, fit.free_names_, fit.covariance_, t, V, V, 1)
+    assert e["rms"] < 0.004, e
+    assert e["last"] < 1.1 * e["first"] + 1e-4, e
