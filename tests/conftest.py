@@ -101,3 +101,25 @@ def docs_build(tmp_path_factory) -> Path:
     if run.returncode != 0:
         pytest.fail(f"sphinx-build -W failed (exit {run.returncode}):\n{run.stderr[-6000:]}", pytrace=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def example_fit():
+    """The README's main job fitted once (every example record, all 13 parameters free).
+
+    Returns ``(identifier, true parameters, model of strip A)``: the fitted
+    `IPMCIdentifier` (``params_``, ``covariance_``, ``free_names_``), the
+    generating parameters, and an `IPMCModel` with the geometry of the
+    ``A_*`` records. Used by the self-sensing tests to draw parameter errors
+    from an identification's covariance.
+    """
+    import json
+
+    from identification.data import read_experiment
+    from identification.fit import IPMCIdentifier
+
+    fit = IPMCIdentifier().fit([read_experiment(f) for f in sorted(EXAMPLE_DATA.glob("*.csv"))])
+    assert fit.result_.converged, fit.result_.solver
+    truth = ipmc_opt.Parameters.from_dict(json.loads(TRUE_PARAMETERS.read_text()))
+    geometry = read_experiment(EXAMPLE_DATA / "A_step_1V.csv").geometry
+    return fit, truth, ipmc_opt.IPMCModel(geometry)

@@ -8,8 +8,6 @@ linear model driven open loop by the commanded voltage.
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -126,21 +124,6 @@ def test_estimation_error_windows():
         estimation_error(np.zeros(4), np.zeros(4))
 
 
-@pytest.fixture(scope="module")
-def identified():
-    """The README's main job: every example record fitted together (all 13 parameters free)."""
-    from conftest import EXAMPLE_DATA
-    from identification.data import read_experiment
-    from identification.fit import IPMCIdentifier
-
-    files = sorted(EXAMPLE_DATA.glob("*.csv"))
-    fit = IPMCIdentifier().fit([read_experiment(f) for f in files])
-    assert fit.result_.converged, fit.result_.solver
-    truth = Parameters.from_dict(json.loads((EXAMPLE_DATA / "TRUE_PARAMETERS.json").read_text()))
-    geometry = read_experiment(EXAMPLE_DATA / "A_step_1V.csv").geometry
-    return fit, truth, IPMCModel(geometry)
-
-
 def _drawn_study(model, truth_params, fitted, names, cov, t, V_true, V_cmd, k, seed=2):
     truth = model.simulate(t, V_true, truth_params)
     current = truth.current + np.random.default_rng(seed).normal(0.0, NOISE, t.size)
@@ -153,7 +136,7 @@ def _drawn_study(model, truth_params, fitted, names, cov, t, V_true, V_cmd, k, s
 
 
 @pytest.mark.slow
-def test_covariance_drawn_parameters_of_the_example_fit(identified):
+def test_covariance_drawn_parameters_of_the_example_fit(example_fit):
     """Estimators built on 8 draws from the example fit's covariance, 120 s of +-1 V on the true strip.
 
     The identification is so precise (alpha_0/E, c_A to 0.1 %) that the open-loop model is better
@@ -161,7 +144,7 @@ def test_covariance_drawn_parameters_of_the_example_fit(identified):
     0 V. What the current buys is the amplifier: 5 % high with 20 mV offset, only self-sensing
     stays at 0.2 %. Independent draws with the same standard errors overstate the error.
     """
-    fit, truth, model = identified
+    fit, truth, model = example_fit
     names, cov = fit.free_names_, fit.covariance_
     t, V = _drive(120.0, 1.0, seed=4)
     est, open_loop = _drawn_study(model, truth, fit.params_, names, cov, t, V, V, 8)
@@ -180,9 +163,9 @@ def test_covariance_drawn_parameters_of_the_example_fit(identified):
 
 
 @pytest.mark.slow
-def test_no_drift_over_600_s_with_the_fitted_parameters(identified):
+def test_no_drift_over_600_s_with_the_fitted_parameters(example_fit):
     """600 s of +-1 V: the error of the last 10 % equals that of the first within 10 %; no correction needed."""
-    fit, truth, model = identified
+    fit, truth, model = example_fit
     t, V = _drive(600.0, 1.0, seed=4)
     (e,), _ = _drawn_study(model, truth, fit.params_, fit.free_names_, fit.covariance_, t, V, V, 1)
     assert e["rms"] < 0.004, e
