@@ -32,7 +32,7 @@ from .errors import InputError, as_real_array, check_integer, check_positive, ch
 from .linear import LinearModel
 from .parameters import PARAM_NAMES, Parameters
 
-__all__ = ["SelfSensingEstimator", "draw_parameters", "estimation_error", "perturbed_parameters"]
+__all__ = ["SelfSensingEstimator", "draw_parameters", "estimation_error", "perturbed_parameters", "pink_multisine"]
 
 
 @dataclass
@@ -249,8 +249,7 @@ def draw_parameters(params: Parameters, names: Sequence[str], covariance, size: 
     root = v * np.sqrt(np.clip(w, 0.0, None))
     log = np.array([params.entries[n].transform == "log" for n in names], dtype=bool)
     z0 = np.array([np.log(params[n]) if lg else params[n] for n, lg in zip(names, log)])
-    rng = random_state if isinstance(random_state, np.random.Generator) else np.random.default_rng(
-        0 if random_state is None else check_integer("random_state", random_state, 0))
+    rng = _generator(random_state, 0)
     out = []
     for _ in range(size):
         z = z0 + root @ rng.standard_normal(len(names))
@@ -288,3 +287,44 @@ def estimation_error(estimate, truth, edge: float = 0.1) -> dict[str, float]:
         return float(np.sqrt(np.mean((y[s] - x[s]) ** 2)) / span)
 
     return {"rms": rel(slice(None)), "first": rel(slice(0, k)), "last": rel(slice(-k, None))}
+
+
+def pink_multisine(t, peak: float, df: float = 0.05, n_lines: int = 39,
+                   random_state: int | np.random.Generator | None = 1) -> np.ndarray:
+    """Band-limited random drive: lines at df, 2 df, ... n_lines df with amplitude 1/sqrt(f), random phases.
+
+    The test drive of the self-sensing figures (default 0.05-1.95 Hz, a
+    period of 1/df = 20 s), scaled so that its largest sample is ``peak``.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times [s].
+    peak : float
+        Largest absolute value of the drive [V].
+    df : float
+        Line spacing [Hz] (default 0.05).
+    n_lines : int
+        Number of lines (default 39).
+    random_state : int or numpy.random.Generator, optional
+        Source of the phases (default seeded 1).
+
+    Returns
+    -------
+    ndarray
+        The drive [V] at ``t``.
+    """
+    t = as_real_array("t", t).ravel()
+    peak = check_positive("peak", peak, "V")
+    df = check_positive("df", df, "Hz")
+    n_lines = check_integer("n_lines", n_lines, 1)
+    rng = _generator(random_state, 1)
+    f = np.arange(1, n_lines + 1) * df
+    v = sum(np.sin(2 * np.pi * fk * t + rng.uniform(0, 2 * np.pi)) / np.sqrt(fk) for fk in f)
+    return peak * v / np.max(np.abs(v))
+
+
+def _generator(random_state, default: int) -> np.random.Generator:
+    if isinstance(random_state, np.random.Generator):
+        return random_state
+    return np.random.default_rng(default if random_state is None else check_integer("random_state", random_state, 0))

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from ipmc_opt import InputError, IPMCModel, Parameters
-from ipmc_opt.self_sensing import SelfSensingEstimator, draw_parameters, estimation_error, perturbed_parameters
+from ipmc_opt.self_sensing import (SelfSensingEstimator, draw_parameters, estimation_error, perturbed_parameters,
+                                  pink_multisine)
 
 REF = Parameters.reference()
 DT = 5e-3
@@ -27,11 +28,8 @@ def model() -> IPMCModel:
 
 def _drive(duration: float, peak: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Band-limited random multisine (0.05-2 Hz, pink) scaled to +-peak [V]."""
-    rng = np.random.default_rng(seed)
     t = np.arange(0, duration, DT)
-    f = np.arange(1, 40) * 0.05
-    v = sum(np.sin(2 * np.pi * fk * t + rng.uniform(0, 2 * np.pi)) / np.sqrt(fk) for fk in f)
-    return t, peak * v / np.max(np.abs(v))
+    return t, pink_multisine(t, peak, random_state=seed)
 
 
 def _rel_rms(estimate: np.ndarray, truth: np.ndarray) -> float:
