@@ -14,7 +14,7 @@ from conftest import NOTEBOOKS, REPO, find_chromium
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("docs")]
 
-PAGES = ("index", "install", "quickstart", "data-formats", "cli", "model", "devices", "tuning", "benchmarks", "api")
+PAGES = ("index", "install", "quickstart", "data-formats", "cli", "model", "sensing", "devices", "tuning", "benchmarks", "api")
 
 
 def test_every_page_is_built(docs_build):
