@@ -106,3 +106,15 @@ def test_tuner_bad_input(setup):
         tune_position_loop(model, REF, reference[:10], DT, kp=-1.0)
     with pytest.raises(InputError, match="max_iter"):
         tune_position_loop(model, REF, reference[:10], DT, max_iter=1)
+
+
+def test_position_loop_random_state_and_the_old_rng_name(setup):
+    model, reference = setup
+    a = position_loop(model, REF, reference[:50], DT, KP, KI, "laser", laser_noise=1e-6, random_state=4)
+    with pytest.warns(DeprecationWarning, match="random_state"):
+        b = position_loop(model, REF, reference[:50], DT, KP, KI, "laser", laser_noise=1e-6, rng=np.random.default_rng(4))
+    assert np.array_equal(a.feedback, b.feedback)
+    c = position_loop(model, REF, reference[:50], DT, KP, KI, "laser", laser_noise=1e-6, random_state=5)
+    assert not np.array_equal(a.feedback, c.feedback)
+    with pytest.raises(InputError, match="random_state"):
+        position_loop(model, REF, reference[:10], DT, KP, KI, random_state=-1)

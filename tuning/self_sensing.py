@@ -25,6 +25,7 @@ import numpy as np
 import scipy.optimize
 
 import ipmc_opt
+from ipmc_opt.api import integer_seed, renamed_keywords
 from ipmc_opt.errors import InputError, NumericalError, check_integer, check_positive, check_range
 from ipmc_opt.self_sensing import SelfSensingEstimator
 
@@ -89,10 +90,11 @@ class TunedLoop:
     loop: LoopResult
 
 
+@renamed_keywords(rng="random_state")
 def position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, reference: np.ndarray, dt: float,
                   kp: float, ki: float, feedback: str = "laser", estimator: SelfSensingEstimator | None = None,
                   current_noise: float = 0.0, laser_noise: float = 0.0, u_max: float = 2.0,
-                  rng: np.random.Generator | None = None) -> LoopResult:
+                  random_state: int | np.random.Generator | None = None) -> LoopResult:
     """Run a PI position loop on the strip with laser or self-sensing feedback.
 
     Parameters
@@ -115,8 +117,8 @@ def position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, refere
         RMS noise of the current [A] and the laser [m].
     u_max : float
         Drive saturation [V] (anti-windup by conditional integration).
-    rng : numpy.random.Generator, optional
-        Noise source (default seeded 0).
+    random_state : int or numpy.random.Generator, optional
+        Noise source (default seeded 0; ``rng=`` is the deprecated name).
 
     Returns
     -------
@@ -128,7 +130,8 @@ def position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, refere
         raise InputError("self-sensing feedback needs an estimator (SelfSensingEstimator.design)")
     if estimator is not None and abs(estimator.dt - dt) > 1e-12 * dt:
         raise InputError(f"the estimator was designed for dt = {estimator.dt:g} s, the loop runs at {dt:g} s")
-    rng = rng or np.random.default_rng(0)
+    rng = random_state if isinstance(random_state, np.random.Generator) else np.random.default_rng(
+        integer_seed(0 if random_state is None else random_state))
     r = np.asarray(reference, dtype=float).ravel()
     step = model.step_function()
     p, g = params.vector(), model.geometry.vector()
@@ -162,7 +165,7 @@ def tune_position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, r
                        feedback: str = "laser", estimator: SelfSensingEstimator | None = None, *,
                        kp: float = 300.0, ki: float = 5000.0, weight_u: float = 1e-6, max_iter: int = 60,
                        tol: float = 1e-3, current_noise: float = 0.0, laser_noise: float = 0.0, u_max: float = 2.0,
-                       random_state: int = 0) -> TunedLoop:
+                       random_state: int | np.random.Generator = 0) -> TunedLoop:
     """Tune the PI gains of `position_loop` on the criterion of the signal the loop feeds back.
 
     ``J = 1/(2N) sum[(y_fb - r)^2 + weight_u * (u_k - u_(k-1))^2]`` (the IFT
@@ -187,8 +190,8 @@ def tune_position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, r
         Relative change of log gains and of J at which the search stops.
     current_noise, laser_noise, u_max
         As for `position_loop`.
-    random_state : int
-        Seed of the noise, the same in every run.
+    random_state : int or numpy.random.Generator
+        Seed of the noise (a Generator gives one), the same in every run.
 
     Returns
     -------
@@ -202,7 +205,7 @@ def tune_position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, r
     kp, ki = check_positive("kp", kp, "V/m"), check_positive("ki", ki, "V/(m s)")
     max_iter = check_integer("max_iter", max_iter, 3)
     tol = check_range("tol", tol, 0.0, 1.0, low_open=True)
-    seed = check_integer("random_state", random_state, 0)
+    seed = integer_seed(random_state)
     settings = CriterionSettings(weight_u=weight_u, L_u=([1.0, -1.0], [1.0, 0.0]))
     r = np.asarray(reference, dtype=float).ravel()
 
@@ -210,7 +213,7 @@ def tune_position_loop(model: ipmc_opt.IPMCModel, params: ipmc_opt.Parameters, r
         g = np.exp(z)
         return position_loop(model, params, r, dt, float(g[0]), float(g[1]), feedback, estimator,
                              current_noise=current_noise, laser_noise=laser_noise, u_max=u_max,
-                             rng=np.random.default_rng(seed))
+                             random_state=seed)
 
     def cost(z: np.ndarray) -> float:
         loop = run(z)
