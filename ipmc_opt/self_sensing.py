@@ -13,6 +13,11 @@ instead of integrating the model open loop: a leakage or capacitance error
 does not accumulate into a drift. What no current can correct is an error of
 the coupling alpha_0 or the bending stiffness E: those scale the estimate.
 
+`SelfSensingEstimator.estimate_nonlinear` keeps the gain but predicts with the
+nonlinear strip itself (a constant-gain extended filter), which removes the
+linear filter's floor: at +-1 V the faradaic current and the large-deflection
+geometry, which the linearisation at 0 V reads as a drive error.
+
 The state is augmented with a drive error w (a random walk: amplifier gain and
 offset, and model errors that look like a voltage), which enters the states
 through B_d and the current at once through D_I; a small process noise on
@@ -28,7 +33,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import scipy.linalg
 
-from .errors import InputError, as_real_array, check_integer, check_positive, check_range
+from .errors import InputError, NumericalError, as_real_array, check_integer, check_positive, check_range
 from .linear import LinearModel
 from .parameters import PARAM_NAMES, Parameters
 
@@ -141,6 +146,66 @@ class SelfSensingEstimator:
             x = self.update(x, V[k], I[k])
             out[k] = self.deflection(x, V[k])
             x = self.predict(x, V[k])
+        return out
+
+    def estimate_nonlinear(self, model, params: Parameters, voltage, current) -> np.ndarray:
+        """Deflection estimate [m] with the nonlinear strip as the prediction and this filter's gain.
+
+        A constant-gain extended filter: each sample the strip's own step
+        function (`IPMCModel.step_function`: faradaic branch, large deflection)
+        predicts the current and the deflection under the voltage plus the
+        estimated drive error; the innovation (measured minus predicted
+        current) corrects state and drive error through the steady-state gain
+        of the linear design, and the correction is carried to the next sample
+        by the linear model. The linear filter's floor, the faradaic current
+        and the geometry it reads as a drive error, is gone; the drive error
+        is still estimated. About 5x the cost of `estimate` (one step call per
+        sample).
+
+        Parameters
+        ----------
+        model : IPMCModel
+            The strip whose linearisation built this estimator (same segments).
+        params : Parameters
+            The parameters of that linearisation.
+        voltage, current : array_like
+            Samples at the estimator's ``dt`` (voltage held between samples).
+
+        Returns
+        -------
+        ndarray
+
+        Raises
+        ------
+        InputError
+            The estimator's state does not match the model's, or bad samples.
+        """
+        V = as_real_array("voltage", voltage).ravel()
+        I = as_real_array("current", current).ravel()
+        if V.shape != I.shape or not (np.all(np.isfinite(V)) and np.all(np.isfinite(I))):
+            raise InputError(f"voltage and current must be finite and of one length; got {V.shape} and {I.shape}")
+        ns = int(model.n_states)
+        if self.Ad.shape[0] != ns + 1:
+            raise InputError(f"the estimator has {self.Ad.shape[0] - 1} states and the model {ns}; "
+                             f"design it on model.linearize(params) of the same model")
+        step = model.step_function()
+        p, g = params.vector(), model.geometry.vector()
+        carry = model.initial_carry(params=params)
+        Kx, Kw = self.gain[:-1, 0], float(self.gain[-1, 0])
+        Ax, Bw = self.Ad[:ns, :ns], self.Ad[:ns, ns]
+        Cy, Dy = self.C_y[0, :ns], float(self.C_y[0, ns])
+        w = 0.0
+        out = np.empty_like(V)
+        for k in range(V.size):
+            nxt, y = step(carry, V[k] + w, p, g, self.dt)
+            nxt, y = np.asarray(nxt, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+            e = I[k] - y[0]  # the current at the start of the interval, under the voltage applied
+            dx, dw = Kx * e, Kw * e
+            out[k] = y[1] + Cy @ dx + Dy * dw
+            nxt[:ns] += Ax @ dx + Bw * dw  # the correction, carried one sample by the linear model
+            carry, w = nxt, w + dw
+        if not np.all(np.isfinite(out)):
+            raise NumericalError("the nonlinear self-sensing estimate is not finite; check the current's scale (A)")
         return out
 
     def update(self, x: np.ndarray, voltage: float, current: float) -> np.ndarray:

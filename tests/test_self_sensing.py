@@ -168,3 +168,40 @@ def test_no_drift_over_600_s_with_the_fitted_parameters(example_fit):
     (e,), _ = _drawn_study(model, truth, fit.params_, fit.free_names_, fit.covariance_, t, V, V, 1)
     assert e["rms"] < 0.004, e
     assert e["last"] < 1.1 * e["first"] + 1e-4, e
+
+
+@pytest.mark.slow
+def test_nonlinear_prediction_removes_the_linear_floor(example_fit):
+    """The same gain with the strip's own step as prediction, on 3 covariance draws of the example fit, 60 s.
+
+    Against the linear filter (its floor is the linearisation at 0 V) and the best estimate without
+    the current, the nonlinear strip with the drawn parameters driven open loop by the command.
+    """
+    fit, truth_params, model = example_fit
+    t, V = _drive(60.0, 1.0, seed=4)
+    draws = draw_parameters(fit.params_, fit.free_names_, fit.covariance_, 3, random_state=11)
+    noise = np.random.default_rng(2).normal(0.0, NOISE, t.size)
+    for V_strip, label in ((V, "drive as commanded"), (1.05 * V + 0.02, "amplifier 5 % high, 20 mV offset")):
+        truth = model.simulate(t, V_strip, truth_params)
+        nl, lin, open_nl = [], [], []
+        for p in draws:
+            est = SelfSensingEstimator.design(model.linearize(p, 0.0), DT, current_noise=NOISE)
+            nl.append(_rel_rms(est.estimate_nonlinear(model, p, V, truth.current + noise), truth.displacement))
+            lin.append(_rel_rms(est.estimate(V, truth.current + noise), truth.displacement))
+            open_nl.append(_rel_rms(model.simulate(t, V, p).displacement, truth.displacement))
+        assert max(nl) < 0.001 and np.median(nl) < 0.5 * np.median(lin), (label, nl, lin)
+        assert all(a < b for a, b in zip(nl, lin)), (label, nl, lin)
+        if V_strip is not V:
+            assert max(nl) < 0.1 * min(open_nl), (label, nl, open_nl)
+
+
+def test_nonlinear_estimate_checks_its_model(model):
+    est = SelfSensingEstimator.design(model.linearize(REF, 0.0), DT, current_noise=NOISE)
+    with pytest.raises(InputError, match="states"):
+        est.estimate_nonlinear(IPMCModel(n_segments=8), REF, np.zeros(3), np.zeros(3))
+    with pytest.raises(InputError, match="one length"):
+        est.estimate_nonlinear(model, REF, np.zeros(3), np.zeros(2))
+    t, V = _drive(2.0, 0.1)
+    truth = model.simulate(t, V, REF)
+    y = est.estimate_nonlinear(model, REF, V, truth.current)
+    assert _rel_rms(y, truth.displacement) < 1e-4  # noise-free, exact model: the filter adds nothing
