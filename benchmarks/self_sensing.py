@@ -15,7 +15,7 @@ one rule for the laser and for the self-sensing feedback
 (`tuning.self_sensing.tune_position_loop`) and the tuned loops are compared.
 
 Usage: ``python benchmarks/self_sensing.py [--draws 20] [--duration 160] [--long 800] [--no-loops]``
-(about 3 min on a loaded 2-core machine).
+(about 5 min on a loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -48,6 +48,13 @@ def _errors(model, params, t, V_cmd, truth, current, **design):
             estimation_error(est.predict_open_loop(V_cmd), truth.displacement))
 
 
+def _errors_nonlinear(model, params, t, V_cmd, truth, current):
+    """Nonlinear-prediction filter and the nonlinear model driven open loop (the best estimate without the current)."""
+    est = SelfSensingEstimator.design(model.linearize(params, 0.0), DT, current_noise=NOISE)
+    return (estimation_error(est.estimate_nonlinear(model, params, V_cmd, current), truth.displacement),
+            estimation_error(model.simulate(t, V_cmd, params).displacement, truth.displacement))
+
+
 def _record(model, truth_params, t, V_strip, seed=2):
     truth = model.simulate(t, V_strip, truth_params)
     return truth, truth.current + np.random.default_rng(seed).normal(0.0, NOISE, t.size)
@@ -63,6 +70,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=20, help="parameter sets drawn from the covariance (default 20)")
     ap.add_argument("--duration", type=float, default=160.0, help="record length of the error table [s]")
     ap.add_argument("--long", type=float, default=800.0, help="record length of the drift check [s]")
+    ap.add_argument("--nl-draws", type=int, default=8, help="draws for the nonlinear-prediction filter (default 8)")
     ap.add_argument("--no-loops", action="store_true", help="skip the tuned position loops")
     args = ap.parse_args()
     t0 = time.perf_counter()
@@ -91,6 +99,15 @@ def main() -> None:
         pairs = [_errors(model, p, t, V, rec[0], rec[1]) for p in sets]
         e, o = [x["rms"] for x, _ in pairs], [y["rms"] for _, y in pairs]
         print(f"  {label:<58} {_pct(e):>22} {_pct(o):>22}")
+    nl = draws[:args.nl_draws]
+    print(f"\n  nonlinear-prediction filter (estimate_nonlinear) against the nonlinear model driven open loop, "
+          f"{len(nl)} draws")
+    for label, sets, rec in (("generating parameters (exact)", [truth_p], plain),
+                             ("drawn from the fit's covariance", nl, plain),
+                             ("covariance draws, amplifier 5 % high + 20 mV offset", nl, amp)):
+        pairs = [_errors_nonlinear(model, p, t, V, rec[0], rec[1]) for p in sets]
+        e, o = [x["rms"] for x, _ in pairs], [y["rms"] for _, y in pairs]
+        print(f"  {label:<58} {_pct(e):>22} {_pct(o):>22}")
     for vn in (1e-6,):
         e0, o0 = _errors(model, fitted, t, V, *plain, voltage_noise=vn)
         e1, o1 = _errors(model, fitted, t, V, *amp, voltage_noise=vn)
@@ -105,6 +122,9 @@ def main() -> None:
         e, _ = _errors(model, p, tl, Vl, *long_rec)
         print(f"  {label:<14} first {100 * e['first']:.3f} %  last {100 * e['last']:.3f} %  "
               f"(last/first {e['last'] / e['first']:.3f})")
+    e, _ = _errors_nonlinear(model, fitted, tl, Vl, *long_rec)
+    print(f"  {'fitted values, nonlinear-prediction filter':<14} first {100 * e['first']:.3f} %  "
+          f"last {100 * e['last']:.3f} %  (last/first {e['last'] / e['first']:.3f})")
     if args.no_loops:
         return
 
