@@ -15,7 +15,7 @@ one rule for the laser and for the self-sensing feedback
 (`tuning.self_sensing.tune_position_loop`) and the tuned loops are compared.
 
 Usage: ``python benchmarks/self_sensing.py [--draws 20] [--duration 160] [--long 800] [--no-loops]``
-(about 5 min on a loaded 2-core machine).
+(192 s on the 2-core machine at load average 5).
 """
 
 from __future__ import annotations
