@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import time
 import types
 import warnings
 import weakref
@@ -24,12 +25,17 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 from ipmc_opt import InputError
 
-from .least_squares import _as_bounds, covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton
+from .least_squares import (LeastSquaresResult, _as_bounds, _norm, _cosine_optimality, _gauss_newton_polish, covariance_from_jacobian,
+                            levenberg_marquardt, solve_ipopt_gauss_newton)
 
 __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
+
+
+_EPS = float(np.finfo(float).eps)
 
 
 class CurveFitWarning(UserWarning):
@@ -340,6 +346,58 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
     return best if best is not None else last
 
 
+def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0: np.ndarray, max_iterations: int,
+                         xtol: float, gtol: float, rounding: float) -> LeastSquaresResult | None:
+    """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to machine precision.
+
+    ``lmder`` runs the whole damped iteration in compiled code, one residual and
+    one Jacobian call per step, so a small fit costs little more than its model
+    evaluations; its own tests stop on the cost (7-10 certified digits on the
+    NIST problems), and a few full Gauss-Newton steps
+    (`least_squares._gauss_newton_polish`) take the estimate to the accuracy the
+    exact Jacobian allows. None when MINPACK gives up or the polish does not
+    converge: the caller then runs our own Levenberg-Marquardt with its
+    restarts from `p0`, so nothing is lost but time.
+    """
+    t_start = time.perf_counter()
+    n = p0.size
+    # MINPACK asks for the Jacobian at points whose residual it already has: keep the
+    # last few evaluations (each returns both) instead of evaluating twice.
+    memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {p0.tobytes(): (r0, J0)}
+    count = [0]
+
+    def evaluate(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = b.tobytes()
+        hit = memo.get(key)
+        if hit is None:
+            hit = residual(b)
+            count[0] += 1
+            if len(memo) >= 4:
+                memo.pop(next(iter(memo)))
+            memo[key] = hit
+        return hit
+
+    with np.errstate(all="ignore"):
+        out = scipy.optimize.leastsq(lambda b: evaluate(b)[0], p0, Dfun=lambda b: evaluate(b)[1], full_output=True,
+                                     ftol=1e-15, xtol=1e-15, gtol=0.0, maxfev=max_iterations)
+        x, info, ier = out[0], out[2], out[4]
+        if ier not in (1, 2, 3, 4, 6, 7, 8):  # 5: maxfev reached (0: bad input, not expected here)
+            return None
+        r, J = evaluate(x)
+        if not (np.isfinite(r).all() and np.isfinite(J).all()):
+            return None
+        ok, x, r, J, steps, _, message = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding)
+    if not ok:
+        return None
+    zero = np.zeros(n, dtype=int)
+    return LeastSquaresResult(
+        x=x, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(info["njev"]) + steps,
+        n_evaluations=count[0] + 1, n_jacobians=count[0] + 1, status="converged",
+        message=f"MINPACK lmder with the exact Jacobian, then {steps} Gauss-Newton step(s); {message}",
+        success=True, seconds=time.perf_counter() - t_start, optimality=_cosine_optimality(J, r, zero == 0),
+        active_mask=zero, solver="lm")
+
+
 def _n_params_from_signature(f: Callable) -> int:
     try:
         sig = inspect.signature(f)
@@ -542,10 +600,21 @@ def curve_fit(
         # Run to machine precision: no cost test (it stops on rounding noise of the
         # cost); the exact Jacobian lets the end game go on the gradient until the
         # step or the gradient vanishes, which is what certified digits need.
+        tuned = bool(kwargs) or given
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, transform(J0))
+        res = None
+        wJ0 = transform(J0)
+        if not tuned and not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+            # Unbounded with the default options: MINPACK first (fast), unless it ends where a
+            # parameter stopped mattering -- then the restarts below decide.
+            res = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
+                                       _EPS * _norm(transform(y)) / math.sqrt(n_points))
+            if res is not None and _degenerate(res, wJ0):
+                res = None
+        if res is None:
+            res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, wJ0)
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")

@@ -54,6 +54,10 @@ _EPS = np.finfo(float).eps
 #: Relative cost changes below this count as rounding noise of the residuals (which
 #: carry the rounding of the data, |y| eps, against a much smaller |r|).
 _END_GAME_RTOL = 1e-10
+#: Gauss-Newton polish: converged when the step is within this factor of the step the
+#: rounding of the residuals gives, or stopped shrinking within `_NOISE_STALL` of it (on
+#: the NIST problems the certified 11 digits are reached below about 1e3 times).
+_NOISE_STEPS, _NOISE_STALL = 10.0, 100.0
 
 
 @dataclass
@@ -487,6 +491,87 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iter, ftol, xtol, gtol, c
         if callback is not None and callback(iteration, x.copy(), cost):
             return done("stopped", "stopped by the callback", iteration, active)
     return done("max_iterations", f"reached max_iter={max_iter} before the convergence tests passed", int(max_iter), active)
+
+
+def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
+                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, int, int, str]:
+    """Gauss-Newton steps from a point near an unconstrained minimum, to machine precision.
+
+    For a start that another solver (MINPACK) has brought within a few digits of
+    the optimum, full Gauss-Newton steps -- scaled minimum-norm least-squares
+    steps through the SVD, never the normal equations -- double the digits per
+    step on small-residual problems. A trial that does not reduce the cost is
+    shortened tenfold; in the end game (cost changes at rounding level) a step
+    is taken when it reduces the scaled gradient, as in `levenberg_marquardt`.
+    The tests are those of `levenberg_marquardt`: the residual orthogonal to the
+    Jacobian columns within `gtol`, or the scaled step below
+    ``xtol * (xtol + ||D x||)``.
+
+    Returns ``(converged, x, r, J, steps, evaluations, message)``; not converged
+    (the step kept failing away from the end game, a non-finite value, or
+    `max_steps` used up) means the caller should run the damped method from `x`.
+    """
+    m, n = J.shape
+    cost = 0.5 * float(r @ r)
+    nfev = 0
+    last_dnorm = math.inf
+    for step_no in range(max_steps + 1):
+        if cost == 0.0:
+            return True, x, r, J, step_no, nfev, "the residual is exactly zero"
+        g = J.T @ r
+        colnorm = _colnorms(J)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cosines = np.where(colnorm > 0, np.abs(g) / (colnorm * math.sqrt(2.0 * cost)), 0.0)
+        if float(cosines.max()) <= gtol:
+            return True, x, r, J, step_no, nfev, f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}"
+        if step_no == max_steps:
+            break
+        D = np.where(colnorm > 0, colnorm, 1.0)
+        U, s, VT, info = _gesdd(J / D, full_matrices=0)
+        if info != 0 or not s.size or not s[0] > 0:
+            break
+        # Minimum-norm step on the numerically independent directions (as lstsq's rcond).
+        keep = s > _EPS * max(m, n) * s[0]
+        utr = U.T @ r
+        q = -(VT[keep].T @ (utr[keep] / s[keep]))
+        p = q / D
+        dnorm, xnorm = _norm(D * p), _norm(D * x)
+        if dnorm <= xtol * (xtol + xnorm):
+            return True, x, r, J, step_no, nfev, f"step test: scaled step below xtol={xtol:g} relative to the scaled solution"
+        Jp = J @ p
+        end_game = -float(r @ Jp) - 0.5 * float(Jp @ Jp) <= _END_GAME_RTOL * cost
+        if end_game:
+            # Size of the step the rounding of the residuals alone would give: each residual
+            # is known to about `rounding` + eps |r_i|, and that error reaches the step
+            # amplified by the inverse singular values of the scaled Jacobian.
+            noise = (rounding + _EPS * math.sqrt(2.0 * cost / m)) * _norm(1.0 / s[keep])
+            if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
+                # The damped method would shorten this step until the step test holds and end at
+                # this x as well; Gauss-Newton steps of rounding size only move x within its noise.
+                return True, x, r, J, step_no, nfev, ("end game: the Gauss-Newton step is down to the rounding of the "
+                                                      "residuals")
+        t = 1.0
+        for _ in range(6):
+            x_new = x + t * p
+            r_new, J_new = fun(x_new)
+            nfev += 1
+            if not (np.isfinite(r_new).all() and np.isfinite(J_new).all()):
+                return False, x, r, J, step_no, nfev, "a non-finite residual or Jacobian at a Gauss-Newton step"
+            pred = t * (-float(r @ Jp) - 0.5 * t * float(Jp @ Jp))
+            cost_new = 0.5 * float(r_new @ r_new)
+            actred = cost - cost_new
+            if end_game and abs(actred) <= _END_GAME_RTOL * cost:
+                break  # cost changes at rounding level: comparing them says nothing
+            if pred > 0 and actred > 1e-4 * pred:
+                break
+            t *= 0.1
+            if _norm(D * p) * t <= xtol * (xtol + xnorm):
+                return True, x, r, J, step_no, nfev, f"step test: scaled step below xtol={xtol:g} relative to the scaled solution"
+        else:
+            return False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost"
+        last_dnorm = t * dnorm
+        x, r, J, cost = x_new, r_new, J_new, cost_new
+    return False, x, r, J, max_steps, nfev, f"no convergence in {max_steps} Gauss-Newton steps"
 
 
 def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
