@@ -29,7 +29,7 @@ import scipy.optimize
 
 from ipmc_opt import InputError
 
-from .least_squares import (LeastSquaresResult, _as_bounds, _norm, _cosine_optimality, _gauss_newton_polish, covariance_from_jacobian,
+from .least_squares import (LeastSquaresResult, _as_bounds, _covariance_from_scaled_svd, _gauss_newton_polish, _norm, covariance_from_jacobian,
                             levenberg_marquardt, solve_ipopt_gauss_newton)
 
 __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
@@ -347,33 +347,32 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
 
 
 def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0: np.ndarray, max_iterations: int,
-                         xtol: float, gtol: float, rounding: float) -> LeastSquaresResult | None:
-    """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to machine precision.
+                         xtol: float, gtol: float, rounding: float) -> tuple[LeastSquaresResult, tuple | None] | None:
+    """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to the rounding level.
 
     ``lmder`` runs the whole damped iteration in compiled code, one residual and
     one Jacobian call per step, so a small fit costs little more than its model
     evaluations; its own tests stop on the cost (7-10 certified digits on the
     NIST problems), and a few full Gauss-Newton steps
     (`least_squares._gauss_newton_polish`) take the estimate to the accuracy the
-    exact Jacobian allows. None when MINPACK gives up or the polish does not
-    converge: the caller then runs our own Levenberg-Marquardt with its
-    restarts from `p0`, so nothing is lost but time.
+    exact Jacobian allows. Returns the result and the SVD of the scaled
+    Jacobian at the solution (for the covariance; None when not computed), or
+    None when MINPACK gives up or the polish does not converge: the caller then
+    runs our own Levenberg-Marquardt with its restarts from `p0`, so nothing is
+    lost but time.
     """
     t_start = time.perf_counter()
-    n = p0.size
     # MINPACK asks for the Jacobian at points whose residual it already has: keep the
     # last few evaluations (each returns both) instead of evaluating twice.
     memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {p0.tobytes(): (r0, J0)}
-    count = [0]
 
     def evaluate(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = b.tobytes()
         hit = memo.get(key)
         if hit is None:
             hit = residual(b)
-            count[0] += 1
             if len(memo) >= 4:
-                memo.pop(next(iter(memo)))
+                del memo[next(iter(memo))]
             memo[key] = hit
         return hit
 
@@ -386,16 +385,17 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
         r, J = evaluate(x)
         if not (np.isfinite(r).all() and np.isfinite(J).all()):
             return None
-        ok, x, r, J, steps, _, message = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding)
-    if not ok:
+    pol = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding)
+    if not pol.converged:
         return None
+    n = p0.size
     zero = np.zeros(n, dtype=int)
+    n_eval = int(info["nfev"]) + pol.evaluations + 1
     return LeastSquaresResult(
-        x=x, cost=0.5 * float(r @ r), residual=r, jacobian=J, iterations=int(info["njev"]) + steps,
-        n_evaluations=count[0] + 1, n_jacobians=count[0] + 1, status="converged",
-        message=f"MINPACK lmder with the exact Jacobian, then {steps} Gauss-Newton step(s); {message}",
-        success=True, seconds=time.perf_counter() - t_start, optimality=_cosine_optimality(J, r, zero == 0),
-        active_mask=zero, solver="lm")
+        x=pol.x, cost=0.5 * float(pol.r @ pol.r), residual=pol.r, jacobian=pol.J, iterations=int(info["njev"]) + pol.steps,
+        n_evaluations=n_eval, n_jacobians=n_eval, status="converged",
+        message=f"MINPACK lmder with the exact Jacobian, then {pol.steps} Gauss-Newton step(s); {pol.message}",
+        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), pol.svd
 
 
 def _n_params_from_signature(f: Callable) -> int:
@@ -494,7 +494,7 @@ def curve_fit(
                              "(fit real and imaginary parts as two real channels, e.g. stacked)")
     ydata = np.asarray(ydata, dtype=float)
     x = np.asarray(xdata, dtype=float)
-    if check_finite and (not np.all(np.isfinite(ydata)) or not np.all(np.isfinite(x))):
+    if check_finite and not (np.isfinite(ydata).all() and np.isfinite(x).all()):
         raise InputError("xdata or ydata contains non-finite values (NaN or inf); remove them or pass check_finite=False")
     y = ydata.ravel()
     n_points = y.size
@@ -538,9 +538,10 @@ def curve_fit(
     fun_model = traced.fun
 
     lo, hi = _as_bounds(bounds, n)
-    if not np.all(np.isfinite(p0)):
+    if not np.isfinite(p0).all():
         raise InputError(f"p0 = {list(p0)} contains non-finite values; give a finite start")
-    outside = np.flatnonzero((p0 < lo) | (p0 > hi))
+    unbounded = not (np.isfinite(lo).any() or np.isfinite(hi).any())
+    outside = np.zeros(0, dtype=int) if unbounded else np.flatnonzero((p0 < lo) | (p0 > hi))
     if outside.size:
         # As scipy: a start outside the box is refused, not silently clipped.
         k = int(outside[0])
@@ -552,8 +553,8 @@ def curve_fit(
             traced.evaluator(np.ascontiguousarray(x2), p0, y0, J0)
     else:
         y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
-    bad = np.flatnonzero(~np.isfinite(y0.ravel()))
-    if bad.size or not np.all(np.isfinite(J0)):
+    if not (np.isfinite(y0).all() and np.isfinite(J0).all()):
+        bad = np.flatnonzero(~np.isfinite(y0.ravel()))
         k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])
         raise InputError(f"f(xdata, *p0) or its derivative is not finite at data point {k} (p0 = {list(p0)}); choose a p0 where the "
                          "model is defined, and write f with casadi operations (float() or math.* of a symbol gives NaN or fails)")
@@ -563,6 +564,7 @@ def curve_fit(
         raise InputError(f"give the iteration cap once: {', '.join(given)} are the same option (max_iter)")
     default_cap = 200 * (n + 1) if method != "ipopt" else 500
     max_iterations = int(kwargs.pop(given[0])) if given else default_cap
+    svd = None
     if method == "ipopt":
         kind = "none" if sigma is None else ("vector" if np.ndim(sigma) == 1 else "matrix")
         resid = _ipopt_residual(f, fun_model, n, x2.shape, kind)
@@ -606,19 +608,22 @@ def curve_fit(
         kwargs.setdefault("gtol", 1e-15)
         res = None
         wJ0 = transform(J0)
-        if not tuned and not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        if not tuned and unbounded:
             # Unbounded with the default options: MINPACK first (fast), unless it ends where a
             # parameter stopped mattering -- then the restarts below decide.
-            res = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
-                                       _EPS * _norm(transform(y)) / math.sqrt(n_points))
-            if res is not None and _degenerate(res, wJ0):
-                res = None
+            fast = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
+                                        _EPS * _norm(transform(y)) / math.sqrt(n_points))
+            if fast is not None and not _degenerate(fast[0], wJ0):
+                res, svd = fast
         if res is None:
             res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, wJ0)
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")
-    pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)
+    if svd is not None:  # the factorisation of the last Gauss-Newton step, at the solution
+        pcov = _covariance_from_scaled_svd(*svd, res.cost, n_points, absolute_sigma=absolute_sigma)
+    else:
+        pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)
     if not np.all(np.isfinite(pcov)):
         warnings.warn("Covariance of the parameters could not be estimated", CurveFitWarning, stacklevel=2)
     popt = res.x

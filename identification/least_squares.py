@@ -493,85 +493,156 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iter, ftol, xtol, gtol, c
     return done("max_iterations", f"reached max_iter={max_iter} before the convergence tests passed", int(max_iter), active)
 
 
+@dataclass
+class _Polished:
+    """Outcome of `_gauss_newton_polish`: the last point, its residual and Jacobian, and how it ended."""
+
+    converged: bool
+    x: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    steps: int
+    evaluations: int
+    message: str
+    #: Largest cosine between the residual and a Jacobian column at `x`.
+    optimality: float
+    #: ``(s, VT, D)``: SVD of the column-scaled Jacobian ``J / D`` at `x`, when the last iteration computed it.
+    svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
 def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
-                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, int, int, str]:
-    """Gauss-Newton steps from a point near an unconstrained minimum, to machine precision.
+                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0) -> _Polished:
+    """Gauss-Newton steps from a point near an unconstrained minimum, to the rounding level.
 
     For a start that another solver (MINPACK) has brought within a few digits of
-    the optimum, full Gauss-Newton steps -- scaled minimum-norm least-squares
-    steps through the SVD, never the normal equations -- double the digits per
-    step on small-residual problems. A trial that does not reduce the cost is
-    shortened tenfold; in the end game (cost changes at rounding level) a step
-    is taken when it reduces the scaled gradient, as in `levenberg_marquardt`.
-    The tests are those of `levenberg_marquardt`: the residual orthogonal to the
-    Jacobian columns within `gtol`, or the scaled step below
-    ``xtol * (xtol + ||D x||)``.
+    the optimum, full Gauss-Newton steps -- the scaled minimum-norm
+    least-squares step through the SVD, never the normal equations -- gain
+    digits quickly: quadratically on small-residual problems, linearly on
+    large-residual ones. A trial that increases the cost is shortened
+    tenfold; once the model promises only rounding-level reductions
+    (relative 1e-10) costs are no longer compared. The stopping tests are
+    those of `levenberg_marquardt` (the residual orthogonal to the Jacobian
+    columns within `gtol`, the scaled step below ``xtol * (xtol + ||D x||)``),
+    plus the rounding level: the step within 10 times the step that the
+    rounding of the residuals alone produces (each residual known to
+    `rounding` + eps |r_i|, amplified by the inverse singular values), or
+    within 100 times and no longer shrinking.
 
-    Returns ``(converged, x, r, J, steps, evaluations, message)``; not converged
-    (the step kept failing away from the end game, a non-finite value, or
-    `max_steps` used up) means the caller should run the damped method from `x`.
+    Not converged (a trial kept increasing the cost, a non-finite value,
+    `max_steps` used up) tells the caller to run the damped method instead.
     """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        return _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding)
+
+
+def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding) -> _Polished:
     m, n = J.shape
     cost = 0.5 * float(r @ r)
     nfev = 0
     last_dnorm = math.inf
+    thresh = _EPS * max(m, n)
     for step_no in range(max_steps + 1):
         if cost == 0.0:
-            return True, x, r, J, step_no, nfev, "the residual is exactly zero"
+            return _Polished(True, x, r, J, step_no, nfev, "the residual is exactly zero", 0.0)
         g = J.T @ r
-        colnorm = _colnorms(J)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cosines = np.where(colnorm > 0, np.abs(g) / (colnorm * math.sqrt(2.0 * cost)), 0.0)
-        if float(cosines.max()) <= gtol:
-            return True, x, r, J, step_no, nfev, f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}"
+        colnorm = np.sqrt(np.einsum("ij,ij->j", J, J))
+        D = np.where(colnorm > 0, colnorm, 1.0)  # a zero column has g = 0 there: cosine 0
+        rnorm = math.sqrt(2.0 * cost)
+        cos_max = float(np.max(np.abs(g) / D)) / rnorm
+        if cos_max <= gtol:
+            return _Polished(True, x, r, J, step_no, nfev,
+                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max)
         if step_no == max_steps:
             break
-        D = np.where(colnorm > 0, colnorm, 1.0)
         U, s, VT, info = _gesdd(J / D, full_matrices=0)
-        if info != 0 or not s.size or not s[0] > 0:
+        if info != 0 or not s[0] > 0:
             break
-        # Minimum-norm step on the numerically independent directions (as lstsq's rcond).
-        keep = s > _EPS * max(m, n) * s[0]
+        svd = (s, VT, D)
         utr = U.T @ r
-        q = -(VT[keep].T @ (utr[keep] / s[keep]))
-        p = q / D
-        dnorm, xnorm = _norm(D * p), _norm(D * x)
+        if s[-1] > thresh * s[0]:
+            q = VT.T @ (utr / s)
+            inv_s = 1.0 / s
+        else:  # minimum-norm step on the numerically independent directions (lstsq's rcond)
+            keep = s > thresh * s[0]
+            q = VT[keep].T @ (utr[keep] / s[keep])
+            inv_s = 1.0 / s[keep]
+        # q is the negative scaled step: p = -q / D.
+        dnorm, xnorm = _norm(q), _norm(D * x)
         if dnorm <= xtol * (xtol + xnorm):
-            return True, x, r, J, step_no, nfev, f"step test: scaled step below xtol={xtol:g} relative to the scaled solution"
+            return _Polished(True, x, r, J, step_no, nfev,
+                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
+        p = -q / D
         Jp = J @ p
-        end_game = -float(r @ Jp) - 0.5 * float(Jp @ Jp) <= _END_GAME_RTOL * cost
+        rJp, JpJp = float(r @ Jp), float(Jp @ Jp)
+        end_game = -rJp - 0.5 * JpJp <= _END_GAME_RTOL * cost
         if end_game:
-            # Size of the step the rounding of the residuals alone would give: each residual
-            # is known to about `rounding` + eps |r_i|, and that error reaches the step
-            # amplified by the inverse singular values of the scaled Jacobian.
-            noise = (rounding + _EPS * math.sqrt(2.0 * cost / m)) * _norm(1.0 / s[keep])
+            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(inv_s)
             if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
                 # The damped method would shorten this step until the step test holds and end at
-                # this x as well; Gauss-Newton steps of rounding size only move x within its noise.
-                return True, x, r, J, step_no, nfev, ("end game: the Gauss-Newton step is down to the rounding of the "
-                                                      "residuals")
+                # this x as well: steps of rounding size only move x within its noise.
+                return _Polished(True, x, r, J, step_no, nfev,
+                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd)
         t = 1.0
         for _ in range(6):
             x_new = x + t * p
             r_new, J_new = fun(x_new)
             nfev += 1
-            if not (np.isfinite(r_new).all() and np.isfinite(J_new).all()):
-                return False, x, r, J, step_no, nfev, "a non-finite residual or Jacobian at a Gauss-Newton step"
-            pred = t * (-float(r @ Jp) - 0.5 * t * float(Jp @ Jp))
             cost_new = 0.5 * float(r_new @ r_new)
+            # One sum tells whether any entry of J is inf or NaN (an overflowing sum of finite entries
+            # counts as non-finite as well, which only sends the caller to the damped method).
+            if not (math.isfinite(cost_new) and math.isfinite(float(J_new.sum()))):
+                return _Polished(False, x, r, J, step_no, nfev, "a non-finite residual or Jacobian at a Gauss-Newton step", cos_max)
             actred = cost - cost_new
             if end_game and abs(actred) <= _END_GAME_RTOL * cost:
                 break  # cost changes at rounding level: comparing them says nothing
+            pred = t * (-rJp - 0.5 * t * JpJp)
             if pred > 0 and actred > 1e-4 * pred:
                 break
             t *= 0.1
-            if _norm(D * p) * t <= xtol * (xtol + xnorm):
-                return True, x, r, J, step_no, nfev, f"step test: scaled step below xtol={xtol:g} relative to the scaled solution"
+            if t * dnorm <= xtol * (xtol + xnorm):
+                return _Polished(True, x, r, J, step_no, nfev,
+                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
         else:
-            return False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost"
+            return _Polished(False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost", cos_max)
         last_dnorm = t * dnorm
         x, r, J, cost = x_new, r_new, J_new, cost_new
-    return False, x, r, J, max_steps, nfev, f"no convergence in {max_steps} Gauss-Newton steps"
+    return _Polished(False, x, r, J, max_steps, nfev, f"no convergence in {max_steps} Gauss-Newton steps", float("nan"))
+
+
+def _covariance_from_scaled_svd(s: np.ndarray, VT: np.ndarray, D: np.ndarray, cost: float, n_data: int,
+                               absolute_sigma: bool = False) -> np.ndarray:
+    """`covariance_from_jacobian` from the SVD ``J / D = U diag(s) VT`` of the column-scaled Jacobian.
+
+    ``(J^T J)^-1 = D^-1 V diag(s^-2) V^T D^-1``; a singular value below
+    ``eps * max(m, n) * s_max`` of the scaled matrix (the rank test of the
+    step) gives ``inf`` everywhere, as `covariance_from_jacobian`.
+
+    Parameters
+    ----------
+    s, VT : ndarray
+        Singular values (descending) and right singular vectors (rows) of ``J / D``.
+    D : ndarray, shape (n,)
+        Column scaling.
+    cost : float
+        ``0.5 * ||r||^2`` at the optimum.
+    n_data : int
+        Number of residuals m.
+    absolute_sigma : bool, optional
+        True when the residual is already weighted by the true noise sigma.
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        Covariance, or ``inf`` everywhere when it cannot be estimated.
+    """
+    n = D.size
+    if s.size < n or not s[0] > 0 or s[-1] <= _EPS * max(n_data, n) * s[0] or (not absolute_sigma and n_data <= n):
+        return np.full((n, n), np.inf)
+    W = VT.T / (s * D[:, None])  # D^-1 V diag(1/s)
+    pcov = W @ W.T
+    if not absolute_sigma:
+        pcov *= 2.0 * float(cost) / (n_data - n)
+    return pcov
 
 
 def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
