@@ -19,7 +19,7 @@ import time
 import types
 import warnings
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import casadi as ca
@@ -36,6 +36,11 @@ __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
 
 
 _EPS = float(np.finfo(float).eps)
+
+try:  # the extension behind scipy.optimize.leastsq (see _lmder)
+    from scipy.optimize._minpack import _lmder as _MINPACK_LMDER
+except ImportError:  # pragma: no cover - depends on the scipy version
+    _MINPACK_LMDER = None
 
 
 class CurveFitWarning(UserWarning):
@@ -128,6 +133,17 @@ class _Traced:
 
     fun: ca.Function
     evaluator: Callable | None
+    #: The one-point Function ``(x, p) -> (y, dy/dp)`` (point-wise models only).
+    point: ca.Function | None = None
+    #: Built on first use: ``"curvature"`` -> `_curvature_evaluator` (or None).
+    lazy: dict = field(default_factory=dict, compare=False)
+
+    def curvature(self) -> Callable | None:
+        """Numpy replay of the second derivatives of the model (built once, on first use)."""
+        if "curvature" not in self.lazy:
+            self.lazy["curvature"] = (_curvature_evaluator(self.point) if self.point is not None and self.evaluator is not None
+                                      else None)
+        return self.lazy["curvature"]
 
 
 #: Structure key -> _Traced, bounded (oldest dropped first).
@@ -206,7 +222,7 @@ def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
 
 def _build_traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
     fun, point = _trace(f, n_params, n_dims, n_points)
-    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None)
+    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None, point)
 
 
 # ---------------------------------------------------------------- numpy evaluator
@@ -248,11 +264,22 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
     graph uses an operation without a numpy counterpart (then the CasADi
     Function is used).
     """
-    lines = ["def _ev(X, p, y_out, J_out):"]
+    rows, cols = point.sparsity_out(1).get_triplet()
+    jac_col = dict(enumerate(cols))
+    return _numpy_replay(point, n_dims, n_params, "y_out, J_out",
+                         lambda out, nz: "y_out[:]" if out == 0 else f"J_out[:, {jac_col[nz]}]")
+
+
+def _numpy_replay(point: ca.Function, n_dims: int, n_params: int, out_args: str, target: Callable[[int, int], str]) -> Callable | None:
+    """Compile the instructions of a one-point SX Function ``(x, p) -> ...`` into numpy code.
+
+    ``target(output, nonzero)`` names the array slot an output entry is written
+    to; the function returned is ``ev(X, p, <out_args>)``. None when an
+    operation has no numpy counterpart.
+    """
+    lines = [f"def _ev(X, p, {out_args}):"]
     lines += [f"    x{k} = X[{k}]" for k in range(n_dims)]
     lines += [f"    p{k} = p[{k}]" for k in range(n_params)]
-    rows, cols = point.sparsity_out(1).get_triplet()
-    jac_col = {nz: (r, c) for nz, (r, c) in enumerate(zip(rows, cols))}
     ids_input, ids_output, ids_const = ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST
     for k in range(point.n_instructions()):
         op = point.instruction_id(k)
@@ -260,10 +287,7 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
         if op == ids_input:
             lines.append(f"    w{outs[0]} = {'x' if ins[0] == 0 else 'p'}{ins[1]}")
         elif op == ids_output:
-            if outs[0] == 0:
-                lines.append(f"    y_out[:] = w{ins[0]}")
-            else:
-                lines.append(f"    J_out[:, {jac_col[outs[1]][1]}] = w{ins[0]}")
+            lines.append(f"    {target(outs[0], outs[1])} = w{ins[0]}")
         elif op == ids_const:
             v = point.instruction_constant(k)
             lines.append(f"    w{outs[0]} = _np.float64({float(v)!r})" if math.isfinite(v) else f"    w{outs[0]} = _np.float64('{v}')")
@@ -274,6 +298,33 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
     namespace: dict[str, Any] = {"_np": np}
     exec(compile("\n".join(lines), f"<curve_fit model {point.name()}>", "exec"), namespace)  # noqa: S102 - generated from the traced graph
     return namespace["_ev"]
+
+
+def _curvature_evaluator(point: ca.Function) -> Callable | None:
+    """``curv(X, p, u) -> sum_i u_i d2y_i/dp2`` (n x n) of a point-wise model, by numpy replay.
+
+    The second derivatives (the lower triangle of the one-point Hessian) are
+    traced from the point graph and replayed on the data vectors like the
+    model itself; the weighted sum over the points is one matrix-vector
+    product. None when the replay is not possible.
+    """
+    n_dims, n = point.size1_in(0), point.size1_in(1)
+    xs, ps = ca.SX.sym("x", n_dims), ca.SX.sym("p", n)
+    H = ca.densify(ca.hessian(point(xs, ps)[0], ps)[0])
+    rows, cols = np.tril_indices(n)
+    hess = ca.Function("curve_hess_point", [xs, ps], [ca.vertcat(*[H[int(i), int(j)] for i, j in zip(rows, cols)])])
+    ev = _numpy_replay(hess, n_dims, n, "h_out", lambda out, nz: f"h_out[{nz}]")
+    if ev is None:
+        return None
+
+    def curv(X: np.ndarray, p: np.ndarray, u: np.ndarray) -> np.ndarray:
+        h = np.zeros((rows.size, X.shape[1]))
+        ev(X, p, h)
+        B = np.empty((n, n))
+        B[rows, cols] = B[cols, rows] = h @ u
+        return B
+
+    return curv
 
 
 def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[int, int], kind: str) -> ca.Function:
@@ -346,8 +397,27 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
     return best if best is not None else last
 
 
+def _lmder(fun: Callable, jac: Callable, x0: np.ndarray, maxfev: int) -> tuple[np.ndarray, dict, int]:
+    """MINPACK ``lmder`` with tight tolerances: ``(x, infodict, info)`` as `scipy.optimize.leastsq` gives them.
+
+    The extension scipy's `leastsq` wraps is called directly when it is there:
+    `leastsq` itself adds two checking evaluations, a covariance and nine
+    formatted messages per call, a fifth of a small fit. Its public form is the
+    fallback when a scipy version moves or renames the extension.
+    """
+    if _MINPACK_LMDER is not None:
+        try:
+            # A copy: the extension works in the array it is given (leastsq copies as well).
+            return _MINPACK_LMDER(fun, jac, np.array(x0, dtype=float), (), 1, 0, 1e-15, 1e-15, 0.0, int(maxfev), 100.0, None)
+        except TypeError:  # another signature in this scipy: the public wrapper from now on
+            globals()["_MINPACK_LMDER"] = None
+    out = scipy.optimize.leastsq(fun, x0, Dfun=jac, full_output=True, ftol=1e-15, xtol=1e-15, gtol=0.0, maxfev=int(maxfev))
+    return out[0], out[2], out[4]
+
+
 def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0: np.ndarray, max_iterations: int,
-                         xtol: float, gtol: float, rounding: float) -> tuple[LeastSquaresResult, tuple | None] | None:
+                         xtol: float, gtol: float, rounding: float,
+                         curvature: Callable | None = None) -> tuple[LeastSquaresResult, tuple | None] | None:
     """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to the rounding level.
 
     ``lmder`` runs the whole damped iteration in compiled code, one residual and
@@ -377,15 +447,13 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
         return hit
 
     with np.errstate(all="ignore"):
-        out = scipy.optimize.leastsq(lambda b: evaluate(b)[0], p0, Dfun=lambda b: evaluate(b)[1], full_output=True,
-                                     ftol=1e-15, xtol=1e-15, gtol=0.0, maxfev=max_iterations)
-        x, info, ier = out[0], out[2], out[4]
+        x, info, ier = _lmder(lambda b: evaluate(b)[0], lambda b: evaluate(b)[1], p0, max_iterations)
         if ier not in (1, 2, 3, 4, 6, 7, 8):  # 5: maxfev reached (0: bad input, not expected here)
             return None
         r, J = evaluate(x)
         if not (np.isfinite(r).all() and np.isfinite(J).all()):
             return None
-    pol = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding)
+    pol = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding, curvature=curvature)
     if not pol.converged:
         return None
     n = p0.size
@@ -518,6 +586,8 @@ def curve_fit(
     # Weighting: residual w(f - y) with w = 1/sigma or the inverse Cholesky factor.
     if sigma is None:
         transform: Callable[[np.ndarray], np.ndarray] = lambda v: v  # noqa: E731
+        # The transpose of the weighting, for the second-order term sum_i r_i d2r_i.
+        transform_t: Callable[[np.ndarray], np.ndarray] = transform
     else:
         s = np.asarray(sigma, dtype=float)
         if s.shape == (n_points,):
@@ -525,12 +595,14 @@ def curve_fit(
                 raise InputError("sigma must be finite and > 0 for every data point")
             w = 1.0 / s
             transform = lambda v: (v.T * w).T if v.ndim == 2 else v * w  # noqa: E731
+            transform_t = lambda v: v * w  # noqa: E731
         elif s.shape == (n_points, n_points):
             try:
                 L = np.linalg.cholesky(s)
             except np.linalg.LinAlgError:
                 raise InputError("sigma (a covariance matrix) is not positive definite") from None
             transform = lambda v: scipy.linalg.solve_triangular(L, v, lower=True, check_finite=False)  # noqa: E731
+            transform_t = lambda v: scipy.linalg.solve_triangular(L, v, lower=True, trans="T", check_finite=False)  # noqa: E731
         else:
             raise InputError(f"sigma has shape {s.shape}; it must be ({n_points},) or ({n_points}, {n_points})")
 
@@ -611,8 +683,14 @@ def curve_fit(
         if not tuned and unbounded:
             # Unbounded with the default options: MINPACK first (fast), unless it ends where a
             # parameter stopped mattering -- then the restarts below decide.
+            curvature = None
+            if ev is not None:
+                def curvature(pv: np.ndarray, r: np.ndarray) -> np.ndarray:
+                    # sum_i r_i d2r_i/dp2 = sum_i u_i d2f_i/dp2 with u = W^T r; traced on first use only.
+                    curv = traced.curvature()
+                    return curv(xc, pv, transform_t(r)) if curv is not None else np.full((n, n), np.nan)
             fast = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
-                                        _EPS * _norm(transform(y)) / math.sqrt(n_points))
+                                        _EPS * _norm(transform(y)) / math.sqrt(n_points), curvature)
             if fast is not None and not _degenerate(fast[0], wJ0):
                 res, svd = fast
         if res is None:

@@ -35,6 +35,8 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 from scipy.linalg.lapack import dgesdd as _gesdd
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from ipmc_opt.api import renamed_keywords
 from ipmc_opt import InputError
@@ -511,15 +513,21 @@ class _Polished:
 
 
 def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
-                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0) -> _Polished:
-    """Gauss-Newton steps from a point near an unconstrained minimum, to the rounding level.
+                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0,
+                         curvature: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> _Polished:
+    """Gauss-Newton (or Newton) steps from a point near an unconstrained minimum, to the rounding level.
 
     For a start that another solver (MINPACK) has brought within a few digits of
     the optimum, full Gauss-Newton steps -- the scaled minimum-norm
     least-squares step through the SVD, never the normal equations -- gain
-    digits quickly: quadratically on small-residual problems, linearly on
-    large-residual ones. A trial that increases the cost is shortened
-    tenfold; once the model promises only rounding-level reductions
+    digits quickly on small-residual problems. On large-residual ones they
+    converge only linearly; when a step is not a hundred times shorter than the one
+    before and `curvature` is given (``curvature(x, r) -> sum_i r_i d2r_i/dx2``,
+    n x n), the steps are full Newton steps instead, solved in the singular
+    basis of the scaled Jacobian as ``(I + S^-1 V^T D^-1 B D^-1 V S^-1) y = U^T r``
+    so the condition number is not squared (Gauss-Newton again where that
+    matrix is not positive definite). A trial that increases the cost is
+    shortened tenfold; once the model promises only rounding-level reductions
     (relative 1e-10) costs are no longer compared. The stopping tests are
     those of `levenberg_marquardt` (the residual orthogonal to the Jacobian
     columns within `gtol`, the scaled step below ``xtol * (xtol + ||D x||)``),
@@ -532,15 +540,28 @@ def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     `max_steps` used up) tells the caller to run the damped method instead.
     """
     with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
-        return _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding)
+        return _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature)
 
 
-def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding) -> _Polished:
+def _newton_direction(B: np.ndarray, s: np.ndarray, VT: np.ndarray, D: np.ndarray, utr: np.ndarray) -> np.ndarray | None:
+    """``q = V S^-1 (I + K)^-1 U^T r`` with ``K = S^-1 V^T D^-1 B D^-1 V S^-1``; None unless ``I + K`` is positive definite."""
+    W = VT / D  # rows v_k^T D^-1
+    K = (W @ B @ W.T) / np.outer(s, s)
+    K[np.diag_indices_from(K)] += 1.0
+    c, info = _potrf(K, lower=1, clean=0)
+    if info != 0:
+        return None
+    y, info = _potrs(c, utr, lower=1)
+    return VT.T @ (y / s) if info == 0 else None
+
+
+def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _Polished:
     m, n = J.shape
     cost = 0.5 * float(r @ r)
     nfev = 0
     last_dnorm = math.inf
     thresh = _EPS * max(m, n)
+    newton = False
     for step_no in range(max_steps + 1):
         if cost == 0.0:
             return _Polished(True, x, r, J, step_no, nfev, "the residual is exactly zero", 0.0)
@@ -559,24 +580,31 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding) -> _Polished:
             break
         svd = (s, VT, D)
         utr = U.T @ r
-        if s[-1] > thresh * s[0]:
-            q = VT.T @ (utr / s)
-            inv_s = 1.0 / s
-        else:  # minimum-norm step on the numerically independent directions (lstsq's rcond)
+        if not s[-1] > thresh * s[0]:  # minimum-norm step on the numerically independent directions (lstsq's rcond)
             keep = s > thresh * s[0]
-            q = VT[keep].T @ (utr[keep] / s[keep])
-            inv_s = 1.0 / s[keep]
-        # q is the negative scaled step: p = -q / D.
+            s, VT, utr = s[keep], VT[keep], utr[keep]
+        q = VT.T @ (utr / s)  # the negative scaled Gauss-Newton step: p = -q / D
         dnorm, xnorm = _norm(q), _norm(D * x)
         if dnorm <= xtol * (xtol + xnorm):
             return _Polished(True, x, r, J, step_no, nfev,
                              f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
+        B = None
+        if curvature is not None and (newton or dnorm > 0.01 * last_dnorm):
+            # Linear convergence: the second-order term of the residuals matters; Newton instead.
+            newton = True
+            B = curvature(x, r)
+            qn = _newton_direction(B, s, VT, D, utr) if np.isfinite(B).all() else None
+            if qn is not None:
+                q, dnorm = qn, _norm(qn)
+            else:
+                B = None
         p = -q / D
         Jp = J @ p
-        rJp, JpJp = float(r @ Jp), float(Jp @ Jp)
-        end_game = -rJp - 0.5 * JpJp <= _END_GAME_RTOL * cost
+        rJp = float(r @ Jp)
+        quad = float(Jp @ Jp) + (float(p @ B @ p) if B is not None else 0.0)
+        end_game = -rJp - 0.5 * quad <= _END_GAME_RTOL * cost
         if end_game:
-            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(inv_s)
+            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
             if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
                 # The damped method would shorten this step until the step test holds and end at
                 # this x as well: steps of rounding size only move x within its noise.
@@ -595,7 +623,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding) -> _Polished:
             actred = cost - cost_new
             if end_game and abs(actred) <= _END_GAME_RTOL * cost:
                 break  # cost changes at rounding level: comparing them says nothing
-            pred = t * (-rJp - 0.5 * t * JpJp)
+            pred = t * (-rJp - 0.5 * t * quad)
             if pred > 0 and actred > 1e-4 * pred:
                 break
             t *= 0.1
