@@ -29,8 +29,8 @@ import scipy.optimize
 
 from ipmc_opt import InputError
 
-from .least_squares import (LeastSquaresResult, _as_bounds, _covariance_from_scaled_svd, _gauss_newton_polish, _norm, covariance_from_jacobian,
-                            levenberg_marquardt, solve_ipopt_gauss_newton)
+from .least_squares import (LeastSquaresResult, _as_bounds, _covariance_from_scaled_svd, _gauss_newton_polish, _norm, _scaled_svd,
+                            covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton)
 
 __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
 
@@ -435,12 +435,14 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
     # MINPACK asks for the Jacobian at points whose residual it already has: keep the
     # last few evaluations (each returns both) instead of evaluating twice.
     memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {p0.tobytes(): (r0, J0)}
+    count = [1]  # evaluations, the one at p0 included
 
     def evaluate(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = b.tobytes()
         hit = memo.get(key)
         if hit is None:
             hit = residual(b)
+            count[0] += 1
             if len(memo) >= 4:
                 del memo[next(iter(memo))]
             memo[key] = hit
@@ -456,14 +458,15 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
     pol = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding, curvature=curvature)
     if not pol.converged:
         return None
+    svd = pol.svd if pol.svd is not None else _scaled_svd(pol.J)
     n = p0.size
     zero = np.zeros(n, dtype=int)
-    n_eval = int(info["nfev"]) + pol.evaluations + 1
+    n_eval = count[0]
     return LeastSquaresResult(
         x=pol.x, cost=0.5 * float(pol.r @ pol.r), residual=pol.r, jacobian=pol.J, iterations=int(info["njev"]) + pol.steps,
         n_evaluations=n_eval, n_jacobians=n_eval, status="converged",
         message=f"MINPACK lmder with the exact Jacobian, then {pol.steps} Gauss-Newton step(s); {pol.message}",
-        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), pol.svd
+        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), svd
 
 
 def _n_params_from_signature(f: Callable) -> int:
@@ -680,7 +683,7 @@ def curve_fit(
         kwargs.setdefault("gtol", 1e-15)
         res = None
         wJ0 = transform(J0)
-        if not tuned and unbounded:
+        if not tuned and unbounded and n_points >= n:  # (MINPACK needs at least as many residuals as parameters)
             # Unbounded with the default options: MINPACK first (fast), unless it ends where a
             # parameter stopped mattering -- then the restarts below decide.
             curvature = None
@@ -698,7 +701,7 @@ def curve_fit(
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")
-    if svd is not None:  # the factorisation of the last Gauss-Newton step, at the solution
+    if svd is not None:  # the factorisation of the last Gauss-Newton step (or one more), at the solution
         pcov = _covariance_from_scaled_svd(*svd, res.cost, n_points, absolute_sigma=absolute_sigma)
     else:
         pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)

@@ -546,8 +546,8 @@ def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
 def _newton_direction(B: np.ndarray, s: np.ndarray, VT: np.ndarray, D: np.ndarray, utr: np.ndarray) -> np.ndarray | None:
     """``q = V S^-1 (I + K)^-1 U^T r`` with ``K = S^-1 V^T D^-1 B D^-1 V S^-1``; None unless ``I + K`` is positive definite."""
     W = VT / D  # rows v_k^T D^-1
-    K = (W @ B @ W.T) / np.outer(s, s)
-    K[np.diag_indices_from(K)] += 1.0
+    K = (W @ B @ W.T) / (s[:, None] * s)
+    K.flat[:: K.shape[0] + 1] += 1.0
     c, info = _potrf(K, lower=1, clean=0)
     if info != 0:
         return None
@@ -588,6 +588,14 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         if dnorm <= xtol * (xtol + xnorm):
             return _Polished(True, x, r, J, step_no, nfev,
                              f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
+        # The Gauss-Newton model predicts 0.5 ||U^T r||^2; rounding level in the end game.
+        if 0.5 * float(utr @ utr) <= _END_GAME_RTOL * cost:
+            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
+            if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
+                # The damped method would shorten this step until the step test holds and end at
+                # this x as well: steps of rounding size only move x within its noise.
+                return _Polished(True, x, r, J, step_no, nfev,
+                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd)
         B = None
         if curvature is not None and (newton or dnorm > 0.01 * last_dnorm):
             # Linear convergence: the second-order term of the residuals matters; Newton instead.
@@ -603,13 +611,6 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         rJp = float(r @ Jp)
         quad = float(Jp @ Jp) + (float(p @ B @ p) if B is not None else 0.0)
         end_game = -rJp - 0.5 * quad <= _END_GAME_RTOL * cost
-        if end_game:
-            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
-            if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
-                # The damped method would shorten this step until the step test holds and end at
-                # this x as well: steps of rounding size only move x within its noise.
-                return _Polished(True, x, r, J, step_no, nfev,
-                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd)
         t = 1.0
         for _ in range(6):
             x_new = x + t * p
@@ -635,6 +636,14 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         last_dnorm = t * dnorm
         x, r, J, cost = x_new, r_new, J_new, cost_new
     return _Polished(False, x, r, J, max_steps, nfev, f"no convergence in {max_steps} Gauss-Newton steps", float("nan"))
+
+
+def _scaled_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(s, VT, D)``: thin SVD of the column-scaled ``J / D`` (D the column norms, 1 for a zero column); None if it fails."""
+    colnorm = np.sqrt(np.einsum("ij,ij->j", J, J))
+    D = np.where(colnorm > 0, colnorm, 1.0)
+    _, s, VT, info = _gesdd(J / D, compute_uv=1, full_matrices=0)
+    return (s, VT, D) if info == 0 else None
 
 
 def _covariance_from_scaled_svd(s: np.ndarray, VT: np.ndarray, D: np.ndarray, cost: float, n_data: int,
