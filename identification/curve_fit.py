@@ -465,7 +465,8 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
     return LeastSquaresResult(
         x=pol.x, cost=0.5 * float(pol.r @ pol.r), residual=pol.r, jacobian=pol.J, iterations=int(info["njev"]) + pol.steps,
         n_evaluations=n_eval, n_jacobians=n_eval, status="converged",
-        message=f"MINPACK lmder with the exact Jacobian, then {pol.steps} Gauss-Newton step(s); {pol.message}",
+        message=(f"MINPACK lmder with the exact Jacobian, then {pol.steps - pol.newton_steps} Gauss-Newton and "
+                 f"{pol.newton_steps} Newton step(s); {pol.message}"),
         success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), svd
 
 

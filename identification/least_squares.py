@@ -510,6 +510,8 @@ class _Polished:
     optimality: float
     #: ``(s, VT, D)``: SVD of the column-scaled Jacobian ``J / D`` at `x`, when the last iteration computed it.
     svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    #: How many of the `steps` were Newton steps (with the second-order term).
+    newton_steps: int = 0
 
 
 def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
@@ -562,9 +564,10 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
     last_dnorm = math.inf
     thresh = _EPS * max(m, n)
     newton = False
+    n_newton = 0
     for step_no in range(max_steps + 1):
         if cost == 0.0:
-            return _Polished(True, x, r, J, step_no, nfev, "the residual is exactly zero", 0.0)
+            return _Polished(True, x, r, J, step_no, nfev, "the residual is exactly zero", 0.0, None, n_newton)
         g = J.T @ r
         colnorm = np.sqrt(np.einsum("ij,ij->j", J, J))
         D = np.where(colnorm > 0, colnorm, 1.0)  # a zero column has g = 0 there: cosine 0
@@ -572,7 +575,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         cos_max = float(np.max(np.abs(g) / D)) / rnorm
         if cos_max <= gtol:
             return _Polished(True, x, r, J, step_no, nfev,
-                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max)
+                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max, None, n_newton)
         if step_no == max_steps:
             break
         U, s, VT, info = _gesdd(J / D, full_matrices=0)
@@ -587,7 +590,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         dnorm, xnorm = _norm(q), _norm(D * x)
         if dnorm <= xtol * (xtol + xnorm):
             return _Polished(True, x, r, J, step_no, nfev,
-                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
+                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton)
         # The Gauss-Newton model predicts 0.5 ||U^T r||^2; rounding level in the end game.
         if 0.5 * float(utr @ utr) <= _END_GAME_RTOL * cost:
             noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
@@ -595,7 +598,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
                 # The damped method would shorten this step until the step test holds and end at
                 # this x as well: steps of rounding size only move x within its noise.
                 return _Polished(True, x, r, J, step_no, nfev,
-                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd)
+                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd, n_newton)
         B = None
         if curvature is not None and (newton or dnorm > 0.01 * last_dnorm):
             # Linear convergence: the second-order term of the residuals matters; Newton instead.
@@ -604,6 +607,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
             qn = _newton_direction(B, s, VT, D, utr) if np.isfinite(B).all() else None
             if qn is not None:
                 q, dnorm = qn, _norm(qn)
+                n_newton += 1
             else:
                 B = None
         p = -q / D
@@ -630,7 +634,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
             t *= 0.1
             if t * dnorm <= xtol * (xtol + xnorm):
                 return _Polished(True, x, r, J, step_no, nfev,
-                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd)
+                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton)
         else:
             return _Polished(False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost", cos_max)
         last_dnorm = t * dnorm
@@ -900,7 +904,7 @@ def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | No
     if not np.all(np.isfinite(J)) or n == 0:
         return cov
     s, VT = _singular_values_and_vectors(J)
-    if s.size == 0 or s[0] == 0:
+    if s.size < n or s[0] == 0:  # fewer residuals than parameters: J^T J is singular
         return cov
     keep = s > _EPS * max(J.shape) * s[0]
     if not np.all(keep):
