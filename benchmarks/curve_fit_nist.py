@@ -1,7 +1,10 @@
 """NIST StRD nonlinear regression: certified digits and time, identification.curve_fit vs scipy.
 
 For every problem in ``tests/data/nist`` (the 27 NIST StRD files) and both certified starts, fits with
-``identification.curve_fit`` (exact CasADi Jacobian, scaled Levenberg-Marquardt)
+``identification.curve_fit`` (exact CasADi Jacobian; unbounded fits run MINPACK's
+lmder with that Jacobian, then Gauss-Newton / Newton steps to the rounding level,
+column ``route`` ``mp+k`` with k polish steps; ``lm``: our damped
+Levenberg-Marquardt with restarts, taken where MINPACK ends on an asymptote)
 and with ``scipy.optimize.curve_fit(method="lm")`` (MINPACK with
 finite-difference Jacobian, default tolerances), and prints the smallest number
 of significant digits shared with the certified values (LRE) and the time of
@@ -20,6 +23,7 @@ Run: ``python benchmarks/curve_fit_nist.py [--repeat 5] [--data DIR]``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 from pathlib import Path
@@ -46,6 +50,17 @@ def _best_time(fn, repeat: int) -> tuple[float, object]:
     return best, out
 
 
+def _route(out) -> str:
+    """``mp+k`` (MINPACK, then k Gauss-Newton/Newton steps) or ``lm`` (the damped path), from curve_fit's message."""
+    if isinstance(out, Exception):
+        return "-"
+    mesg = out[3]
+    if not mesg.startswith("MINPACK"):
+        return "lm"
+    steps = int(mesg.split("then ")[1].split(" Gauss")[0]) + int(mesg.split(" and ")[1].split(" Newton")[0])
+    return f"mp+{steps}"
+
+
 def _digits(out, certified) -> float:
     if isinstance(out, Exception):
         return 0.0
@@ -63,11 +78,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no NIST problems found in {args.data}")
         return 1
     warnings.simplefilter("ignore")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    print(f"{os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the start "
+          "(ratios are same-process best-of timings, so they are fairly robust to load)")
     head = (f"{'problem':10s} {'start':>5s} | {'ours':>5s} {'scipy':>5s} | {'t_ours[ms]':>10s} {'t_scipy[ms]':>11s} {'ratio':>6s} | "
-            f"{'iters':>5s} {'trace[ms]':>9s} | {'sp_tight':>8s} {'sp_exactJ':>9s} | {'ipopt':>5s} {'t_ipopt':>8s}")
+            f"{'iters':>5s} {'route':>5s} {'trace[ms]':>9s} | {'sp_tight':>8s} {'sp_exactJ':>9s} | {'ipopt':>5s} {'t_ipopt':>8s}")
     print(head)
     print("-" * len(head))
-    ratios, rows, ip_digits = [], [], []
+    ratios, rows, ip_digits, routes = [], [], [], []
     n_failed = [0, 0]
     for p in problems:
         f, fn = p.model("casadi"), p.model("numpy")
@@ -94,10 +112,12 @@ def main(argv: list[str] | None = None) -> int:
             n_failed[1] += isinstance(sp, Exception)
             ip_digits.append(_digits(ip, p.certified))
             iters = ours[2]["result"].iterations if not isinstance(ours, Exception) else -1
+            route = _route(ours)
+            routes.append(route)
             ratios.append(t_ours / t_sp)
             rows.append((p.name, s + 1, d_ours, d_sp))
             print(f"{p.name:10s} {s + 1:5d} | {d_ours:5.2f} {d_sp:5.2f} | {1e3 * t_ours:10.3f} {1e3 * t_sp:11.3f} {t_ours / t_sp:6.2f} | "
-                  f"{iters:5d} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f} | "
+                  f"{iters:5d} {route:>5s} {1e3 * trace if s == 0 else 0:9.1f} | {_digits(tight, p.certified):8.2f} {_digits(exact, p.certified):9.2f} | "
                   f"{ip_digits[-1]:5.2f} {1e3 * t_ip:8.2f}")
     ours_ge9 = sum(d >= 9 for _, _, d, _ in rows)
     sp_ge7 = sum(d >= 7 for _, _, _, d in rows)
@@ -111,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
           f"ipopt-GN {np.median(ip_digits):.2f}; >= 6 digits with ipopt-GN: {sum(d >= 6 for d in ip_digits)}")
     print(f"time ratio ours/scipy (per fit, model traced; best of {args.repeat}, same process): median {np.median(ratios):.2f}, "
           f"range {min(ratios):.2f}..{max(ratios):.2f}; target <= 2: {'met' if np.median(ratios) <= 2 else 'NOT met'}")
+    fast = [r for r in routes if r.startswith("mp")]
+    print(f"route: MINPACK + polish on {len(fast)} of {len(routes)} cases (polish steps at most "
+          f"{max((int(r[3:]) for r in fast), default=0)}), damped LM with restarts on {routes.count('lm')}")
     if fewer:
         print("ours fewer digits than scipy (by more than 0.05): " + ", ".join(f"{n} start {s} ({d_o:.2f} vs {d_s:.2f})" for n, s, d_o, d_s in fewer))
     return 0
