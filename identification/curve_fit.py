@@ -360,15 +360,16 @@ def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[i
 _RESTARTS = (("trust-region", 1e-3), ("nielsen", 1e-3), ("nielsen", 1e2))
 
 
-def _degenerate(res, J0: np.ndarray) -> bool:
+def _degenerate(res, J0: np.ndarray, colnorm: np.ndarray | None = None) -> bool:
     """True when a parameter stopped influencing the fit (its column all but vanished).
 
     A point where the model no longer depends on a parameter (a rate run off
     to infinity, an amplitude to zero) is stationary for LM, but it is an
     asymptote, not the optimum the data define: worth another start.
+    `colnorm`: the column norms of ``res.jacobian`` when already known.
     """
     c0 = np.sqrt(np.einsum("ij,ij->j", J0, J0))
-    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian))
+    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian)) if colnorm is None else colnorm
     return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
 
 
@@ -417,16 +418,18 @@ def _lmder(fun: Callable, jac: Callable, x0: np.ndarray, maxfev: int) -> tuple[n
 
 def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0: np.ndarray, max_iterations: int,
                          xtol: float, gtol: float, rounding: float,
-                         curvature: Callable | None = None) -> tuple[LeastSquaresResult, tuple | None] | None:
+                         curvature: Callable | None = None) -> tuple[LeastSquaresResult, tuple | None, np.ndarray | None] | None:
     """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to the rounding level.
 
     ``lmder`` runs the whole damped iteration in compiled code, one residual and
     one Jacobian call per step, so a small fit costs little more than its model
     evaluations; its own tests stop on the cost (7-10 certified digits on the
-    NIST problems), and a few full Gauss-Newton steps
+    NIST problems), and a few full Gauss-Newton steps -- Newton steps with the
+    exact second derivatives (`curvature`) where those converge only linearly --
     (`least_squares._gauss_newton_polish`) take the estimate to the accuracy the
-    exact Jacobian allows. Returns the result and the SVD of the scaled
-    Jacobian at the solution (for the covariance; None when not computed), or
+    exact Jacobian allows. Returns the result, the SVD of the scaled
+    Jacobian at the solution (for the covariance; None if it failed) and the
+    Jacobian's column norms there (None for a zero residual), or
     None when MINPACK gives up or the polish does not converge: the caller then
     runs our own Levenberg-Marquardt with its restarts from `p0`, so nothing is
     lost but time.
@@ -467,7 +470,7 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
         n_evaluations=n_eval, n_jacobians=n_eval, status="converged",
         message=(f"MINPACK lmder with the exact Jacobian, then {pol.steps - pol.newton_steps} Gauss-Newton and "
                  f"{pol.newton_steps} Newton step(s); {pol.message}"),
-        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), svd
+        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), svd, pol.colnorm
 
 
 def _n_params_from_signature(f: Callable) -> int:
@@ -695,8 +698,8 @@ def curve_fit(
                     return curv(xc, pv, transform_t(r)) if curv is not None else np.full((n, n), np.nan)
             fast = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
                                         _EPS * _norm(transform(y)) / math.sqrt(n_points), curvature)
-            if fast is not None and not _degenerate(fast[0], wJ0):
-                res, svd = fast
+            if fast is not None and not _degenerate(fast[0], wJ0, fast[2]):
+                res, svd = fast[:2]
         if res is None:
             res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, wJ0)
 
@@ -706,7 +709,7 @@ def curve_fit(
         pcov = _covariance_from_scaled_svd(*svd, res.cost, n_points, absolute_sigma=absolute_sigma)
     else:
         pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)
-    if not np.all(np.isfinite(pcov)):
+    if not np.isfinite(pcov).all():
         warnings.warn("Covariance of the parameters could not be estimated", CurveFitWarning, stacklevel=2)
     popt = res.x
     if full_output:

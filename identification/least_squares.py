@@ -512,6 +512,8 @@ class _Polished:
     svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     #: How many of the `steps` were Newton steps (with the second-order term).
     newton_steps: int = 0
+    #: Column norms of `J` (None when the residual is exactly zero).
+    colnorm: np.ndarray | None = None
 
 
 def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
@@ -575,7 +577,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         cos_max = float(np.max(np.abs(g) / D)) / rnorm
         if cos_max <= gtol:
             return _Polished(True, x, r, J, step_no, nfev,
-                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max, None, n_newton)
+                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max, None, n_newton, colnorm)
         if step_no == max_steps:
             break
         U, s, VT, info = _gesdd(J / D, full_matrices=0)
@@ -590,7 +592,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
         dnorm, xnorm = _norm(q), _norm(D * x)
         if dnorm <= xtol * (xtol + xnorm):
             return _Polished(True, x, r, J, step_no, nfev,
-                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton)
+                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton, colnorm)
         # The Gauss-Newton model predicts 0.5 ||U^T r||^2; rounding level in the end game.
         if 0.5 * float(utr @ utr) <= _END_GAME_RTOL * cost:
             noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
@@ -598,7 +600,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
                 # The damped method would shorten this step until the step test holds and end at
                 # this x as well: steps of rounding size only move x within its noise.
                 return _Polished(True, x, r, J, step_no, nfev,
-                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd, n_newton)
+                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd, n_newton, colnorm)
         B = None
         if curvature is not None and (newton or dnorm > 0.01 * last_dnorm):
             # Linear convergence: the second-order term of the residuals matters; Newton instead.
@@ -634,7 +636,7 @@ def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _
             t *= 0.1
             if t * dnorm <= xtol * (xtol + xnorm):
                 return _Polished(True, x, r, J, step_no, nfev,
-                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton)
+                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton, colnorm)
         else:
             return _Polished(False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost", cos_max)
         last_dnorm = t * dnorm
