@@ -5,7 +5,14 @@ point at a time, so the graph is tiny and mapped over the data -- giving a
 Function ``(x_point, params) -> (y, dy/dparams)``. The data enter as inputs of
 that Function (never baked into the graph), so the traced model is cached and
 reused for any data set of the same shape. The weighted residual and its exact
-Jacobian feed `identification.least_squares.levenberg_marquardt`.
+Jacobian feed the solver: for an unbounded fit with the default options,
+MINPACK's ``lmder`` (the damped iteration in compiled code, as scipy's
+``curve_fit(method="lm")`` but with the exact Jacobian), whose estimate a few
+Gauss-Newton steps -- Newton steps with the exact second derivatives, traced on
+first use, where Gauss-Newton converges only linearly -- take to the rounding
+level of the residuals (`least_squares._gauss_newton_polish`); otherwise, and
+whenever that route fails or ends on an asymptote,
+`identification.least_squares.levenberg_marquardt` with restarts.
 
 Models that do not act point by point (e.g. they index across samples) are
 traced on the whole data vector instead.
@@ -528,8 +535,13 @@ def curve_fit(
     bounds : (lower, upper), optional
         Scalars or arrays of length n.
     method : {None, "lm", "ipopt"}, optional
-        ``None``/``"lm"``: our bounded Levenberg-Marquardt; ``"ipopt"``: IPOPT
-        with a Gauss-Newton Hessian.
+        ``None``/``"lm"``: Levenberg-Marquardt -- unbounded and without solver
+        keywords, MINPACK's ``lmder`` with the exact Jacobian polished by
+        (Gauss-)Newton steps to the rounding level (the fast route; the
+        message says so), else our bounded Levenberg-Marquardt, which also
+        takes over when the fast route fails or ends where a parameter no
+        longer influences the model; ``"ipopt"``: IPOPT with a Gauss-Newton
+        Hessian.
     full_output : bool, optional
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs

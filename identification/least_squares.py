@@ -15,6 +15,11 @@ Jacobian allows (10+ certified NIST digits). Bounds are handled by an active set
 (variables held at a bound when the gradient pushes them outwards) and by
 projecting the step onto the box.
 
+`_gauss_newton_polish` (used by `curve_fit` after MINPACK) takes a point near an
+unconstrained minimum to the rounding level of the residuals with full
+Gauss-Newton steps, or Newton steps when the caller supplies the second-order
+term and Gauss-Newton converges only linearly.
+
 `solve_ipopt_gauss_newton` solves the same problem with IPOPT and a
 Gauss-Newton Hessian for residuals written as CasADi Functions, so both solvers
 can be compared on one residual.
