@@ -693,11 +693,11 @@ def curve_fit(
         # Run to machine precision: no cost test (it stops on rounding noise of the
         # cost); the exact Jacobian lets the end game go on the gradient until the
         # step or the gradient vanishes, which is what certified digits need.
-        tuned = bool(kwargs) or given
+        tuned = bool(kwargs or given)
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = None
+        res = fast = None
         wJ0 = transform(J0)
         if not tuned and unbounded and n_points >= n:  # (MINPACK needs at least as many residuals as parameters)
             # Unbounded with the default options: MINPACK first (fast), unless it ends where a
@@ -714,6 +714,8 @@ def curve_fit(
                 res, svd = fast[:2]
         if res is None:
             res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, wJ0)
+            if fast is not None and (res.status != "converged" or fast[0].cost < res.cost):
+                res, svd = fast[:2]  # as among the restarts: the lowest converged cost, degenerate or not
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")
