@@ -213,3 +213,19 @@ def test_damped_path_is_unchanged_for_the_identification_engine():
         _, _, info, _, _ = curve_fit(p.model(), p.x, p.response, p.starts[0], strategy="trust-region", full_output=True)
     assert info["result"].iterations == res.iterations
     np.testing.assert_array_equal(info["result"].x, res.x)
+
+
+def test_degenerate_fast_result_is_kept_when_the_restarts_do_worse(monkeypatch):
+    # The fast route's end point counts like any converged restart: when the damped path
+    # (forced here to fail) has nothing better, it is returned instead of an error.
+    p = read_problem(NIST / "Misra1a.dat")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        popt, _ = curve_fit(p.model(), p.x, p.response, p.starts[1])
+        monkeypatch.setattr(cf, "_degenerate", lambda *a: True)
+        failed = levenberg_marquardt(lambda b: (np.array([np.nan]), np.array([[np.nan]])), [1.0])
+        assert failed.status == "failed"
+        monkeypatch.setattr(cf, "_solve_with_restarts", lambda *a, **k: failed)
+        again, _, _, mesg, _ = curve_fit(p.model(), p.x, p.response, p.starts[1], full_output=True)
+    assert mesg.startswith("MINPACK")
+    np.testing.assert_array_equal(again, popt)
