@@ -307,6 +307,10 @@ def _numpy_replay(point: ca.Function, n_dims: int, n_params: int, out_args: str,
     return namespace["_ev"]
 
 
+#: Entries of second derivatives evaluated at once by `_curvature_evaluator` (blocks of points).
+_CURVATURE_BLOCK = 1 << 16
+
+
 def _curvature_evaluator(point: ca.Function) -> Callable | None:
     """``curv(X, p, u) -> sum_i u_i d2y_i/dp2`` (n x n) of a point-wise model, by numpy replay.
 
@@ -317,18 +321,31 @@ def _curvature_evaluator(point: ca.Function) -> Callable | None:
     """
     n_dims, n = point.size1_in(0), point.size1_in(1)
     xs, ps = ca.SX.sym("x", n_dims), ca.SX.sym("p", n)
-    H = ca.densify(ca.hessian(point(xs, ps)[0], ps)[0])
     rows, cols = np.tril_indices(n)
-    hess = ca.Function("curve_hess_point", [xs, ps], [ca.vertcat(*[H[int(i), int(j)] for i, j in zip(rows, cols)])])
+    try:
+        H = ca.densify(ca.hessian(point(xs, ps)[0], ps)[0])
+        hess = ca.Function("curve_hess_point", [xs, ps], [ca.vertcat(*[H[int(i), int(j)] for i, j in zip(rows, cols)])])
+    except RuntimeError:  # an operation CasADi cannot differentiate twice: Gauss-Newton steps only
+        return None
     ev = _numpy_replay(hess, n_dims, n, "h_out", lambda out, nz: f"h_out[{nz}]")
     if ev is None:
         return None
 
     def curv(X: np.ndarray, p: np.ndarray, u: np.ndarray) -> np.ndarray:
-        h = np.zeros((rows.size, X.shape[1]))
-        ev(X, p, h)
+        # In blocks of points: the n(n+1)/2 second derivatives of every point at once
+        # would be several times the Jacobian's size on a long record.
+        N = X.shape[1]
+        step = max(1, min(N, _CURVATURE_BLOCK // rows.size))
+        h = np.zeros((rows.size, step))
+        acc = np.zeros(rows.size)
+        for a in range(0, N, step):
+            b = min(N, a + step)
+            hb = h[:, : b - a]
+            hb[...] = 0.0
+            ev(X[:, a:b], p, hb)
+            acc += hb @ u[a:b]
         B = np.empty((n, n))
-        B[rows, cols] = B[cols, rows] = h @ u
+        B[rows, cols] = B[cols, rows] = acc
         return B
 
     return curv
@@ -443,7 +460,8 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
     """
     t_start = time.perf_counter()
     # MINPACK asks for the Jacobian at points whose residual it already has: keep the
-    # last few evaluations (each returns both) instead of evaluating twice.
+    # last two evaluations (each returns both) instead of evaluating twice (a longer
+    # memory saves under 1 % of the evaluations on the NIST set and costs m x n each).
     memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {p0.tobytes(): (r0, J0)}
     count = [1]  # evaluations, the one at p0 included
 
@@ -453,7 +471,7 @@ def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0:
         if hit is None:
             hit = residual(b)
             count[0] += 1
-            if len(memo) >= 4:
+            if len(memo) >= 2:
                 del memo[next(iter(memo))]
             memo[key] = hit
         return hit
