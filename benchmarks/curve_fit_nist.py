@@ -17,7 +17,8 @@ columns separate the causes of scipy's lost digits: scipy's
 MINPACK with tight tolerances (``xtol=ftol=1e-15``) but still finite
 differences, and with tight tolerances and our exact Jacobian (``Dfun``).
 
-Run: ``python benchmarks/curve_fit_nist.py [--repeat 5] [--data DIR]``.
+Run: ``python benchmarks/curve_fit_nist.py [--repeat 5] [--data DIR]``; ``--split`` prints instead
+where the time of each fit goes (MINPACK with our callbacks, the polish, the rest).
 """
 
 from __future__ import annotations
@@ -67,16 +68,68 @@ def _digits(out, certified) -> float:
     return min_lre(out[0], certified)
 
 
+def _time_split(problems, repeat: int) -> int:
+    """Print the shares of one curve_fit call spent in MINPACK (with our callbacks), in the polish, and elsewhere.
+
+    Per case the split of the fastest of `repeat` calls (the timing wrappers add about a microsecond each).
+    """
+    import importlib
+
+    cf = importlib.import_module("identification.curve_fit")
+    spent: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+        return wrapper
+
+    originals = {name: getattr(cf, name) for name in ("_lmder", "_gauss_newton_polish")}
+    for name, fn in originals.items():
+        setattr(cf, name, timed(name, fn))
+    print(f"{'problem':10s} {'start':>5s} | {'total[ms]':>9s} {'MINPACK':>8s} {'polish':>7s} {'rest':>6s}")
+    shares = []
+    try:
+        for p in problems:
+            f = p.model("casadi")
+            for s in (0, 1):
+                curve_fit(f, p.x, p.response, p.starts[s])  # trace (and second derivatives) once
+                total = mp = po = float("inf")
+                for _ in range(repeat):  # the split of the fastest call: the least disturbed by other load
+                    spent.clear()
+                    t0 = time.perf_counter()
+                    curve_fit(f, p.x, p.response, p.starts[s])
+                    t = time.perf_counter() - t0
+                    if t < total:
+                        total, mp, po = t, spent.get("_lmder", 0.0), spent.get("_gauss_newton_polish", 0.0)
+                shares.append((mp / total, po / total))
+                print(f"{p.name:10s} {s + 1:5d} | {1e3 * total:9.3f} {100 * mp / total:7.0f}% {100 * po / total:6.0f}% "
+                      f"{100 * (1 - (mp + po) / total):5.0f}%")
+    finally:
+        for name, fn in originals.items():
+            setattr(cf, name, fn)
+    mp, po = np.median([a for a, _ in shares]), np.median([b for _, b in shares])
+    print(f"median shares: MINPACK with our callbacks {100 * mp:.0f}%, polish {100 * po:.0f}%, "
+          f"rest (checks, first evaluation, covariance, result; the damped path where taken) {100 * (1 - mp - po):.0f}%")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the digits table and time ratios; return 0."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with the NIST .dat files")
     ap.add_argument("--repeat", type=int, default=5, help="timing repeats (best of)")
+    ap.add_argument("--split", action="store_true", help="only print where curve_fit's time goes (MINPACK, polish, the rest)")
     args = ap.parse_args(argv)
     problems = load_problems(args.data)
     if not problems:
         print(f"no NIST problems found in {args.data}")
         return 1
+    if args.split:
+        return _time_split(problems, max(args.repeat, 20))
     warnings.simplefilter("ignore")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"{os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the start "
