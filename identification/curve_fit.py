@@ -394,7 +394,7 @@ def _degenerate(res, J0: np.ndarray, colnorm: np.ndarray | None = None) -> bool:
     """
     c0 = np.sqrt(np.einsum("ij,ij->j", J0, J0))
     c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian)) if colnorm is None else colnorm
-    return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
+    return bool((c1 <= 1e-10 * np.maximum(c0, c1.max() * 1e-300)).any())
 
 
 def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict, J0: np.ndarray):
@@ -646,10 +646,14 @@ def curve_fit(
     traced = _traced(f, n, x2.shape[0], n_points)
     fun_model = traced.fun
 
-    lo, hi = _as_bounds(bounds, n)
     if not np.isfinite(p0).all():
         raise InputError(f"p0 = {list(p0)} contains non-finite values; give a finite start")
-    unbounded = not (np.isfinite(lo).any() or np.isfinite(hi).any())
+    # The default (-inf, inf) needs no arrays (checking them is a tenth of a small fit).
+    unbounded = (type(bounds) is tuple and len(bounds) == 2 and all(type(b) is float for b in bounds)
+                 and bounds[0] == -math.inf and bounds[1] == math.inf)
+    if not unbounded:
+        lo, hi = _as_bounds(bounds, n)
+        unbounded = not (np.isfinite(lo).any() or np.isfinite(hi).any())
     outside = np.zeros(0, dtype=int) if unbounded else np.flatnonzero((p0 < lo) | (p0 > hi))
     if outside.size:
         # As scipy: a start outside the box is refused, not silently clipped.
