@@ -422,6 +422,10 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
     return best if best is not None else last
 
 
+#: ftol and xtol of MINPACK's stage (the polish takes it from there to the rounding level).
+_MINPACK_TOL = 1e-15
+
+
 def _lmder(fun: Callable, jac: Callable, x0: np.ndarray, maxfev: int) -> tuple[np.ndarray, dict, int]:
     """MINPACK ``lmder`` with tight tolerances: ``(x, infodict, info)`` as `scipy.optimize.leastsq` gives them.
 
@@ -433,10 +437,10 @@ def _lmder(fun: Callable, jac: Callable, x0: np.ndarray, maxfev: int) -> tuple[n
     if _MINPACK_LMDER is not None:
         try:
             # A copy: the extension works in the array it is given (leastsq copies as well).
-            return _MINPACK_LMDER(fun, jac, np.array(x0, dtype=float), (), 1, 0, 1e-15, 1e-15, 0.0, int(maxfev), 100.0, None)
+            return _MINPACK_LMDER(fun, jac, np.array(x0, dtype=float), (), 1, 0, _MINPACK_TOL, _MINPACK_TOL, 0.0, int(maxfev), 100.0, None)
         except TypeError:  # another signature in this scipy: the public wrapper from now on
             globals()["_MINPACK_LMDER"] = None
-    out = scipy.optimize.leastsq(fun, x0, Dfun=jac, full_output=True, ftol=1e-15, xtol=1e-15, gtol=0.0, maxfev=int(maxfev))
+    out = scipy.optimize.leastsq(fun, x0, Dfun=jac, full_output=True, ftol=_MINPACK_TOL, xtol=_MINPACK_TOL, gtol=0.0, maxfev=int(maxfev))
     return out[0], out[2], out[4]
 
 
