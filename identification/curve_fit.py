@@ -5,7 +5,14 @@ point at a time, so the graph is tiny and mapped over the data -- giving a
 Function ``(x_point, params) -> (y, dy/dparams)``. The data enter as inputs of
 that Function (never baked into the graph), so the traced model is cached and
 reused for any data set of the same shape. The weighted residual and its exact
-Jacobian feed `identification.least_squares.levenberg_marquardt`.
+Jacobian feed the solver: for an unbounded fit with the default options,
+MINPACK's ``lmder`` (the damped iteration in compiled code, as scipy's
+``curve_fit(method="lm")`` but with the exact Jacobian), whose estimate a few
+Gauss-Newton steps -- Newton steps with the exact second derivatives, traced on
+first use, where Gauss-Newton converges only linearly -- take to the rounding
+level of the residuals (`least_squares._gauss_newton_polish`); otherwise, and
+whenever that route fails or ends on an asymptote,
+`identification.least_squares.levenberg_marquardt` with restarts.
 
 Models that do not act point by point (e.g. they index across samples) are
 traced on the whole data vector instead.
@@ -15,21 +22,32 @@ from __future__ import annotations
 
 import inspect
 import math
+import time
 import types
 import warnings
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 from ipmc_opt import InputError
 
-from .least_squares import _as_bounds, covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton
+from .least_squares import (LeastSquaresResult, _as_bounds, _covariance_from_scaled_svd, _gauss_newton_polish, _norm, _scaled_svd,
+                            covariance_from_jacobian, levenberg_marquardt, solve_ipopt_gauss_newton)
 
 __all__ = ["curve_fit", "CurveFitWarning", "model_function"]
+
+
+_EPS = float(np.finfo(float).eps)
+
+try:  # the extension behind scipy.optimize.leastsq (see _lmder)
+    from scipy.optimize._minpack import _lmder as _MINPACK_LMDER
+except ImportError:  # pragma: no cover - depends on the scipy version
+    _MINPACK_LMDER = None
 
 
 class CurveFitWarning(UserWarning):
@@ -122,6 +140,17 @@ class _Traced:
 
     fun: ca.Function
     evaluator: Callable | None
+    #: The one-point Function ``(x, p) -> (y, dy/dp)`` (point-wise models only).
+    point: ca.Function | None = None
+    #: Built on first use: ``"curvature"`` -> `_curvature_evaluator` (or None).
+    lazy: dict = field(default_factory=dict, compare=False)
+
+    def curvature(self) -> Callable | None:
+        """Numpy replay of the second derivatives of the model (built once, on first use)."""
+        if "curvature" not in self.lazy:
+            self.lazy["curvature"] = (_curvature_evaluator(self.point) if self.point is not None and self.evaluator is not None
+                                      else None)
+        return self.lazy["curvature"]
 
 
 #: Structure key -> _Traced, bounded (oldest dropped first).
@@ -200,7 +229,7 @@ def _traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
 
 def _build_traced(f: Callable, n_params: int, n_dims: int, n_points: int) -> _Traced:
     fun, point = _trace(f, n_params, n_dims, n_points)
-    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None)
+    return _Traced(fun, _numpy_evaluator(point, n_dims, n_params) if point is not None else None, point)
 
 
 # ---------------------------------------------------------------- numpy evaluator
@@ -242,11 +271,22 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
     graph uses an operation without a numpy counterpart (then the CasADi
     Function is used).
     """
-    lines = ["def _ev(X, p, y_out, J_out):"]
+    rows, cols = point.sparsity_out(1).get_triplet()
+    jac_col = dict(enumerate(cols))
+    return _numpy_replay(point, n_dims, n_params, "y_out, J_out",
+                         lambda out, nz: "y_out[:]" if out == 0 else f"J_out[:, {jac_col[nz]}]")
+
+
+def _numpy_replay(point: ca.Function, n_dims: int, n_params: int, out_args: str, target: Callable[[int, int], str]) -> Callable | None:
+    """Compile the instructions of a one-point SX Function ``(x, p) -> ...`` into numpy code.
+
+    ``target(output, nonzero)`` names the array slot an output entry is written
+    to; the function returned is ``ev(X, p, <out_args>)``. None when an
+    operation has no numpy counterpart.
+    """
+    lines = [f"def _ev(X, p, {out_args}):"]
     lines += [f"    x{k} = X[{k}]" for k in range(n_dims)]
     lines += [f"    p{k} = p[{k}]" for k in range(n_params)]
-    rows, cols = point.sparsity_out(1).get_triplet()
-    jac_col = {nz: (r, c) for nz, (r, c) in enumerate(zip(rows, cols))}
     ids_input, ids_output, ids_const = ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST
     for k in range(point.n_instructions()):
         op = point.instruction_id(k)
@@ -254,10 +294,7 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
         if op == ids_input:
             lines.append(f"    w{outs[0]} = {'x' if ins[0] == 0 else 'p'}{ins[1]}")
         elif op == ids_output:
-            if outs[0] == 0:
-                lines.append(f"    y_out[:] = w{ins[0]}")
-            else:
-                lines.append(f"    J_out[:, {jac_col[outs[1]][1]}] = w{ins[0]}")
+            lines.append(f"    {target(outs[0], outs[1])} = w{ins[0]}")
         elif op == ids_const:
             v = point.instruction_constant(k)
             lines.append(f"    w{outs[0]} = _np.float64({float(v)!r})" if math.isfinite(v) else f"    w{outs[0]} = _np.float64('{v}')")
@@ -268,6 +305,50 @@ def _numpy_evaluator(point: ca.Function, n_dims: int, n_params: int) -> Callable
     namespace: dict[str, Any] = {"_np": np}
     exec(compile("\n".join(lines), f"<curve_fit model {point.name()}>", "exec"), namespace)  # noqa: S102 - generated from the traced graph
     return namespace["_ev"]
+
+
+#: Entries of second derivatives evaluated at once by `_curvature_evaluator` (blocks of points).
+_CURVATURE_BLOCK = 1 << 16
+
+
+def _curvature_evaluator(point: ca.Function) -> Callable | None:
+    """``curv(X, p, u) -> sum_i u_i d2y_i/dp2`` (n x n) of a point-wise model, by numpy replay.
+
+    The second derivatives (the lower triangle of the one-point Hessian) are
+    traced from the point graph and replayed on the data vectors like the
+    model itself; the weighted sum over the points is one matrix-vector
+    product. None when the replay is not possible.
+    """
+    n_dims, n = point.size1_in(0), point.size1_in(1)
+    xs, ps = ca.SX.sym("x", n_dims), ca.SX.sym("p", n)
+    rows, cols = np.tril_indices(n)
+    try:
+        H = ca.densify(ca.hessian(point(xs, ps)[0], ps)[0])
+        hess = ca.Function("curve_hess_point", [xs, ps], [ca.vertcat(*[H[int(i), int(j)] for i, j in zip(rows, cols)])])
+    except RuntimeError:  # an operation CasADi cannot differentiate twice: Gauss-Newton steps only
+        return None
+    ev = _numpy_replay(hess, n_dims, n, "h_out", lambda out, nz: f"h_out[{nz}]")
+    if ev is None:
+        return None
+
+    def curv(X: np.ndarray, p: np.ndarray, u: np.ndarray) -> np.ndarray:
+        # In blocks of points: the n(n+1)/2 second derivatives of every point at once
+        # would be several times the Jacobian's size on a long record.
+        N = X.shape[1]
+        step = max(1, min(N, _CURVATURE_BLOCK // rows.size))
+        h = np.zeros((rows.size, step))
+        acc = np.zeros(rows.size)
+        for a in range(0, N, step):
+            b = min(N, a + step)
+            hb = h[:, : b - a]
+            hb[...] = 0.0
+            ev(X[:, a:b], p, hb)
+            acc += hb @ u[a:b]
+        B = np.empty((n, n))
+        B[rows, cols] = B[cols, rows] = acc
+        return B
+
+    return curv
 
 
 def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[int, int], kind: str) -> ca.Function:
@@ -303,16 +384,17 @@ def _ipopt_residual(f: Callable, fun_model: ca.Function, n: int, xshape: tuple[i
 _RESTARTS = (("trust-region", 1e-3), ("nielsen", 1e-3), ("nielsen", 1e2))
 
 
-def _degenerate(res, J0: np.ndarray) -> bool:
+def _degenerate(res, J0: np.ndarray, colnorm: np.ndarray | None = None) -> bool:
     """True when a parameter stopped influencing the fit (its column all but vanished).
 
     A point where the model no longer depends on a parameter (a rate run off
     to infinity, an amplitude to zero) is stationary for LM, but it is an
     asymptote, not the optimum the data define: worth another start.
+    `colnorm`: the column norms of ``res.jacobian`` when already known.
     """
     c0 = np.sqrt(np.einsum("ij,ij->j", J0, J0))
-    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian))
-    return bool(np.any(c1 <= 1e-10 * np.maximum(c0, np.max(c1) * 1e-300)))
+    c1 = np.sqrt(np.einsum("ij,ij->j", res.jacobian, res.jacobian)) if colnorm is None else colnorm
+    return bool((c1 <= 1e-10 * np.maximum(c0, c1.max() * 1e-300)).any())
 
 
 def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterations: int, kwargs: dict, J0: np.ndarray):
@@ -338,6 +420,86 @@ def _solve_with_restarts(residual: Callable, p0: np.ndarray, bounds, max_iterati
         elif last.status == "stopped":  # the callback asked to stop: no restart
             break
     return best if best is not None else last
+
+
+#: ftol and xtol of MINPACK's stage (the polish takes it from there to the rounding level).
+_MINPACK_TOL = 1e-15
+
+
+def _lmder(fun: Callable, jac: Callable, x0: np.ndarray, maxfev: int) -> tuple[np.ndarray, dict, int]:
+    """MINPACK ``lmder`` with tight tolerances: ``(x, infodict, info)`` as `scipy.optimize.leastsq` gives them.
+
+    The extension scipy's `leastsq` wraps is called directly when it is there:
+    `leastsq` itself adds two checking evaluations, a covariance and nine
+    formatted messages per call, a fifth of a small fit. Its public form is the
+    fallback when a scipy version moves or renames the extension.
+    """
+    if _MINPACK_LMDER is not None:
+        try:
+            # A copy: the extension works in the array it is given (leastsq copies as well).
+            return _MINPACK_LMDER(fun, jac, np.array(x0, dtype=float), (), 1, 0, _MINPACK_TOL, _MINPACK_TOL, 0.0, int(maxfev), 100.0, None)
+        except TypeError:  # another signature in this scipy: the public wrapper from now on
+            globals()["_MINPACK_LMDER"] = None
+    out = scipy.optimize.leastsq(fun, x0, Dfun=jac, full_output=True, ftol=_MINPACK_TOL, xtol=_MINPACK_TOL, gtol=0.0, maxfev=int(maxfev))
+    return out[0], out[2], out[4]
+
+
+def _minpack_then_polish(residual: Callable, p0: np.ndarray, r0: np.ndarray, J0: np.ndarray, max_iterations: int,
+                         xtol: float, gtol: float, rounding: float,
+                         curvature: Callable | None = None) -> tuple[LeastSquaresResult, tuple | None, np.ndarray | None] | None:
+    """Unbounded fit: MINPACK's ``lmder`` with the exact Jacobian, then Gauss-Newton to the rounding level.
+
+    ``lmder`` runs the whole damped iteration in compiled code, one residual and
+    one Jacobian call per step, so a small fit costs little more than its model
+    evaluations; its own tests stop on the cost (7-10 certified digits on the
+    NIST problems), and a few full Gauss-Newton steps -- Newton steps with the
+    exact second derivatives (`curvature`) where those converge only linearly --
+    (`least_squares._gauss_newton_polish`) take the estimate to the accuracy the
+    exact Jacobian allows. Returns the result, the SVD of the scaled
+    Jacobian at the solution (for the covariance; None if it failed) and the
+    Jacobian's column norms there (None for a zero residual), or
+    None when MINPACK gives up or the polish does not converge: the caller then
+    runs our own Levenberg-Marquardt with its restarts from `p0`, so nothing is
+    lost but time.
+    """
+    t_start = time.perf_counter()
+    # MINPACK asks for the Jacobian at points whose residual it already has: keep the
+    # last two evaluations (each returns both) instead of evaluating twice (a longer
+    # memory saves under 1 % of the evaluations on the NIST set and costs m x n each).
+    memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {p0.tobytes(): (r0, J0)}
+    count = [1]  # evaluations, the one at p0 included
+
+    def evaluate(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = b.tobytes()
+        hit = memo.get(key)
+        if hit is None:
+            hit = residual(b)
+            count[0] += 1
+            if len(memo) >= 2:
+                del memo[next(iter(memo))]
+            memo[key] = hit
+        return hit
+
+    with np.errstate(all="ignore"):
+        x, info, ier = _lmder(lambda b: evaluate(b)[0], lambda b: evaluate(b)[1], p0, max_iterations)
+        if ier not in (1, 2, 3, 4, 6, 7, 8):  # 5: maxfev reached (0: bad input, not expected here)
+            return None
+        r, J = evaluate(x)
+        if not (np.isfinite(r).all() and np.isfinite(J).all()):
+            return None
+    pol = _gauss_newton_polish(evaluate, x, r, J, xtol, gtol, rounding=rounding, curvature=curvature)
+    if not pol.converged:
+        return None
+    svd = pol.svd if pol.svd is not None else _scaled_svd(pol.J)
+    n = p0.size
+    zero = np.zeros(n, dtype=int)
+    n_eval = count[0]
+    return LeastSquaresResult(
+        x=pol.x, cost=0.5 * float(pol.r @ pol.r), residual=pol.r, jacobian=pol.J, iterations=int(info["njev"]) + pol.steps,
+        n_evaluations=n_eval, n_jacobians=n_eval, status="converged",
+        message=(f"MINPACK lmder with the exact Jacobian, then {pol.steps - pol.newton_steps} Gauss-Newton and "
+                 f"{pol.newton_steps} Newton step(s); {pol.message}"),
+        success=True, seconds=time.perf_counter() - t_start, optimality=pol.optimality, active_mask=zero, solver="lm"), svd, pol.colnorm
 
 
 def _n_params_from_signature(f: Callable) -> int:
@@ -395,8 +557,13 @@ def curve_fit(
     bounds : (lower, upper), optional
         Scalars or arrays of length n.
     method : {None, "lm", "ipopt"}, optional
-        ``None``/``"lm"``: our bounded Levenberg-Marquardt; ``"ipopt"``: IPOPT
-        with a Gauss-Newton Hessian.
+        ``None``/``"lm"``: Levenberg-Marquardt -- unbounded and without solver
+        keywords, MINPACK's ``lmder`` with the exact Jacobian polished by
+        (Gauss-)Newton steps to the rounding level (the fast route; the
+        message says so), else our bounded Levenberg-Marquardt, which also
+        takes over when the fast route fails or ends where a parameter no
+        longer influences the model; ``"ipopt"``: IPOPT with a Gauss-Newton
+        Hessian.
     full_output : bool, optional
         Also return ``infodict, mesg, ier`` as scipy does.
     **kwargs
@@ -436,7 +603,7 @@ def curve_fit(
                              "(fit real and imaginary parts as two real channels, e.g. stacked)")
     ydata = np.asarray(ydata, dtype=float)
     x = np.asarray(xdata, dtype=float)
-    if check_finite and (not np.all(np.isfinite(ydata)) or not np.all(np.isfinite(x))):
+    if check_finite and not (np.isfinite(ydata).all() and np.isfinite(x).all()):
         raise InputError("xdata or ydata contains non-finite values (NaN or inf); remove them or pass check_finite=False")
     y = ydata.ravel()
     n_points = y.size
@@ -460,6 +627,8 @@ def curve_fit(
     # Weighting: residual w(f - y) with w = 1/sigma or the inverse Cholesky factor.
     if sigma is None:
         transform: Callable[[np.ndarray], np.ndarray] = lambda v: v  # noqa: E731
+        # The transpose of the weighting, for the second-order term sum_i r_i d2r_i.
+        transform_t: Callable[[np.ndarray], np.ndarray] = transform
     else:
         s = np.asarray(sigma, dtype=float)
         if s.shape == (n_points,):
@@ -467,22 +636,29 @@ def curve_fit(
                 raise InputError("sigma must be finite and > 0 for every data point")
             w = 1.0 / s
             transform = lambda v: (v.T * w).T if v.ndim == 2 else v * w  # noqa: E731
+            transform_t = lambda v: v * w  # noqa: E731
         elif s.shape == (n_points, n_points):
             try:
                 L = np.linalg.cholesky(s)
             except np.linalg.LinAlgError:
                 raise InputError("sigma (a covariance matrix) is not positive definite") from None
             transform = lambda v: scipy.linalg.solve_triangular(L, v, lower=True, check_finite=False)  # noqa: E731
+            transform_t = lambda v: scipy.linalg.solve_triangular(L, v, lower=True, trans="T", check_finite=False)  # noqa: E731
         else:
             raise InputError(f"sigma has shape {s.shape}; it must be ({n_points},) or ({n_points}, {n_points})")
 
     traced = _traced(f, n, x2.shape[0], n_points)
     fun_model = traced.fun
 
-    lo, hi = _as_bounds(bounds, n)
-    if not np.all(np.isfinite(p0)):
+    if not np.isfinite(p0).all():
         raise InputError(f"p0 = {list(p0)} contains non-finite values; give a finite start")
-    outside = np.flatnonzero((p0 < lo) | (p0 > hi))
+    # The default (-inf, inf) needs no arrays (checking them is a tenth of a small fit).
+    unbounded = (type(bounds) is tuple and len(bounds) == 2 and all(type(b) is float for b in bounds)
+                 and bounds[0] == -math.inf and bounds[1] == math.inf)
+    if not unbounded:
+        lo, hi = _as_bounds(bounds, n)
+        unbounded = not (np.isfinite(lo).any() or np.isfinite(hi).any())
+    outside = np.zeros(0, dtype=int) if unbounded else np.flatnonzero((p0 < lo) | (p0 > hi))
     if outside.size:
         # As scipy: a start outside the box is refused, not silently clipped.
         k = int(outside[0])
@@ -494,8 +670,8 @@ def curve_fit(
             traced.evaluator(np.ascontiguousarray(x2), p0, y0, J0)
     else:
         y0, J0 = (np.asarray(v) for v in fun_model(x2, p0))
-    bad = np.flatnonzero(~np.isfinite(y0.ravel()))
-    if bad.size or not np.all(np.isfinite(J0)):
+    if not (np.isfinite(y0).all() and np.isfinite(J0).all()):
+        bad = np.flatnonzero(~np.isfinite(y0.ravel()))
         k = int(bad[0]) if bad.size else int(np.flatnonzero(~np.all(np.isfinite(J0), axis=1))[0])
         raise InputError(f"f(xdata, *p0) or its derivative is not finite at data point {k} (p0 = {list(p0)}); choose a p0 where the "
                          "model is defined, and write f with casadi operations (float() or math.* of a symbol gives NaN or fails)")
@@ -505,6 +681,7 @@ def curve_fit(
         raise InputError(f"give the iteration cap once: {', '.join(given)} are the same option (max_iter)")
     default_cap = 200 * (n + 1) if method != "ipopt" else 500
     max_iterations = int(kwargs.pop(given[0])) if given else default_cap
+    svd = None
     if method == "ipopt":
         kind = "none" if sigma is None else ("vector" if np.ndim(sigma) == 1 else "matrix")
         resid = _ipopt_residual(f, fun_model, n, x2.shape, kind)
@@ -542,15 +719,37 @@ def curve_fit(
         # Run to machine precision: no cost test (it stops on rounding noise of the
         # cost); the exact Jacobian lets the end game go on the gradient until the
         # step or the gradient vanishes, which is what certified digits need.
+        tuned = bool(kwargs or given)
         kwargs.setdefault("ftol", 0.0)
         kwargs.setdefault("xtol", 1e-15)
         kwargs.setdefault("gtol", 1e-15)
-        res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, transform(J0))
+        res = fast = None
+        wJ0 = transform(J0)
+        if not tuned and unbounded and n_points >= n:  # (MINPACK needs at least as many residuals as parameters)
+            # Unbounded with the default options: MINPACK first (fast), unless it ends where a
+            # parameter stopped mattering -- then the restarts below decide.
+            curvature = None
+            if ev is not None:
+                def curvature(pv: np.ndarray, r: np.ndarray) -> np.ndarray:
+                    # sum_i r_i d2r_i/dp2 = sum_i u_i d2f_i/dp2 with u = W^T r; traced on first use only.
+                    curv = traced.curvature()
+                    return curv(xc, pv, transform_t(r)) if curv is not None else np.full((n, n), np.nan)
+            fast = _minpack_then_polish(residual, p0, transform(y0.ravel() - y), wJ0, max_iterations, kwargs["xtol"], kwargs["gtol"],
+                                        _EPS * _norm(transform(y)) / math.sqrt(n_points), curvature)
+            if fast is not None and not _degenerate(fast[0], wJ0, fast[2]):
+                res, svd = fast[:2]
+        if res is None:
+            res = _solve_with_restarts(residual, p0, bounds, max_iterations, kwargs, wJ0)
+            if fast is not None and (res.status != "converged" or fast[0].cost < res.cost):
+                res, svd = fast[:2]  # as among the restarts: the lowest converged cost, degenerate or not
 
     if res.status != "converged":
         raise RuntimeError(f"Optimal parameters not found: {res.message}")
-    pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)
-    if not np.all(np.isfinite(pcov)):
+    if svd is not None:  # the factorisation of the last Gauss-Newton step (or one more), at the solution
+        pcov = _covariance_from_scaled_svd(*svd, res.cost, n_points, absolute_sigma=absolute_sigma)
+    else:
+        pcov = covariance_from_jacobian(res.jacobian, res.cost, n_points, absolute_sigma=absolute_sigma)
+    if not np.isfinite(pcov).all():
         warnings.warn("Covariance of the parameters could not be estimated", CurveFitWarning, stacklevel=2)
     popt = res.x
     if full_output:

@@ -15,6 +15,11 @@ Jacobian allows (10+ certified NIST digits). Bounds are handled by an active set
 (variables held at a bound when the gradient pushes them outwards) and by
 projecting the step onto the box.
 
+`_gauss_newton_polish` (used by `curve_fit` after MINPACK) takes a point near an
+unconstrained minimum to the rounding level of the residuals with full
+Gauss-Newton steps, or Newton steps when the caller supplies the second-order
+term and Gauss-Newton converges only linearly.
+
 `solve_ipopt_gauss_newton` solves the same problem with IPOPT and a
 Gauss-Newton Hessian for residuals written as CasADi Functions, so both solvers
 can be compared on one residual.
@@ -35,6 +40,8 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 from scipy.linalg.lapack import dgesdd as _gesdd
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from ipmc_opt.api import renamed_keywords
 from ipmc_opt import InputError
@@ -54,6 +61,10 @@ _EPS = np.finfo(float).eps
 #: Relative cost changes below this count as rounding noise of the residuals (which
 #: carry the rounding of the data, |y| eps, against a much smaller |r|).
 _END_GAME_RTOL = 1e-10
+#: Gauss-Newton polish: converged when the step is within this factor of the step the
+#: rounding of the residuals gives, or stopped shrinking within `_NOISE_STALL` of it (on
+#: the NIST problems the certified 11 digits are reached below about 1e3 times).
+_NOISE_STEPS, _NOISE_STALL = 10.0, 100.0
 
 
 @dataclass
@@ -489,6 +500,199 @@ def _levenberg_marquardt(fun, x0, bounds, x_scale, max_iter, ftol, xtol, gtol, c
     return done("max_iterations", f"reached max_iter={max_iter} before the convergence tests passed", int(max_iter), active)
 
 
+@dataclass
+class _Polished:
+    """Outcome of `_gauss_newton_polish`: the last point, its residual and Jacobian, and how it ended."""
+
+    converged: bool
+    x: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    steps: int
+    evaluations: int
+    message: str
+    #: Largest cosine between the residual and a Jacobian column at `x`.
+    optimality: float
+    #: ``(s, VT, D)``: SVD of the column-scaled Jacobian ``J / D`` at `x`, when the last iteration computed it.
+    svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    #: How many of the `steps` were Newton steps (with the second-order term).
+    newton_steps: int = 0
+    #: Column norms of `J` (None when the residual is exactly zero).
+    colnorm: np.ndarray | None = None
+
+
+def _gauss_newton_polish(fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray, r: np.ndarray, J: np.ndarray,
+                         xtol: float, gtol: float, max_steps: int = 60, rounding: float = 0.0,
+                         curvature: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> _Polished:
+    """Gauss-Newton (or Newton) steps from a point near an unconstrained minimum, to the rounding level.
+
+    For a start that another solver (MINPACK) has brought within a few digits of
+    the optimum, full Gauss-Newton steps -- the scaled minimum-norm
+    least-squares step through the SVD, never the normal equations -- gain
+    digits quickly on small-residual problems. On large-residual ones they
+    converge only linearly; when a step is not a hundred times shorter than the one
+    before and `curvature` is given (``curvature(x, r) -> sum_i r_i d2r_i/dx2``,
+    n x n), the steps are full Newton steps instead, solved in the singular
+    basis of the scaled Jacobian as ``(I + S^-1 V^T D^-1 B D^-1 V S^-1) y = U^T r``
+    so the condition number is not squared (Gauss-Newton again where that
+    matrix is not positive definite). A trial that increases the cost is
+    shortened tenfold; once the model promises only rounding-level reductions
+    (relative 1e-10) costs are no longer compared. The stopping tests are
+    those of `levenberg_marquardt` (the residual orthogonal to the Jacobian
+    columns within `gtol`, the scaled step below ``xtol * (xtol + ||D x||)``),
+    plus the rounding level: the step within 10 times the step that the
+    rounding of the residuals alone produces (each residual known to
+    `rounding` + eps |r_i|, amplified by the inverse singular values), or
+    within 100 times and no longer shrinking.
+
+    Not converged (a trial kept increasing the cost, a non-finite value,
+    `max_steps` used up) tells the caller to run the damped method instead.
+    """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        return _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature)
+
+
+def _newton_direction(B: np.ndarray, s: np.ndarray, VT: np.ndarray, D: np.ndarray, utr: np.ndarray) -> np.ndarray | None:
+    """``q = V S^-1 (I + K)^-1 U^T r`` with ``K = S^-1 V^T D^-1 B D^-1 V S^-1``; None unless ``I + K`` is positive definite."""
+    W = VT / D  # rows v_k^T D^-1
+    K = (W @ B @ W.T) / (s[:, None] * s)
+    K.flat[:: K.shape[0] + 1] += 1.0
+    c, info = _potrf(K, lower=1, clean=0)
+    if info != 0:
+        return None
+    y, info = _potrs(c, utr, lower=1)
+    return VT.T @ (y / s) if info == 0 else None
+
+
+def _polish_steps(fun, x, r, J, xtol, gtol, max_steps, rounding, curvature) -> _Polished:
+    m, n = J.shape
+    cost = 0.5 * float(r @ r)
+    nfev = 0
+    last_dnorm = math.inf
+    thresh = _EPS * max(m, n)
+    newton = False
+    n_newton = 0
+    for step_no in range(max_steps + 1):
+        if cost == 0.0:
+            return _Polished(True, x, r, J, step_no, nfev, "the residual is exactly zero", 0.0, None, n_newton)
+        g = J.T @ r
+        colnorm = np.sqrt(np.einsum("ij,ij->j", J, J))
+        D = np.where(colnorm > 0, colnorm, 1.0)  # a zero column has g = 0 there: cosine 0
+        rnorm = math.sqrt(2.0 * cost)
+        cos_max = float(np.max(np.abs(g) / D)) / rnorm
+        if cos_max <= gtol:
+            return _Polished(True, x, r, J, step_no, nfev,
+                             f"gradient test: residual orthogonal to the Jacobian columns within gtol={gtol:g}", cos_max, None, n_newton, colnorm)
+        if step_no == max_steps:
+            break
+        U, s, VT, info = _gesdd(J / D, full_matrices=0)
+        if info != 0 or not s[0] > 0:
+            break
+        svd = (s, VT, D)
+        utr = U.T @ r
+        if not s[-1] > thresh * s[0]:  # minimum-norm step on the numerically independent directions (lstsq's rcond)
+            keep = s > thresh * s[0]
+            s, VT, utr = s[keep], VT[keep], utr[keep]
+        q = VT.T @ (utr / s)  # the negative scaled Gauss-Newton step: p = -q / D
+        dnorm, xnorm = _norm(q), _norm(D * x)
+        if dnorm <= xtol * (xtol + xnorm):
+            return _Polished(True, x, r, J, step_no, nfev,
+                             f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton, colnorm)
+        # The Gauss-Newton model predicts 0.5 ||U^T r||^2; rounding level in the end game.
+        if 0.5 * float(utr @ utr) <= _END_GAME_RTOL * cost:
+            noise = (rounding + _EPS * rnorm / math.sqrt(m)) * _norm(1.0 / s)
+            if dnorm <= _NOISE_STEPS * noise or (dnorm <= _NOISE_STALL * noise and dnorm >= last_dnorm):
+                # The damped method would shorten this step until the step test holds and end at
+                # this x as well: steps of rounding size only move x within its noise.
+                return _Polished(True, x, r, J, step_no, nfev,
+                                 "end game: the Gauss-Newton step is down to the rounding of the residuals", cos_max, svd, n_newton, colnorm)
+        B = None
+        if curvature is not None and (newton or dnorm > 0.01 * last_dnorm):
+            # Linear convergence: the second-order term of the residuals matters; Newton instead.
+            newton = True
+            B = curvature(x, r)
+            qn = _newton_direction(B, s, VT, D, utr) if np.isfinite(B).all() else None
+            if qn is not None:
+                q, dnorm = qn, _norm(qn)
+                n_newton += 1
+            else:
+                B = None
+        p = -q / D
+        Jp = J @ p
+        rJp = float(r @ Jp)
+        quad = float(Jp @ Jp) + (float(p @ B @ p) if B is not None else 0.0)
+        end_game = -rJp - 0.5 * quad <= _END_GAME_RTOL * cost
+        t = 1.0
+        for _ in range(6):
+            x_new = x + t * p
+            r_new, J_new = fun(x_new)
+            nfev += 1
+            cost_new = 0.5 * float(r_new @ r_new)
+            # One sum tells whether any entry of J is inf or NaN (an overflowing sum of finite entries
+            # counts as non-finite as well, which only sends the caller to the damped method).
+            if not (math.isfinite(cost_new) and math.isfinite(float(J_new.sum()))):
+                return _Polished(False, x, r, J, step_no, nfev, "a non-finite residual or Jacobian at a Gauss-Newton step", cos_max)
+            actred = cost - cost_new
+            if end_game and abs(actred) <= _END_GAME_RTOL * cost:
+                break  # cost changes at rounding level: comparing them says nothing
+            pred = t * (-rJp - 0.5 * t * quad)
+            if pred > 0 and actred > 1e-4 * pred:
+                break
+            t *= 0.1
+            if t * dnorm <= xtol * (xtol + xnorm):
+                return _Polished(True, x, r, J, step_no, nfev,
+                                 f"step test: scaled step below xtol={xtol:g} relative to the scaled solution", cos_max, svd, n_newton, colnorm)
+        else:
+            return _Polished(False, x, r, J, step_no, nfev, "Gauss-Newton steps stopped reducing the cost", cos_max)
+        last_dnorm = t * dnorm
+        x, r, J, cost = x_new, r_new, J_new, cost_new
+    return _Polished(False, x, r, J, max_steps, nfev, f"no convergence in {max_steps} Gauss-Newton steps", float("nan"))
+
+
+def _scaled_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(s, VT, D)``: thin SVD of the column-scaled ``J / D`` (D the column norms, 1 for a zero column); None if it fails."""
+    colnorm = np.sqrt(np.einsum("ij,ij->j", J, J))
+    D = np.where(colnorm > 0, colnorm, 1.0)
+    _, s, VT, info = _gesdd(J / D, compute_uv=1, full_matrices=0)
+    return (s, VT, D) if info == 0 else None
+
+
+def _covariance_from_scaled_svd(s: np.ndarray, VT: np.ndarray, D: np.ndarray, cost: float, n_data: int,
+                               absolute_sigma: bool = False) -> np.ndarray:
+    """`covariance_from_jacobian` from the SVD ``J / D = U diag(s) VT`` of the column-scaled Jacobian.
+
+    ``(J^T J)^-1 = D^-1 V diag(s^-2) V^T D^-1``; a singular value below
+    ``eps * max(m, n) * s_max`` of the scaled matrix (the rank test of the
+    step) gives ``inf`` everywhere, as `covariance_from_jacobian`.
+
+    Parameters
+    ----------
+    s, VT : ndarray
+        Singular values (descending) and right singular vectors (rows) of ``J / D``.
+    D : ndarray, shape (n,)
+        Column scaling.
+    cost : float
+        ``0.5 * ||r||^2`` at the optimum.
+    n_data : int
+        Number of residuals m.
+    absolute_sigma : bool, optional
+        True when the residual is already weighted by the true noise sigma.
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        Covariance, or ``inf`` everywhere when it cannot be estimated.
+    """
+    n = D.size
+    if s.size < n or not s[0] > 0 or s[-1] <= _EPS * max(n_data, n) * s[0] or (not absolute_sigma and n_data <= n):
+        return np.full((n, n), np.inf)
+    W = VT.T / (s * D[:, None])  # D^-1 V diag(1/s)
+    pcov = W @ W.T
+    if not absolute_sigma:
+        pcov *= 2.0 * float(cost) / (n_data - n)
+    return pcov
+
+
 def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: float) -> float:
     """Damping for which the scaled step ``||diag(s/(s^2+lam)) U^T r||`` meets the trust radius.
 
@@ -707,7 +911,7 @@ def covariance_from_jacobian(jacobian: np.ndarray, cost: float, n_data: int | No
     if not np.all(np.isfinite(J)) or n == 0:
         return cov
     s, VT = _singular_values_and_vectors(J)
-    if s.size == 0 or s[0] == 0:
+    if s.size < n or s[0] == 0:  # fewer residuals than parameters: J^T J is singular
         return cov
     keep = s > _EPS * max(J.shape) * s[0]
     if not np.all(keep):
