@@ -19,6 +19,22 @@ discretisation error as it would meet model error on a real strip. One further r
 written to ``examples/data/validation/`` and is NOT used by the fit: it is the
 held-out experiment for ``ipmc validate``.
 
+Sensing records of the same "true" strips go to ``examples/data/sensing/``
+(a subfolder, so ``examples/data/*.csv`` stays the actuation set): a probe
+imposes a displacement at the tip and the terminals are measured, short
+circuit (transimpedance amplifier: current, plus the probe's reaction force)
+or open circuit (voltage amplifier: terminal voltage). The true strip senses
+more strongly than reciprocity predicts, `TRUE_GAMMA_S` = 0.18 V against
+alpha_0 = 0.11 V (sensing and actuation are driven by different ion/solvent
+mechanisms in real IPMCs). Sensing noise:
+
+* current: 5 nA standard deviation (a transimpedance amplifier; the signal is ~0.5 uA),
+* terminal voltage: 0.3 uV (a low-noise voltage amplifier; the signal is ~20 uV),
+* reaction force: 1 uN (a micro-force sensor on the probe).
+
+The probe's motion stays below 0.1 f_1 of each strip (the quasi-static range
+of the sensing model) and below 2 % of the strip length.
+
 Run from the repository root::
 
     python examples/make_example_data.py            # writes examples/data/
@@ -27,18 +43,20 @@ and then::
 
     ipmc identify examples/data/*.csv --out result.json
     ipmc validate result.json examples/data/validation/*.csv
+    ipmc identify examples/data/*.csv examples/data/sensing/*.csv --free all,gamma_s --out joint.json
 """
 
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 import ipmc_opt
 from identification.data import Experiment, write_csv
-from ipmc_opt.fileio import write_json_atomic
+from ipmc_opt.fileio import csv_table_text, write_json_atomic, write_text_atomic
 
 #: Generating ("true") parameter values [SI]; reference values in the comments.
 TRUE_VALUES = {
@@ -56,8 +74,12 @@ TRUE_VALUES = {
     "rho_m": 1700.0,    # 2000 kg/m^3  (-15 %)
     "zeta": 0.12,       # 0.1          (+20 %)
 }
+#: Sensing coupling of the true strip [V]: 1.6 times its alpha_0 (reference start: alpha_0 = 0.13 V).
+TRUE_GAMMA_S = 0.18
 #: Sensor noise standard deviations [SI].
 NOISE = {"current_A": 0.2e-3, "displacement_m": 1.5e-6, "force_N": 0.1e-3}
+#: Sensor noise of the sensing records [SI] (nA, uV and uN instruments, not the actuation ones).
+SENSING_NOISE = {"current_A": 5e-9, "terminal_voltage_V": 0.3e-6, "reaction_force_N": 1e-6}
 #: Segments of the "true" strip: four times the fit's default (10), so the fit meets
 #: discretisation error as it would meet model error on a real strip.
 N_SEGMENTS = 40
@@ -105,9 +127,33 @@ VALIDATION = [
 ]
 
 
+def _pulse(duration: float, amplitude: float, rise: float = 1.0, up: float = 0.5, down: float | None = None):
+    """Probe displacement: raised-cosine rise from 0 to ``amplitude`` at ``up`` s (over ``rise`` s), back at ``down``."""
+    t = np.arange(int(round(duration / DT))) * DT
+    edge = lambda t0: 0.5 - 0.5 * np.cos(np.pi * np.clip((t - t0) / rise, 0.0, 1.0))  # noqa: E731
+    x = edge(up) - (edge(down) if down is not None else 0.0)
+    return t, amplitude * x
+
+
+def _probe_sine(duration: float, amplitude: float, freq_hz: float, start: float = 0.2):
+    t = np.arange(int(round(duration / DT))) * DT
+    return t, np.where(t >= start, amplitude * np.sin(2 * np.pi * freq_hz * (t - start)), 0.0)
+
+
+#: Sensing records (file name, strip, (t, imposed tip displacement), load, measured channels, description).
+SENSING = [
+    ("A_sense_short_sine_0mm5_0Hz5.csv", "A", _probe_sine(6.0, 0.5e-3, 0.5), "short", ("current_A", "reaction_force_N"),
+     "short circuit, 0.5 mm amplitude tip sine at 0.5 Hz"),
+    ("A_sense_open_pulse_0mm5.csv", "A", _pulse(8.0, 0.5e-3, up=0.5, down=4.5), "open", ("terminal_voltage_V",),
+     "open circuit, 0.5 mm tip pulse (1 s raised-cosine edges at 0.5 s and 4.5 s)"),
+    ("B_sense_short_pulse_0mm8.csv", "B", _pulse(8.0, 0.8e-3, up=0.5, down=4.5), "short", ("current_A",),
+     "short circuit, 0.8 mm tip pulse (1 s raised-cosine edges at 0.5 s and 4.5 s)"),
+]
+
+
 def true_parameters() -> ipmc_opt.Parameters:
-    """The generating parameter set as an `ipmc_opt.Parameters`."""
-    return ipmc_opt.Parameters.reference().replace(**TRUE_VALUES)
+    """The generating parameter set as an `ipmc_opt.Parameters` (gamma_s set, not tied to alpha_0)."""
+    return ipmc_opt.Parameters.reference().replace(**TRUE_VALUES, gamma_s=TRUE_GAMMA_S)
 
 
 def clean_response(geometry: ipmc_opt.Geometry, t: np.ndarray, v: np.ndarray, params: ipmc_opt.Parameters,
@@ -155,6 +201,45 @@ def simulate_experiment(name: str, strip: str, tv: tuple[np.ndarray, np.ndarray]
                       metadata={"sample": f"strip-{strip} (synthetic)", "comments": comments}, source=name)
 
 
+def clean_sensing(geometry: ipmc_opt.Geometry, t: np.ndarray, d: np.ndarray, load: str,
+                  params: ipmc_opt.Parameters, n_segments: int = N_SEGMENTS, substeps: int = SUBSTEPS) -> dict:
+    """Noise-free channels of a sensing record of the "true" strip (``n_segments``, ``substeps`` per sample)."""
+    model = ipmc_opt.IPMCModel(geometry, n_segments=n_segments, substeps=substeps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the records stay inside the model's validity range
+        res = model.simulate_sensing(t, displacement=d, load=load, params=params)
+    return {"current_A": res.current, "terminal_voltage_V": res.voltage, "reaction_force_N": res.force}
+
+
+def sensing_text(name: str, strip: str, td: tuple[np.ndarray, np.ndarray], load: str, channels: tuple[str, ...],
+                 description: str, rng: np.random.Generator) -> str:
+    """CSV text of one synthetic sensing record (``# mode: sensing``) with sensor noise.
+
+    Parameters
+    ----------
+    name, strip, td, load, channels, description
+        One entry of `SENSING`.
+    rng : numpy.random.Generator
+        Noise source.
+
+    Returns
+    -------
+    str
+    """
+    geometry = STRIPS[strip]
+    t, d = td
+    clean = clean_sensing(geometry, t, d, load, true_parameters())
+    columns = {"time_s": t, "imposed_displacement_m": d}
+    columns.update({c: clean[c] + SENSING_NOISE[c] * rng.standard_normal(t.size) for c in channels})
+    meta = [("mode", "sensing"), ("load_ohm", "inf" if load == "open" else "0"),
+            ("load_position_m", float(geometry.force_position)), ("sample", f"strip-{strip} (synthetic)")]
+    meta += [(k, v) for k, v in geometry.to_dict().items() if k != "force_position_m"]
+    comments = ["SYNTHETIC data generated by examples/make_example_data.py (not a measurement)",
+                f"{description}; true parameters (gamma_s included) in ../TRUE_PARAMETERS.json",
+                "noise sigma: " + ", ".join(f"{c} {SENSING_NOISE[c]:g}" for c in channels)]
+    return csv_table_text(columns, meta, comments, precision=8)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Write the example files; return the exit status."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -169,14 +254,22 @@ def main(argv: list[str] | None = None) -> int:
             exp = simulate_experiment(*item, rng=rng)
             write_csv(exp, folder / item[0], precision=8)
             print(f"wrote {folder / item[0]}")
+    # a noise stream of its own, so the actuation files do not change when sensing records are added
+    (out / "sensing").mkdir(exist_ok=True)
+    rng_sense = np.random.default_rng(args.seed + 1)
+    for item in SENSING:
+        write_text_atomic(out / "sensing" / item[0], sensing_text(*item, rng=rng_sense))
+        print(f"wrote {out / 'sensing' / item[0]}")
     truth = {
         "description": "SYNTHETIC example set: generating parameters of examples/data/*.csv (see examples/make_example_data.py)",
         "n_segments": N_SEGMENTS,
         "substeps": SUBSTEPS,
         "noise_sigma": NOISE,
+        "sensing_noise_sigma": SENSING_NOISE,
         "strips": {k: g.to_dict() for k, g in STRIPS.items()},
+        # gamma_s (the sensing coupling) only acts on the sensing records in sensing/
         "parameters": {n: {"value": float(true_parameters()[n]), "unit": true_parameters().entries[n].unit}
-                       for n in ipmc_opt.PARAM_NAMES},
+                       for n in ipmc_opt.PARAM_NAMES + ("gamma_s",)},
     }
     write_json_atomic(out / "TRUE_PARAMETERS.json", truth)
     print(f"wrote {out / 'TRUE_PARAMETERS.json'}")

@@ -18,7 +18,8 @@ import math
 import sys
 from pathlib import Path
 
-from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt import InputError, Parameters
+from ipmc_opt.parameters import ALL_PARAM_NAMES, PARAM_NAMES
 from ipmc_opt.errors import MAX_SEGMENTS, check_finite_result, check_integer, parse_number
 from ipmc_opt.clihelp import renamed_option
 from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
@@ -38,7 +39,8 @@ def register(subparsers) -> None:
         "identify", help="fit the IPMC parameters to measured files",
         description="Fit one intensive IPMC parameter set to all DATA files together (strips of different sizes "
                     "included) and write the result file. Exit status: 0 converged, 1 not converged, 2 bad input.")
-    p.add_argument("data", nargs="+", metavar="DATA", help="measured files (.csv, .h5, .hdf5, .mat)")
+    p.add_argument("data", nargs="+", metavar="DATA",
+                   help="measured files (.csv, .h5, .hdf5, .mat); sensing records ('# mode: sensing' CSV) may be mixed in")
     p.add_argument("--out", required=True, metavar="RESULT.json", help="result file to write")
     add_fit_arguments(p)
     p.add_argument("--plot", metavar="FIG.png", help="plot data vs model per experiment and channel, with residuals")
@@ -76,7 +78,9 @@ def add_fit_arguments(p) -> None:
     p : argparse.ArgumentParser
         The subcommand's parser.
     """
-    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters to fit (default: all not fixed)")
+    p.add_argument("--free", metavar="NAMES",
+                   help="comma-separated parameters to fit (default: the 13 strip parameters not fixed; 'all' names "
+                        "them, so --free all,gamma_s also fits the sensing coupling, otherwise tied to alpha_0)")
     p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE", help="hold a parameter at VALUE [SI] (repeatable)")
     p.add_argument("--start", metavar="FILE", help="start values (parameter JSON or a previous result file); default: reference strip")
     p.add_argument("--multistart", type=_positive_int, default=1, metavar="K", help="number of starts (default 1)")
@@ -106,8 +110,8 @@ def fit_settings(args: argparse.Namespace) -> tuple[list[str] | None, dict[str, 
         (None: estimated) and the start parameters.
     """
     free = _parse_free(args.free)
-    fixed = _parse_assignments(args.fix, "--fix", PARAM_NAMES)
-    sigma = _parse_assignments(args.sigma, "--sigma", ("current_A", "displacement_m", "force_N")) or None
+    fixed = _parse_assignments(args.fix, "--fix", ALL_PARAM_NAMES)
+    sigma = _parse_assignments(args.sigma, "--sigma", SIGMA_CHANNELS) or None
     for name, value in (sigma or {}).items():
         if not value > 0:
             raise InputError(f"--sigma {name}={value:g}: a noise sigma must be > 0")
@@ -118,6 +122,10 @@ def fit_settings(args: argparse.Namespace) -> tuple[list[str] | None, dict[str, 
         except InputError as exc:
             raise InputError(f"--fix {name}={value:g}: {exc}") from None
     return free, fixed, sigma, base
+
+
+#: Channels ``--sigma`` accepts: actuation, then sensing (a sigma applies to every record with that channel).
+SIGMA_CHANNELS = ("current_A", "displacement_m", "force_N", "terminal_voltage_V", "reaction_force_N")
 
 
 def _positive_int(text: str) -> int:
@@ -154,11 +162,14 @@ def _parse_free(text: str | None) -> list[str] | None:
     if text is None:
         return None
     names = [n.strip() for n in text.split(",") if n.strip()]
+    if "all" in names:  # the 13 strip parameters (gamma_s only when named)
+        k = names.index("all")
+        names = list(dict.fromkeys(names[:k] + list(PARAM_NAMES) + names[k + 1:]))
     if not names:
-        raise InputError(f"--free {text!r} names no parameter; give comma-separated names from {', '.join(PARAM_NAMES)}")
-    bad = [n for n in names if n not in PARAM_NAMES]
+        raise InputError(f"--free {text!r} names no parameter; give comma-separated names from {', '.join(ALL_PARAM_NAMES)}")
+    bad = [n for n in names if n not in ALL_PARAM_NAMES]
     if bad:
-        raise InputError(f"--free: unknown parameter {bad[0]!r}; known: {', '.join(PARAM_NAMES)}")
+        raise InputError(f"--free: unknown parameter {bad[0]!r}; known: {', '.join(ALL_PARAM_NAMES)}")
     return names
 
 

@@ -427,10 +427,42 @@ def read_csv(path: str | os.PathLike) -> Experiment:
     source = os.fspath(path)
     with _open_binary(Path(path), source) as fh:
         try:
+            mode, header = _peek_mode(fh, source)
+            if mode == "sensing" or (mode is None and header is not None and _sensing_header(header)):
+                # sensing records have their own reader (read_sensing_record refuses one without '# mode:')
+                from .sensing import read_sensing_record
+
+                return read_sensing_record(path)
+            if mode is not None and mode != "actuation":
+                raise InputError(f"{source}: '# mode: {mode}' is not known; use 'actuation' (the default) or 'sensing'")
+            fh.seek(0)
             n_lines = _count_lines(fh)
             return _read_csv_stream(fh, n_lines, source)
         except OSError as exc:
             raise InputError(f"{source}: unreadable file ({exc.strerror or exc})") from None
+
+
+def _peek_mode(fh, source: str) -> tuple[str | None, list[str] | None]:
+    """The ``# mode:`` value (None: absent) and the header row of a CSV, from its first lines."""
+    mode, header = None, None
+    for lineno, raw in enumerate(fh, start=1):
+        line = _decode_text(raw[3:] if lineno == 1 and raw.startswith(b"\xef\xbb\xbf") else raw, source, lineno).strip()
+        if not line:
+            continue
+        if not line.startswith("#"):
+            header = [h.strip() for h in line.split(",")]
+            break
+        key, sep, value = line[1:].strip().partition(":")
+        if sep and key.strip().lower() == "mode":
+            mode = value.strip().lower()
+    fh.seek(0)
+    return mode, header
+
+
+def _sensing_header(header: list[str]) -> bool:
+    from .sensing import looks_like_sensing
+
+    return looks_like_sensing(header)
 
 
 def _read_csv_stream(fh, n_lines: int, source: str) -> Experiment:

@@ -44,6 +44,7 @@ from scipy import stats
 
 import ipmc_opt
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.parameters import ALL_PARAM_NAMES
 
 from .least_squares import (
     LeastSquaresResult,
@@ -302,7 +303,7 @@ class IPMCIdentifier:
         if not names:
             raise InputError("no free parameter left to fit; free at least one (--free) or fix fewer (--fix)")
         # Parameters whose start is 0 on a log scale (rho_s, j_0, R_0 = 0 means "absent") stay fixed.
-        return [n for n in PARAM_NAMES if n in names]
+        return [n for n in ALL_PARAM_NAMES if n in names]
 
     def _check_config(self) -> None:
         if self.method not in SOLVERS:
@@ -417,6 +418,8 @@ class IPMCIdentifier:
             raise InputError("no experiments given; at least one measured record is needed")
         start = self._start_params()
         free = self._free_names(start)
+        if "gamma_s" in free:  # fitted on its own: untied, starting from its current (tied) value
+            start = start.with_free(["gamma_s"])
         warnings: list[str] = []
         self.sigma_used_ = self.sigma
         params = start
@@ -505,7 +508,7 @@ class IPMCIdentifier:
         fitted = problem.parameters_at(best.x) if names else problem.params
         estimates: dict[str, ParameterEstimate] = {}
         self.stderr_, self.ci95_ = {}, {}
-        for n in PARAM_NAMES:
+        for n in ALL_PARAM_NAMES:
             entry = fitted.entries[n]
             if n in names:
                 i = names.index(n)
@@ -522,7 +525,7 @@ class IPMCIdentifier:
                 self.stderr_[n] = stderr
                 self.ci95_[n] = ci
             else:
-                estimates[n] = ParameterEstimate(n, entry.value, entry.unit, None, None, False, start[n])
+                estimates[n] = ParameterEstimate(n, entry.value, entry.unit, None, None, False, start[n], entry.tied_to)
         at_bound = [names[i] for i in range(len(names)) if best.active_mask.size and best.active_mask[i] != 0]
         if at_bound:
             warnings.append(f"{', '.join(at_bound)} ended at the search bound (start x/÷ {self.search_factor:g}); "
@@ -550,17 +553,19 @@ class IPMCIdentifier:
             # the weights of the final solve [SI], so the residual can be re-evaluated (ipmc report)
             "noise_sigma": noise,
         }
-        final = ipmc_opt.Parameters({n: _replace_entry(fitted.entries[n], estimates[n]) for n in PARAM_NAMES})
+        final = ipmc_opt.Parameters({n: _replace_entry(fitted.entries[n], estimates[n]) for n in ALL_PARAM_NAMES})
         self.params_ = final
         self.covariance_ = cov
         self.correlation_ = corr
         self.free_names_ = names
         self.solver_result_ = best
         self.problem_ = problem
-        ident = identifiability(best.jacobian, names, rtol=self.identifiability_rtol) if names and np.all(np.isfinite(best.jacobian)) else None
+        usable = bool(names) and bool(np.all(np.isfinite(best.jacobian)))
+        ident = identifiability(best.jacobian, names, rtol=self.identifiability_rtol) if usable else None
+        kinds = record_kinds(problem, best.jacobian, names, rtol=self.identifiability_rtol) if usable else {}
         self.result_ = IdentificationResult(parameters=estimates, fit=fit_table, solver=solver_info, warnings=list(warnings),
                                             free_names=names, covariance=cov, correlation=corr, noise_sigma=noise,
-                                            identifiability=ident)
+                                            identifiability=ident, record_kinds=kinds)
 
     def predict(self, experiments: Sequence) -> list[dict[str, np.ndarray]]:
         """Model output of the fitted parameters for each experiment's measured channels.
@@ -584,6 +589,110 @@ class IPMCIdentifier:
             # outputs; a new problem would build another record graph (seconds and ~7 kB per sample).
             return self.problem_.predictions(self.solver_result_.x)
         return predict(self.params_, experiments, n_segments=int(self.n_segments))
+
+
+#: A parameter whose Jacobian column in one kind's rows is below this fraction of that kind's largest
+#: column (internal coordinates: relative changes for log-scaled parameters) is "not seen" by the kind.
+_SEEN_SHARE = 1e-3
+
+
+def record_kinds(problem: ResidualProblem, jacobian: np.ndarray, names: Sequence[str],
+                 rtol: float = 1e-5) -> dict[str, dict[str, Any]]:
+    """What each kind of record (actuation, sensing) determines, from the rows of the final Jacobian.
+
+    For each kind present: the share of every free parameter's Fisher
+    information (``sum J_ki^2`` over the kind's rows, over all rows) that the
+    kind contributes; the parameters it does not see (Jacobian column below
+    1e-3 of the kind's largest one); and
+    the SVD of its own rows restricted to the parameters it sees
+    (`identification.least_squares.identifiability`): the weak combinations
+    it cannot determine, with the products and ratios of their members that
+    stay determined along each of them (in log coordinates a weak direction
+    ``v`` leaves ``a * b`` unchanged when ``v_a = -v_b`` and ``a / b`` when
+    ``v_a = v_b``; pairs within 25 % are named).
+
+    Parameters
+    ----------
+    problem : ResidualProblem
+        The final residual problem (its blocks give the row ranges).
+    jacobian : ndarray
+        Stacked weighted Jacobian w.r.t. the internal coordinates.
+    names : sequence of str
+        Free parameter names (columns).
+    rtol : float
+        Relative singular-value threshold, as for the whole fit.
+
+    Returns
+    -------
+    dict
+        ``{kind: {"records", "information_share", "not_seen", "weak_combinations", "determined"}}``
+        for ``"actuation"``, ``"sensing"`` and, when sensing records have
+        different loads, ``"sensing, short circuit"`` / ``"sensing, open
+        circuit"`` / ``"sensing, finite load"``; empty with a single kind of
+        record.
+    """
+    names = list(names)
+    J = np.asarray(jacobian, dtype=float)
+    rows: dict[str, list[np.ndarray]] = {}
+    loads: dict[str, list[np.ndarray]] = {}
+    at = 0
+    for b in problem.blocks:
+        idx = np.arange(at, at + b.y_data.size)
+        rows.setdefault(b.kind, []).append(idx)
+        if b.kind == "sensing":
+            load = "open circuit" if np.isinf(b.R_L) else ("short circuit" if b.R_L == 0 else "finite load")
+            loads.setdefault(f"sensing, {load}", []).append(idx)
+        at += b.y_data.size
+    if len(rows) < 2 or not names:
+        return {}
+    if len(loads) > 1:  # each electrical boundary condition sees other combinations (short: charge, open: voltage)
+        rows.update(loads)
+    total = np.sum(J**2, axis=0)
+    log = dict(zip(names, problem.coordinates.log))
+    out: dict[str, dict[str, Any]] = {}
+    for kind, idx in rows.items():
+        Jk = J[np.concatenate(idx)]
+        info = np.sum(Jk**2, axis=0)
+        share = info / np.where(total > 0, total, 1.0)
+        # seen: a relative change moves this kind's weighted residual by at least 1e-3 of what its
+        # most visible parameter does (a kind-internal measure; the share says which kind dominates)
+        norm = np.sqrt(info)
+        seen = [n for n, c in zip(names, norm) if c > 0 and c >= _SEEN_SHARE * float(np.max(norm))]
+        entry: dict[str, Any] = {"records": len(idx),
+                                 "information_share": {n: float(f) for n, f in zip(names, share)},
+                                 "not_seen": [n for n in names if n not in seen],
+                                 "weak_combinations": [], "determined": []}
+        if seen:
+            cols = [names.index(n) for n in seen]
+            ident = identifiability(Jk[:, cols], seen, rtol=rtol)
+            entry["weak_combinations"] = [str(c) for c in ident.combinations]
+            entry["determined"] = _determined_pairs(ident, seen, log)
+        out[kind] = entry
+    return out
+
+
+def _determined_pairs(ident, seen: list[str], log: Mapping[str, bool]) -> list[str]:
+    """Products ``a*b`` and ratios ``a/b`` of log-scaled members of weak combinations that every weak direction leaves unchanged."""
+    dirs = []
+    for combo in ident.combinations:
+        # back from the column-scaled coordinates to the internal (log) ones, relative to the largest member
+        v = {n: combo.coefficients[n] / ident.column_scale[seen.index(n)] for n in seen
+             if log.get(n) and ident.column_scale[seen.index(n)] > 0}
+        top = max((abs(v[n]) for n in combo.names if n in v), default=0.0)
+        if top > 0:
+            dirs.append(({n: x / top for n, x in v.items()}, [n for n in combo.names if n in v]))
+    found: list[str] = []
+    for _, members in dirs:
+        for i, a in enumerate(members):
+            for b in members[i + 1:]:
+                for sign, text in ((1.0, f"{a}*{b}"), (-1.0, f"{a}/{b}")):
+                    # a*b is unchanged along v when v_a + v_b = 0, a/b when v_a - v_b = 0 (25 % slack)
+                    # (checked along every weak direction that involves a or b; the others do not move them
+                    # enough for the data to notice)
+                    if text not in found and all(abs(d[a] + sign * d[b]) <= 0.25 * max(abs(d[a]), abs(d[b]))
+                                                 for d, m in dirs if a in m or b in m):
+                        found.append(text)
+    return found
 
 
 def _replace_entry(entry, est: ParameterEstimate):

@@ -105,6 +105,8 @@ class ParameterEstimate:
         Whether the parameter was estimated.
     start : float
         Start value of the fit [SI].
+    tied_to : str or None
+        The parameter this one followed (``gamma_s`` tied to ``alpha_0``).
     """
 
     name: str
@@ -114,13 +116,17 @@ class ParameterEstimate:
     ci95: tuple[float, float] | None
     free: bool
     start: float
+    tied_to: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """Entry of the result file: ``value, unit, stderr, ci95, free``."""
-        return {"value": float(self.value), "unit": self.unit,
-                "stderr": None if self.stderr is None else float(self.stderr),
-                "ci95": None if self.ci95 is None else [float(self.ci95[0]), float(self.ci95[1])],
-                "free": bool(self.free)}
+        """Entry of the result file: ``value, unit, stderr, ci95, free`` (and ``tied_to`` for a tie)."""
+        out = {"value": float(self.value), "unit": self.unit,
+               "stderr": None if self.stderr is None else float(self.stderr),
+               "ci95": None if self.ci95 is None else [float(self.ci95[0]), float(self.ci95[1])],
+               "free": bool(self.free)}
+        if self.tied_to:
+            out["tied_to"] = self.tied_to
+        return out
 
 
 @dataclass
@@ -151,6 +157,9 @@ class IdentificationResult(JSONResultMixin):
         ``{file: {channel: sigma}}`` used as weights [SI].
     identifiability : object
         `identification.least_squares.Identifiability` of the final fit.
+    record_kinds : dict
+        With actuation and sensing records together: what each kind
+        determines (`identification.fit.record_kinds`); empty otherwise.
     """
 
     parameters: dict[str, ParameterEstimate]
@@ -162,6 +171,7 @@ class IdentificationResult(JSONResultMixin):
     correlation: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     noise_sigma: dict[str, dict[str, float]] = field(default_factory=dict)
     identifiability: Any = None
+    record_kinds: dict = field(default_factory=dict)
 
     @property
     def converged(self) -> bool:
@@ -170,7 +180,7 @@ class IdentificationResult(JSONResultMixin):
 
     def params(self) -> Parameters:
         """The estimates as an `ipmc_opt.Parameters` (free flags as fitted)."""
-        p = Parameters.reference().replace(**{n: e.value for n, e in self.parameters.items()})
+        p = Parameters.reference().replace(**{n: e.value for n, e in self.parameters.items() if not e.tied_to})
         return p.with_only_free([n for n, e in self.parameters.items() if e.free])
 
     def to_dict(self) -> dict[str, Any]:
@@ -184,6 +194,8 @@ class IdentificationResult(JSONResultMixin):
         if self.identifiability is not None:
             # Singular values of the column-scaled Jacobian (thin factorisation, any record length).
             out["identifiability"] = self.identifiability.to_dict()
+            if self.record_kinds:
+                out["identifiability"]["by_record_kind"] = jsonable(self.record_kinds, "record_kinds")
         return out
 
     def __str__(self) -> str:
@@ -209,6 +221,14 @@ class IdentificationResult(JSONResultMixin):
                         strong.append(f"{self.free_names[i]}~{self.free_names[j]} {c:+.3f}")
             if strong:
                 lines.append("    strong correlations (|r| >= 0.9): " + ", ".join(strong))
+        for kind, d in self.record_kinds.items():
+            top = sorted(d["information_share"].items(), key=lambda kv: -kv[1])
+            main = ", ".join(f"{n} {100 * f:.0f} %" for n, f in top if f >= 0.5)
+            lines.append(f"    {kind} records ({d['records']}): most of the information on {main or '(none)'}; "
+                         f"do not see {', '.join(d['not_seen']) or '(all seen)'}")
+            if d["weak_combinations"]:
+                lines.append(f"      alone they cannot determine {'; '.join(d['weak_combinations'])}"
+                             + (f" (they determine {', '.join(d['determined'])})" if d["determined"] else ""))
         for w in self.warnings:
             lines.append(f"    warning: {w}")
         return "\n".join(lines)

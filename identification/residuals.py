@@ -13,6 +13,15 @@ experiment). The residual and its Jacobian with respect to ``z`` are one CasADi
 Function of ``(z, p_fixed, u, g, dt, y_data, weights)`` built once per
 (record length, measured channels, free set, n_segments) and cached: the data
 are inputs, never constants in the graph.
+
+Sensing records (``identification.sensing.SensingRecord``: the strip bent by
+a probe, its terminals measured) join the same stacked residual: their
+channels ``current_A``, ``terminal_voltage_V`` and ``reaction_force_N`` are
+rows of the sensing simulator (`ipmc_opt.sensing.sensing_simulator`), each
+with its own noise weight, and their Jacobian is the exact derivative of that
+simulator. The fitted vector then has the 13 strip parameters and
+``gamma_s``; while ``gamma_s`` is tied to ``alpha_0`` (the default) the
+sensing graphs use alpha_0 for it, so the alpha_0 column carries both paths.
 """
 
 from __future__ import annotations
@@ -29,10 +38,16 @@ import numpy as np
 
 import ipmc_opt
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.parameters import ALL_PARAM_NAMES
+from ipmc_opt.sensing import SENSING_OUTPUTS, sensing_simulator
 
 __all__ = [
     "CHANNEL_ROWS",
     "CHANNEL_UNITS",
+    "SENSING_CHANNEL_ROWS",
+    "SENSING_CHANNEL_UNITS",
+    "sensing_residual_function",
+    "sensing_jacobian_function",
     "estimate_noise_sigma",
     "InternalCoordinates",
     "ResidualProblem",
@@ -49,6 +64,14 @@ CHANNEL_ROWS = {
 }
 #: SI unit of each measured channel.
 CHANNEL_UNITS = {"current_A": "A", "displacement_m": "m", "force_N": "N"}
+#: Measured channel of a sensing record -> row of the sensing simulator output (`ipmc_opt.sensing.SENSING_OUTPUTS`).
+SENSING_CHANNEL_ROWS = {
+    "current_A": SENSING_OUTPUTS.index("current"),
+    "terminal_voltage_V": SENSING_OUTPUTS.index("voltage"),
+    "reaction_force_N": SENSING_OUTPUTS.index("force"),
+}
+#: SI unit of each sensing channel.
+SENSING_CHANNEL_UNITS = {"current_A": "A", "terminal_voltage_V": "V", "reaction_force_N": "N"}
 #: Largest value a linear parameter may take when its upper end is open (beta < 1).
 _OPEN_MARGIN = 1e-6
 
@@ -228,10 +251,12 @@ def _inputs(n_samples: int, n_free: int, n_channels: int) -> list:
             ca.MX.sym("w", n_channels * n_samples)]
 
 
-def _full_parameters(z, p_fixed, free_idx, log_mask):
-    entries = [p_fixed[i] for i in range(len(PARAM_NAMES))]
+def _full_parameters(z, p_fixed, free_idx, log_mask, size: int = len(PARAM_NAMES)):
+    """The first ``size`` entries of the fitted vector (`ALL_PARAM_NAMES` order) with the free ones from ``z``."""
+    entries = [p_fixed[i] for i in range(size)]
     for k, i in enumerate(free_idx):
-        entries[i] = ca.exp(z[k]) if log_mask[k] else z[k]
+        if i < size:  # gamma_s (index 13) is no input of the actuation model
+            entries[i] = ca.exp(z[k]) if log_mask[k] else z[k]
     return ca.vertcat(*entries)
 
 
@@ -296,17 +321,92 @@ def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     sens = model.sensitivity_function(n_samples, "p", _SENS_OUTPUTS, laser_at_tip=laser_at_tip)
     y, dy = sens(u, p, g, dt, ca.DM.zeros(model.n_states))
     rows = [_SENS_OUTPUTS.index(_OUTPUT_NAME[c]) for c in channels]
-    chain = ca.vertcat(*[p[i] if log_mask[k] else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
+    chain = ca.vertcat(*[p[i] if log_mask[k] and i < nw else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
     y_sel = ca.vertcat(*[y[i, :].T for i in rows])
     blocks = []
     for i in rows:
         d = dy[i * nw:(i + 1) * nw, :].T  # N x 13
-        blocks.append(ca.horzcat(*[d[:, j] for j in free_idx]) if free_idx else ca.MX(n_samples, 0))
+        # a free gamma_s (index 13) does not act on actuation records: a structurally zero column
+        blocks.append(ca.horzcat(*[d[:, j] if j < nw else ca.MX(n_samples, 1) for j in free_idx]) if free_idx
+                      else ca.MX(n_samples, 0))
     J = ca.vertcat(*blocks)
     if free_idx:
         # Row and column scaling elementwise (no m x m diagonal matrix).
         J = ca.repmat(w, 1, len(free_idx)) * J * ca.repmat(chain.T, J.size1(), 1)
     return ca.Function("ipmc_fit_jacobian", args, [w * (y_sel - y_data), J], _IN_NAMES, ["r", "J"])
+
+
+_SENSE_IN_NAMES = _IN_NAMES + ["R_L"]
+_ALPHA = PARAM_NAMES.index("alpha_0")
+_GAMMA_S = ALL_PARAM_NAMES.index("gamma_s")
+
+
+def _sensing_graph(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
+                   log_mask: tuple[bool, ...], open_circuit: bool, tied: bool, substeps: int):
+    """Symbolic inputs, weighted residual and selected outputs of one sensing record."""
+    model = _model(n_segments, substeps)
+    z = ca.MX.sym("z", len(free_idx))
+    p_fixed = ca.MX.sym("p_fixed", len(ALL_PARAM_NAMES))
+    u = ca.MX.sym("u", 3, n_samples)  # drive (held), imposed displacement at t_k and at t_k+1
+    g, dt = ca.MX.sym("g", 5), ca.MX.sym("dt")
+    y_data = ca.MX.sym("y_data", len(channels) * n_samples)
+    w = ca.MX.sym("w", len(channels) * n_samples)
+    R_L = ca.MX.sym("R_L")
+    p = _full_parameters(z, p_fixed, free_idx, log_mask, size=len(ALL_PARAM_NAMES))
+    gamma_s = p[_ALPHA] if tied else p[_GAMMA_S]  # tied: the reciprocal value, derivative through alpha_0
+    sim = sensing_simulator(n_segments, model.newton_iterations, n_samples, "displacement", open_circuit, substeps,
+                            jit=model.jit)
+    y = sim(u, p[:len(PARAM_NAMES)], g, ca.vertcat(gamma_s, 0.0 if open_circuit else R_L), dt)
+    y_sel = ca.vertcat(*[y[SENSING_CHANNEL_ROWS[c], :].T for c in channels])
+    return [z, p_fixed, u, g, dt, y_data, w, R_L], w * (y_sel - y_data), y_sel
+
+
+@lru_cache(maxsize=None)
+def sensing_residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
+                              log_mask: tuple[bool, ...], open_circuit: bool = False, tied: bool = True,
+                              substeps: int = 1) -> ca.Function:
+    """Cached CasADi residual of a sensing record ``(z, p_fixed, u, g, dt, y_data, w, R_L) -> (r, y_model)``.
+
+    Parameters
+    ----------
+    n_segments, n_samples : int
+        Model segments and record length N.
+    channels : tuple of str
+        Measured channels (keys of `SENSING_CHANNEL_ROWS`), in stacking order.
+    free_idx : tuple of int
+        Indices (in ``ALL_PARAM_NAMES``: the 13, then gamma_s) of the free parameters.
+    log_mask : tuple of bool
+        Per free parameter: internal coordinate is the logarithm.
+    open_circuit : bool
+        The record's terminals are open (``R_L`` unused).
+    tied : bool
+        gamma_s follows alpha_0 (else entry 13 of ``p_fixed``, or its free coordinate).
+    substeps : int
+        Integration steps per sample.
+
+    Returns
+    -------
+    casadi.Function
+        ``p_fixed`` has the 14 entries of ``ALL_PARAM_NAMES``; ``u`` is ``3 x N``
+        (drive, imposed displacement now and at the next sample).
+    """
+    args, r, y_sel = _sensing_graph(n_segments, n_samples, channels, free_idx, log_mask, open_circuit, tied, substeps)
+    return ca.Function("ipmc_fit_sense_residual", args, [r, y_sel], _SENSE_IN_NAMES, ["r", "y_model"])
+
+
+@lru_cache(maxsize=None)
+def sensing_jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
+                              log_mask: tuple[bool, ...], open_circuit: bool = False, tied: bool = True,
+                              substeps: int = 1) -> ca.Function:
+    """Cached ``(z, p_fixed, u, g, dt, y_data, w, R_L) -> (r, dr/dz)`` of a sensing record, exact.
+
+    The derivative is CasADi's forward mode through the record's ``mapaccum``
+    of the sensing step (one direction per free parameter, never an m x m
+    matrix). Same arguments as `sensing_residual_function`.
+    """
+    args, r, _ = _sensing_graph(n_segments, n_samples, channels, free_idx, log_mask, open_circuit, tied, substeps)
+    J = ca.jacobian(r, args[0]) if free_idx else ca.MX(r.size1(), 0)
+    return ca.Function("ipmc_fit_sense_jacobian", args, [r, J], _SENSE_IN_NAMES, ["r", "J"])
 
 
 # ---------------------------------------------------------------------------------
@@ -327,6 +427,9 @@ class _Block:
     w: np.ndarray
     sigma: dict[str, float]
     substeps: int = 1
+    #: "actuation", or "sensing" (then ``u`` is 3 x N and ``R_L`` the load; inf: open)
+    kind: str = "actuation"
+    R_L: float = 0.0
 
 
 @dataclass
@@ -338,7 +441,9 @@ class ResidualProblem:
     experiments : sequence of Experiment
         Measured records (``identification.data.Experiment``: ``geometry``,
         ``t``, ``voltage``, ``channels`` keyed ``current_A`` /
-        ``displacement_m`` / ``force_N``, ``source``).
+        ``displacement_m`` / ``force_N``, ``source``) and sensing records
+        (``identification.sensing.SensingRecord``, ``kind == "sensing"``:
+        channels ``current_A`` / ``terminal_voltage_V`` / ``reaction_force_N``).
     params : Parameters
         Full parameter set: values of the fixed parameters, and the start.
     free_names : sequence of str
@@ -378,12 +483,14 @@ class ResidualProblem:
             raise InputError(f"params must be an ipmc_opt.Parameters; got {type(self.params).__name__}")
         if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
             raise InputError(f"threads = {self.threads!r} must be an integer >= 1 (or None: one per core)")
-        unknown = [n for n in self.free_names if n not in PARAM_NAMES]
+        unknown = [n for n in self.free_names if n not in ALL_PARAM_NAMES]
         if unknown:
-            raise InputError(f"unknown parameter {', '.join(map(repr, unknown))} in free names; known: {', '.join(PARAM_NAMES)}")
+            raise InputError(f"unknown parameter {', '.join(map(repr, unknown))} in free names; known: {', '.join(ALL_PARAM_NAMES)}")
         if len(self.experiments) == 0:
             raise InputError("no experiments given; at least one measured record is needed")
-        names = tuple(n for n in PARAM_NAMES if n in set(self.free_names))
+        names = tuple(n for n in ALL_PARAM_NAMES if n in set(self.free_names))
+        # gamma_s follows alpha_0 in the sensing graphs unless it is set or fitted on its own
+        self.gamma_tied = self.params.tied("gamma_s") and "gamma_s" not in names
         self.coordinates = InternalCoordinates.for_names(names, self.params)
         if self.sigma is not None and not isinstance(self.sigma, Mapping) and len(self.sigma) != len(self.experiments):
             raise InputError(f"sigma has {len(self.sigma)} entries for {len(self.experiments)} experiments; give one mapping per experiment")
@@ -401,9 +508,10 @@ class ResidualProblem:
         if self.sigma is not None:
             spec = self.sigma if isinstance(self.sigma, Mapping) else self.sigma[index]
             if spec is not None:
-                unknown = [c for c in spec if c not in CHANNEL_ROWS]
+                known = list(CHANNEL_ROWS) + [c for c in SENSING_CHANNEL_ROWS if c not in CHANNEL_ROWS]
+                unknown = [c for c in spec if c not in known]
                 if unknown:
-                    raise InputError(f"noise sigma given for unknown channel {unknown[0]!r}; known: {', '.join(CHANNEL_ROWS)}")
+                    raise InputError(f"noise sigma given for unknown channel {unknown[0]!r}; known: {', '.join(known)}")
                 given = spec.get(channel)
         if given is None:
             try:
@@ -415,7 +523,37 @@ class ResidualProblem:
             raise InputError(f"noise sigma for {channel} = {given!r} must be finite and > 0 (in {CHANNEL_UNITS.get(channel, 'SI')})")
         return s
 
+    def _sensing_block(self, index: int, rec) -> _Block:
+        """Block of a sensing record: imposed displacement (linear between samples), its measured channels."""
+        source = str(getattr(rec, "source", "") or "sensing record")
+        chans = tuple(c for c in SENSING_CHANNEL_ROWS if c in rec.channels)
+        extra = [c for c in rec.channels if c not in SENSING_CHANNEL_ROWS]
+        if extra:
+            raise InputError(f"{source}: channel {extra[0]!r} cannot be fitted in a sensing record; known channels "
+                             f"are {', '.join(SENSING_CHANNEL_ROWS)}")
+        if not chans:
+            raise InputError(f"{source}: no measured output ({', '.join(SENSING_CHANNEL_ROWS)}) to fit")
+        drive = getattr(rec, "drive", None)
+        t, u, dt = ipmc_opt.model.check_time_and_input(rec.t, np.zeros_like(rec.t) if drive is None else drive)
+        d = np.asarray(rec.displacement, dtype=float).ravel()
+        N = t.size
+        ys, ws, sig = [], [], {}
+        for c in chans:
+            y = np.asarray(rec.channels[c], dtype=float).ravel()
+            if y.size != N:
+                raise InputError(f"{source}: channel {c} has {y.size} samples but time has {N}")
+            sig[c] = self._sigma_for(index, c, y)
+            ys.append(y)
+            ws.append(np.full(N, 1.0 / sig[c]))
+        g = rec.geometry
+        substeps = _model(int(self.n_segments)).suggested_substeps(dt, self.params, g)
+        return _Block(source=source, channels=chans, laser_at_tip=False, n_samples=N,
+                      u=np.vstack([u, d, np.append(d[1:], d[-1])]), g=g.vector(), dt=dt, y_data=np.concatenate(ys),
+                      w=np.concatenate(ws), sigma=sig, substeps=substeps, kind="sensing", R_L=float(rec.load_ohm))
+
     def _block(self, index: int, exp) -> _Block:
+        if getattr(exp, "kind", "actuation") == "sensing":
+            return self._sensing_block(index, exp)
         source = str(getattr(exp, "source", "") or "experiment")
         chans = tuple(c for c in CHANNEL_ROWS if c in exp.channels)
         extra = [c for c in exp.channels if c not in CHANNEL_ROWS]
@@ -445,14 +583,35 @@ class ResidualProblem:
     # ---- keys and graphs ------------------------------------------------------------
     @property
     def free_idx(self) -> tuple[int, ...]:
-        """Indices of the free parameters in ``PARAM_NAMES``."""
-        return tuple(PARAM_NAMES.index(n) for n in self.coordinates.names)
+        """Indices of the free parameters in ``ALL_PARAM_NAMES`` (the 13 of ``PARAM_NAMES``, then gamma_s)."""
+        return tuple(ALL_PARAM_NAMES.index(n) for n in self.coordinates.names)
+
+    @property
+    def has_sensing(self) -> bool:
+        """True when some experiment is a sensing record."""
+        return any(b.kind == "sensing" for b in self.blocks)
 
     def _key(self, b: _Block) -> tuple:
+        if b.kind == "sensing":
+            return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log,
+                    bool(np.isinf(b.R_L)), bool(self.gamma_tied), b.substeps)
         return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log, b.laser_at_tip, b.substeps)
 
+    def _graph(self, b: _Block, jacobian: bool) -> ca.Function:
+        if b.kind == "sensing":
+            factory = sensing_jacobian_function if jacobian else sensing_residual_function
+        else:
+            factory = jacobian_function if jacobian else residual_function
+        return _timed_graph(factory, self._key(b))
+
+    def _fixed_vector(self) -> np.ndarray:
+        """Fixed values of the fitted vector, ``ALL_PARAM_NAMES`` order (the 13, then gamma_s)."""
+        return np.append(self.params.vector(), self.params["gamma_s"])
+
     def _args(self, b: _Block, z: np.ndarray, p_fixed: np.ndarray) -> list:
-        return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w]
+        if b.kind == "sensing":
+            return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w, 0.0 if np.isinf(b.R_L) else b.R_L]
+        return [z, p_fixed[:len(PARAM_NAMES)], b.u, b.g, b.dt, b.y_data, b.w]
 
     def x0(self) -> np.ndarray:
         """Start in internal coordinates (from ``params``)."""
@@ -469,9 +628,9 @@ class ResidualProblem:
     # ---- evaluation ---------------------------------------------------------------
     def residual(self, z: np.ndarray) -> np.ndarray:
         """Stacked weighted residual at internal point ``z`` (model simulation only)."""
-        p_fixed = self.params.vector()
+        p_fixed = self._fixed_vector()
         z = np.asarray(z, dtype=float)
-        fns = [_timed_graph(residual_function, self._key(b)) for b in self.blocks]
+        fns = [self._graph(b, False) for b in self.blocks]
         t0 = time.perf_counter()
         out = [np.asarray(r[0]).ravel() for r in self._map(fns, z, p_fixed)]
         _TIMINGS["simulation_s"] += time.perf_counter() - t0
@@ -480,9 +639,9 @@ class ResidualProblem:
 
     def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked weighted residual and its exact Jacobian w.r.t. the internal coordinates."""
-        p_fixed = self.params.vector()
+        p_fixed = self._fixed_vector()
         z = np.asarray(z, dtype=float)
-        fns = [_timed_graph(jacobian_function, self._key(b)) for b in self.blocks]
+        fns = [self._graph(b, True) for b in self.blocks]
         t0 = time.perf_counter()
         rs, Js = [], []
         for r, J in self._map(fns, z, p_fixed):
@@ -514,10 +673,10 @@ class ResidualProblem:
 
     def predictions(self, z: np.ndarray) -> list[dict[str, np.ndarray]]:
         """Model output per experiment and measured channel at internal point ``z`` [SI]."""
-        p_fixed = self.params.vector()
+        p_fixed = self._fixed_vector()
         out = []
         for b in self.blocks:
-            f = _timed_graph(residual_function, self._key(b))
+            f = self._graph(b, False)
             y = np.asarray(f(*self._args(b, np.asarray(z, float), p_fixed))[1]).ravel()
             N = b.n_samples
             out.append({c: y[i * N:(i + 1) * N] for i, c in enumerate(b.channels)})
@@ -530,13 +689,14 @@ class ResidualProblem:
         Gauss-Newton Hessian); the data stay inputs of the graph.
         """
         z = ca.MX.sym("z", len(self.coordinates.names))
-        p_fixed = ca.MX.sym("p_fixed", len(PARAM_NAMES))
-        inputs, values, parts = [z, p_fixed], [None, self.params.vector()], []
+        p_fixed = ca.MX.sym("p_fixed", len(ALL_PARAM_NAMES))
+        inputs, values, parts = [z, p_fixed], [None, self._fixed_vector()], []
         for i, b in enumerate(self.blocks):
-            f = residual_function(*self._key(b))
-            syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(_IN_NAMES) if k >= 2]
-            parts.append(f(z, p_fixed, *syms)[0])
+            f = self._graph(b, False)
+            names = _SENSE_IN_NAMES if b.kind == "sensing" else _IN_NAMES
+            syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(names) if k >= 2]
+            parts.append(f(z, p_fixed if b.kind == "sensing" else p_fixed[:len(PARAM_NAMES)], *syms)[0])
             inputs += syms
-            values += [b.u, b.g, b.dt, b.y_data, b.w]
+            values += self._args(b, None, self._fixed_vector())[2:]
         fun = ca.Function("ipmc_fit_stacked_residual", inputs, [ca.vertcat(*parts)])
         return fun, values[1:]

@@ -37,13 +37,15 @@ from ipmc_opt.sensing_cli import read_sensing_table
 
 from .least_squares import covariance_from_jacobian, identifiability, levenberg_marquardt
 
-__all__ = ["SENSING_CHANNELS", "FIT_NAMES", "SensingRecord", "read_sensing_record", "SensingFit", "fit_sensing",
-           "simulate_record"]
+__all__ = ["SENSING_CHANNELS", "FIT_NAMES", "SENSING_ONLY_COLUMNS", "SensingRecord", "read_sensing_record",
+           "looks_like_sensing", "SensingFit", "fit_sensing", "simulate_record"]
 
 #: Measured channels of a sensing record: column -> simulator output.
 SENSING_CHANNELS = {"current_A": "current", "terminal_voltage_V": "voltage", "reaction_force_N": "force"}
 #: Parameters a sensing fit may free: the 13 strip parameters and gamma_s.
 FIT_NAMES = PARAM_NAMES + ("gamma_s",)
+#: Column quantities only a sensing record has (a file with one of them but no ``# mode:`` line is refused).
+SENSING_ONLY_COLUMNS = ("imposed_displacement", "imposed_force", "terminal_voltage", "reaction_force")
 
 
 @dataclass
@@ -62,6 +64,13 @@ class SensingRecord:
         Strip geometry; ``force_position`` is the load position.
     source : str
         File name, for messages.
+    drive : ndarray or None
+        Source voltage behind the load [V] (``voltage_V``, self-sensing); None: 0.
+    metadata : dict
+        Remaining ``# key: value`` lines (``sample``, ``comments``...).
+    kind : str
+        ``"sensing"``: how `identification.residuals.ResidualProblem` tells it
+        from an actuation `identification.data.Experiment`.
     """
 
     t: np.ndarray
@@ -70,6 +79,34 @@ class SensingRecord:
     load_ohm: float
     geometry: Geometry
     source: str = ""
+    drive: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+    kind: str = "sensing"
+
+    @property
+    def name(self) -> str:
+        """Base name of the source file (or "sensing record")."""
+        return Path(self.source).name if self.source else "sensing record"
+
+    @property
+    def voltage(self) -> np.ndarray:
+        """Drive voltage [V] (zeros in pure sensing), as an actuation record's ``voltage``."""
+        return np.zeros_like(self.t) if self.drive is None else self.drive
+
+    @property
+    def dt(self) -> float:
+        """Mean sampling interval [s]."""
+        return float((self.t[-1] - self.t[0]) / (self.t.size - 1))
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples."""
+        return int(self.t.size)
+
+    @property
+    def measured(self) -> tuple[str, ...]:
+        """Names of the measured channels."""
+        return tuple(self.channels)
 
 
 def read_sensing_record(path: str | Path) -> SensingRecord:
@@ -92,7 +129,10 @@ def read_sensing_record(path: str | Path) -> SensingRecord:
     """
     path = Path(path)
     meta, header_line, cols = read_sensing_table(path, strict=True)
-    load = parse_load(meta.get("load_ohm", "short").replace("inf", "open"))
+    try:
+        load = parse_load(meta.get("load_ohm", "short").replace("inf", "open"))
+    except InputError as exc:
+        raise InputError(f"{path}: '# load_ohm: {meta.get('load_ohm')}': {exc}") from None
     geo = {k: parse_number(meta[k], k, str(path)) for k in ("length_m", "width_m", "thickness_m") if k in meta}
     if "load_position_m" in meta:
         geo["force_position_m"] = parse_number(meta["load_position_m"], "load_position_m", str(path))
@@ -112,9 +152,37 @@ def read_sensing_record(path: str | Path) -> SensingRecord:
                          "reaction_force_N")
     if math.isinf(load) and "current_A" in outputs:
         raise InputError(f"{path}: an open-circuit record (load_ohm: inf) cannot have a current_A column")
-    t, _, _ = check_time_and_input(cols["time_s"], np.zeros_like(cols["time_s"]))
+    drive = cols.get("voltage_V")
+    if drive is not None and math.isinf(load):
+        raise InputError(f"{path}: a drive voltage (voltage_V) needs a closed circuit; an open-circuit record "
+                         "(load_ohm: inf) cannot have one")
+    try:
+        t, _, _ = check_time_and_input(cols["time_s"], np.zeros_like(cols["time_s"]) if drive is None else drive)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    for c in outputs + ["imposed_displacement_m"]:
+        bad = np.flatnonzero(~np.isfinite(cols[c]))
+        if bad.size:
+            raise InputError(f"{path}: {c}[{bad[0]}] is not finite")
+    skip = {"mode", "load_ohm", "load_position_m", "length_m", "width_m", "thickness_m"}
     return SensingRecord(t=t, displacement=cols["imposed_displacement_m"], channels={c: cols[c] for c in outputs},
-                         load_ohm=load, geometry=geometry, source=str(path))
+                         load_ohm=load, geometry=geometry, source=str(path), drive=drive,
+                         metadata={k: v for k, v in meta.items() if k not in skip})
+
+
+def looks_like_sensing(header: list[str]) -> bool:
+    """True when a CSV header has a column only sensing records have (``imposed_displacement_m``...).
+
+    Parameters
+    ----------
+    header : list of str
+        Column names of the header row.
+
+    Returns
+    -------
+    bool
+    """
+    return any(h.strip().lower().rpartition("_")[0] in SENSING_ONLY_COLUMNS for h in header)
 
 
 @dataclass

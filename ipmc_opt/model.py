@@ -339,10 +339,11 @@ class IPMCModel:
             Source voltage behind the load [V], held between samples
             (self-sensing actuation); default none.
         params : Parameters or mapping, optional
-            Strip parameters (default: the reference strip); a mapping may hold
-            ``gamma_s``.
+            Strip parameters (default: the reference strip); the sensing
+            coupling is their ``gamma_s`` entry (tied to alpha_0, the
+            reciprocal value, unless set or freed); a mapping may hold it too.
         gamma_s : float, optional
-            Sensing coupling [V]; default alpha_0 (the reciprocal value).
+            Sensing coupling [V], overriding the one in ``params``.
         geometry : Geometry, optional
             Another strip size (default: the model's).
 

@@ -19,13 +19,22 @@ import numpy as np
 
 from .errors import InputError, check_real
 
-__all__ = ["PARAM_NAMES", "Parameter", "TRANSFORMS", "ENTRY_FIELDS", "Parameters"]
+__all__ = ["PARAM_NAMES", "SENSING_PARAM_NAMES", "ALL_PARAM_NAMES", "TIES", "Parameter", "TRANSFORMS",
+           "ENTRY_FIELDS", "Parameters"]
 
-#: Canonical parameter order of every CasADi function in the toolkit.
+#: Canonical parameter order of every CasADi function in the toolkit (the vector ``p``).
 PARAM_NAMES = (
     "rho_s", "c_A", "r_c", "r_p", "j_0", "V_0", "R_0",
     "alpha_0", "beta", "tau", "E", "rho_m", "zeta",
 )
+#: Parameters that enter only the sensing direction (docs/model.md, "The strip as a sensor"):
+#: they are entries of every `Parameters` but not of the actuation vector ``p``.
+SENSING_PARAM_NAMES = ("gamma_s",)
+#: Every entry of a `Parameters`, in order: the vector ``p`` first, then the sensing ones.
+ALL_PARAM_NAMES = PARAM_NAMES + SENSING_PARAM_NAMES
+#: Default ties: ``gamma_s`` follows ``alpha_0`` (the reciprocal, energy-consistent value)
+#: until it is set or freed.
+TIES = {"gamma_s": "alpha_0"}
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,8 @@ class Parameter:
     ``lower``/``upper`` are the admissible (physical) range; ``lower_open`` /
     ``upper_open`` say whether the end point itself is excluded. ``transform``
     is the scaling a fit should use: ``"log"`` for parameters spanning decades.
+    ``tied_to`` names the parameter whose value this one takes (``gamma_s``
+    follows ``alpha_0`` by default); a tied parameter is never free.
     """
 
     name: str
@@ -47,6 +58,7 @@ class Parameter:
     transform: str = "log"
     lower_open: bool = False
     upper_open: bool = False
+    tied_to: str | None = None
 
     def check(self, value: float) -> float:
         """Return ``float(value)`` or raise `InputError` if outside the range."""
@@ -82,8 +94,10 @@ _SPEC: dict[str, tuple] = {
     "E": (0.2e9, "Pa", 0.0, 1e12, True, False, "log", "Young's modulus"),
     "rho_m": (2000.0, "kg/m^3", 0.0, 1e5, True, False, "log", "density"),
     "zeta": (0.1, "1", 0.0, 10.0, True, False, "log", "damping ratio of the first bending mode"),
+    # Closed at 0 (a strip without sensing coupling, the S4 check); as for alpha_0 a log scale.
+    "gamma_s": (0.13, "V", 0.0, 100.0, False, False, "log", "sensing coupling of the reciprocal emf (default: = alpha_0)"),
 }
-assert tuple(_SPEC) == PARAM_NAMES
+assert tuple(_SPEC) == ALL_PARAM_NAMES
 
 
 #: The documented ``transform`` values of a parameter entry.
@@ -91,7 +105,7 @@ TRANSFORMS = ("log", "linear")
 #: Fields a parameter entry of a file may have: those of `Parameters.to_dict` and of an
 #: ``ipmc identify`` result (``stderr``, ``ci95``, read but not used).
 ENTRY_FIELDS = ("value", "unit", "lower", "upper", "free", "transform", "lower_open", "upper_open", "description",
-                "stderr", "ci95", "start")
+                "stderr", "ci95", "start", "tied_to")
 
 
 def _json_kind(value: Any) -> str:
@@ -106,35 +120,63 @@ def _range(e: Parameter) -> str:
 def _reference_entries() -> dict[str, Parameter]:
     out = {}
     for name, (value, unit, lo, hi, lo_open, hi_open, tr, desc) in _SPEC.items():
-        out[name] = Parameter(name, value, unit, lo, hi, desc, True, tr, lo_open, hi_open)
+        tie = TIES.get(name)
+        out[name] = Parameter(name, value, unit, lo, hi, desc, tie is None, tr, lo_open, hi_open, tie)
     return out
+
+
+def _untied(entry: Parameter) -> Parameter:
+    return _dc_replace(entry, tied_to=None) if entry.tied_to else entry
 
 
 @dataclass(frozen=True)
 class Parameters(Mapping):
-    """The 13 intensive IPMC parameters (canonical names in `PARAM_NAMES`).
+    """The 13 intensive IPMC parameters (canonical names in `PARAM_NAMES`) and the sensing coupling.
 
-    Behaves as a read-only mapping name -> value [SI]. Build with
-    `Parameters.reference()` and derive variants with `replace`.
+    Behaves as a read-only mapping name -> value [SI] over `ALL_PARAM_NAMES`.
+    Build with `Parameters.reference()` and derive variants with `replace`.
+
+    ``gamma_s`` [V], the sensing coupling, enters only the sensing direction
+    (`IPMCModel.simulate_sensing`); it is not part of `vector` (the
+    actuation model's ``p``). By default it is *tied* to ``alpha_0``
+    (the reciprocal value, ``entries["gamma_s"].tied_to == "alpha_0"``): it
+    follows every change of alpha_0 and is not free. Setting it
+    (``replace(gamma_s=0.2)``) or freeing it (``with_free(["gamma_s"])``)
+    unties it.
 
     Examples
     --------
     >>> p = Parameters.reference().replace(alpha_0=0.1)
     >>> p["alpha_0"]
     0.1
+    >>> p["gamma_s"]  # tied to alpha_0
+    0.1
     """
 
     entries: dict[str, Parameter] = field(default_factory=_reference_entries)
 
     def __post_init__(self) -> None:
-        unknown = set(self.entries) - set(PARAM_NAMES)
+        unknown = set(self.entries) - set(ALL_PARAM_NAMES)
         missing = set(PARAM_NAMES) - set(self.entries)
         if unknown or missing:
-            raise InputError(f"parameter set must have exactly {', '.join(PARAM_NAMES)}; unknown {sorted(unknown)}, missing {sorted(missing)}")
-        for name, entry in self.entries.items():
+            raise InputError(f"parameter set must have exactly {', '.join(PARAM_NAMES)} (and optionally "
+                             f"{', '.join(SENSING_PARAM_NAMES)}); unknown {sorted(unknown)}, missing {sorted(missing)}")
+        entries = dict(self.entries)
+        reference = None
+        for name in SENSING_PARAM_NAMES:
+            if name not in entries:  # a 13-entry set (older files, callers): the default tie
+                reference = reference or _reference_entries()
+                entries[name] = reference[name]
+        for name, entry in entries.items():
+            if entry.tied_to is not None:
+                if entry.tied_to not in PARAM_NAMES or entry.tied_to == name:
+                    raise InputError(f"parameter {name} is tied to {entry.tied_to!r}; a tie names one of "
+                                     f"{', '.join(PARAM_NAMES)}")
+                # a tied parameter follows its source and is never fitted on its own
+                entries[name] = entry = _dc_replace(entry, value=entries[entry.tied_to].value, free=False)
             entry.check(entry.value)
         # Keep canonical order whatever order the caller used.
-        object.__setattr__(self, "entries", {n: self.entries[n] for n in PARAM_NAMES})
+        object.__setattr__(self, "entries", {n: entries[n] for n in ALL_PARAM_NAMES})
 
     # ---- construction -------------------------------------------------------------
     @classmethod
@@ -143,25 +185,40 @@ class Parameters(Mapping):
         return cls()
 
     def replace(self, **values: float) -> "Parameters":
-        """Return a copy with new values, e.g. ``p.replace(alpha_0=0.1)``."""
+        """Return a copy with new values, e.g. ``p.replace(alpha_0=0.1)``.
+
+        Setting a tied parameter (``gamma_s``) unties it; parameters tied to a
+        changed one follow it.
+        """
         self._check_names(values)
         entries = dict(self.entries)
         for name, value in values.items():
-            entries[name] = _dc_replace(entries[name], value=entries[name].check(value))
+            entries[name] = _dc_replace(_untied(entries[name]), value=entries[name].check(value))
         return Parameters(entries)
 
     def with_free(self, names: Iterable[str] | None, free: bool = True) -> "Parameters":
-        """Mark ``names`` free (or fixed with ``free=False``); ``None`` means all."""
+        """Mark ``names`` free (or fixed with ``free=False``); ``None`` means the 13 of `PARAM_NAMES`.
+
+        Freeing a tied parameter (``gamma_s``) unties it, starting from its
+        current (tied) value; ``None`` leaves ties alone.
+        """
         names = list(PARAM_NAMES if names is None else names)
         self._check_names(names)
-        entries = {n: (_dc_replace(e, free=free) if n in names else e) for n, e in self.entries.items()}
+        entries = {n: (_dc_replace(_untied(e) if free else e, free=free) if n in names else e)
+                   for n, e in self.entries.items()}
         return Parameters(entries)
 
     def with_only_free(self, names: Iterable[str]) -> "Parameters":
-        """Free exactly ``names`` and fix every other parameter."""
+        """Free exactly ``names`` and fix every other parameter (a freed tied one is untied)."""
         names = list(names)
         self._check_names(names)
-        return Parameters({n: _dc_replace(e, free=n in names) for n, e in self.entries.items()})
+        return Parameters({n: (_dc_replace(_untied(e), free=True) if n in names else _dc_replace(e, free=False))
+                           for n, e in self.entries.items()})
+
+    def tied(self, name: str) -> bool:
+        """True when ``name`` follows another parameter (``gamma_s`` tied to ``alpha_0``)."""
+        self._check_names([name])
+        return self.entries[name].tied_to is not None
 
     def with_bounds(self, name: str, lower: float | None = None, upper: float | None = None) -> "Parameters":
         """Narrow the admissible range of one parameter (a fit then stays inside)."""
@@ -182,21 +239,21 @@ class Parameters(Mapping):
             raise KeyError(f"unknown parameter {name!r}; known: {', '.join(PARAM_NAMES)}") from None
 
     def __iter__(self) -> Iterator[str]:
-        return iter(PARAM_NAMES)
+        return iter(ALL_PARAM_NAMES)
 
     def __len__(self) -> int:
-        return len(PARAM_NAMES)
+        return len(ALL_PARAM_NAMES)
 
     # ---- views -----------------------------------------------------------------
     @property
     def names(self) -> tuple[str, ...]:
-        """Canonical parameter names in vector order."""
+        """Canonical parameter names in vector order (`PARAM_NAMES`; ``gamma_s`` is not in the vector)."""
         return PARAM_NAMES
 
     @property
     def free_names(self) -> tuple[str, ...]:
-        """Names of the free parameters, in canonical order."""
-        return tuple(n for n in PARAM_NAMES if self.entries[n].free)
+        """Names of the free parameters, in canonical order (`ALL_PARAM_NAMES`)."""
+        return tuple(n for n in ALL_PARAM_NAMES if self.entries[n].free)
 
     @property
     def units(self) -> dict[str, str]:
@@ -217,21 +274,23 @@ class Parameters(Mapping):
 
     def bounds(self, names: Iterable[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) arrays of the admissible range for ``names`` (default all)."""
-        names = list(PARAM_NAMES if names is None else names)
+        names = list(ALL_PARAM_NAMES if names is None else names)
         return (np.array([self.entries[n].lower for n in names]), np.array([self.entries[n].upper for n in names]))
 
     def _check_names(self, names: Iterable[str]) -> None:
-        bad = [n for n in names if n not in PARAM_NAMES]
+        bad = [n for n in names if n not in ALL_PARAM_NAMES]
         if bad:
-            raise InputError(f"unknown parameter {', '.join(map(repr, bad))}; known: {', '.join(PARAM_NAMES)}")
+            raise InputError(f"unknown parameter {', '.join(map(repr, bad))}; known: {', '.join(ALL_PARAM_NAMES)}")
 
     # ---- serialisation ------------------------------------------------------------
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        """Plain dict name -> {value, unit, lower, upper, free, transform, description}."""
+        """Plain dict name -> {value, unit, lower, upper, free, transform, description[, tied_to]}."""
         out = {}
         for n, e in self.entries.items():
             d = asdict(e)
             d.pop("name")
+            if d["tied_to"] is None:  # only ties are written (files stay as they were)
+                d.pop("tied_to")
             out[n] = d
         return out
 
@@ -240,8 +299,10 @@ class Parameters(Mapping):
         """Inverse of `to_dict`, checked as a file is.
 
         Also accepts ``{name: value}`` and partial sets (missing names keep
-        their reference entries) and identification result files
-        (``{"parameters": {...}}``).
+        their reference entries; a file without ``gamma_s`` keeps it tied to
+        alpha_0) and identification result files (``{"parameters": {...}}``).
+        A ``gamma_s`` entry with ``"tied_to": "alpha_0"`` stays tied (its
+        value follows alpha_0); one without it is untied at its value.
 
         Parameters
         ----------
@@ -271,11 +332,11 @@ class Parameters(Mapping):
                 raise InputError(f"{at}'parameters' must be an object {{name: ...}}; got {_json_kind(data['parameters'])}")
             data = data["parameters"]
         entries = _reference_entries()
-        unknown = [k for k in data if k not in PARAM_NAMES]
+        unknown = [k for k in data if k not in ALL_PARAM_NAMES]
         if unknown:
-            raise InputError(f"{at}unknown parameter {', '.join(map(repr, unknown))}; known: {', '.join(PARAM_NAMES)}")
+            raise InputError(f"{at}unknown parameter {', '.join(map(repr, unknown))}; known: {', '.join(ALL_PARAM_NAMES)}")
         for n, item in data.items():
-            ref = entries[n]
+            ref = _untied(entries[n])
             if not isinstance(item, Mapping):
                 entries[n] = _dc_replace(ref, value=check_real(n, item, ref.unit, where=source))
                 continue
@@ -292,6 +353,13 @@ class Parameters(Mapping):
                     if not isinstance(item[flag], bool):
                         raise InputError(f"{at}{n}.{flag} = {item[flag]!r} must be true or false")
                     kw[flag] = item[flag]
+            if item.get("tied_to") is not None:
+                if TIES.get(n) != item["tied_to"]:
+                    raise InputError(f"{at}{n}.tied_to = {item['tied_to']!r}; only "
+                                     f"{', '.join(f'{k} -> {v!r}' for k, v in TIES.items())} can be tied")
+                if item.get("free") is True:
+                    raise InputError(f"{at}{n} is tied to {item['tied_to']} and free; drop 'tied_to' to fit it")
+                kw["tied_to"] = item["tied_to"]
             if "transform" in item:
                 if item["transform"] not in TRANSFORMS:
                     raise InputError(f"{at}{n}.transform = {item['transform']!r} is not one of {', '.join(TRANSFORMS)}")
@@ -356,7 +424,8 @@ class Parameters(Mapping):
             lb = "(" if e.lower_open else "["
             ub = ")" if e.upper_open else "]"
             rng = f"{lb}{e.lower:g}, {e.upper:g}{ub}"
-            rows.append(f"{n:<8} {e.value:>12.6g} {e.unit:<8} {'yes' if e.free else 'no':<5} {rng:<24} {e.description}")
+            free = f"= {e.tied_to}" if e.tied_to else ("yes" if e.free else "no")
+            rows.append(f"{n:<8} {e.value:>12.6g} {e.unit:<8} {free:<5} {rng:<24} {e.description}")
         return "\n".join(rows)
 
     def __repr__(self) -> str:

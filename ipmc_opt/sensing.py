@@ -471,9 +471,10 @@ def split_parameters(params, gamma_s=None) -> tuple[np.ndarray, float]:
     Parameters
     ----------
     params : Parameters, mapping or None
-        The 13 strip parameters; a mapping may also hold ``"gamma_s"``.
+        The strip parameters; ``gamma_s`` is read from a `Parameters` (its
+        entry, tied to alpha_0 unless set) or from a mapping's ``"gamma_s"``.
     gamma_s : float, optional
-        Sensing coupling [V]; overrides one in ``params``.
+        Sensing coupling [V]; overrides the one in ``params``.
 
     Returns
     -------
@@ -481,7 +482,9 @@ def split_parameters(params, gamma_s=None) -> tuple[np.ndarray, float]:
     """
     from .model import as_parameter_vector
 
-    if isinstance(params, Mapping) and not isinstance(params, Parameters) and "gamma_s" in params:
+    if isinstance(params, Parameters):
+        gamma_s = params["gamma_s"] if gamma_s is None else gamma_s
+    elif isinstance(params, Mapping) and "gamma_s" in params:
         params = dict(params)
         from_map = params.pop("gamma_s")
         gamma_s = from_map if gamma_s is None else gamma_s

@@ -115,7 +115,9 @@ def test_fit_recovers_parameters_with_intervals_and_result_structure():
     d = res.to_dict()
     assert set(d) == {"parameters", "fit", "solver", "warnings", "identifiability"}
     assert d["identifiability"]["names"] == list(est.free_names_) and d["identifiability"]["combinations"] == []
-    assert list(d["parameters"]) == list(ipmc_opt.PARAM_NAMES)
+    # the 13 strip parameters, then the sensing coupling, tied to alpha_0 (so reading the file keeps the tie)
+    assert list(d["parameters"]) == list(ipmc_opt.PARAM_NAMES) + ["gamma_s"]
+    assert d["parameters"].pop("gamma_s")["tied_to"] == "alpha_0"
     for n, entry in d["parameters"].items():
         assert set(entry) == {"value", "unit", "stderr", "ci95", "free"}
         assert entry["free"] == (n in free)

@@ -16,7 +16,8 @@ REF = Parameters.reference()
 
 # ---- Parameters ---------------------------------------------------------------------
 def test_reference_values_and_units():
-    assert tuple(REF) == PARAM_NAMES
+    # the mapping holds the 13 vector entries, then the sensing coupling (not in the vector)
+    assert tuple(REF) == PARAM_NAMES + ("gamma_s",) and REF.vector().size == len(PARAM_NAMES)
     assert REF["c_A"] == 36.0 and REF["E"] == 0.2e9 and REF["beta"] == 0.2
     assert REF.units["r_c"] == "Ohm*m"
     assert REF.entries["beta"].transform == "linear" and REF.entries["c_A"].transform == "log"
@@ -224,5 +225,6 @@ def test_cli_refuses_to_overwrite_without_force(tmp_path, capsys):
 
 def test_parameters_json_is_plain_json():
     data = json.loads(REF.to_json())
-    assert set(data) == set(PARAM_NAMES)
+    assert set(data) == set(PARAM_NAMES) | {"gamma_s"}
+    assert data["gamma_s"]["tied_to"] == "alpha_0"
     assert data["E"]["unit"] == "Pa" and data["E"]["value"] == 0.2e9
