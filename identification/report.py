@@ -235,6 +235,9 @@ class IdentificationResult(JSONResultMixin):
 
 
 _LABELS = {"current_A": ("current", 1e3, "mA"), "displacement_m": ("displacement", 1e3, "mm"), "force_N": ("force", 1e3, "mN")}
+#: Sensing records: microamperes and microvolts (the strip as a sensor delivers little).
+_SENSING_LABELS = {"current_A": ("sensed current", 1e6, "uA"), "terminal_voltage_V": ("terminal voltage", 1e6, "uV"),
+                   "reaction_force_N": ("reaction force", 1e3, "mN")}
 
 
 #: Samples per panel drawn one by one; longer records are drawn as a min/max band.
@@ -283,7 +286,7 @@ def plot_fit(experiments: Sequence, predictions: Sequence[dict[str, np.ndarray]]
     for k, (i, c) in enumerate(panels):
         e = experiments[i]
         row, col = 2 * (k // ncol), k % ncol
-        label, scale, unit = _LABELS[c]
+        label, scale, unit = (_SENSING_LABELS if getattr(e, "kind", "") == "sensing" else _LABELS)[c]
         ax, axr = axes[row, col], axes[row + 1, col]
         t_e, data, model = np.asarray(e.t), scale * np.asarray(e.channels[c]), scale * np.asarray(predictions[i][c])
         k = -(-t_e.size // _MAX_PLOT_POINTS)
