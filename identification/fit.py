@@ -58,7 +58,7 @@ from .report import IdentificationResult, ParameterEstimate, channel_fit
 from .residuals import ResidualProblem
 from ipmc_opt.api import deprecated_attribute, renamed_keywords
 
-__all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS"]
+__all__ = ["IPMCIdentifier", "predict", "validate", "solve", "SOLVERS", "record_kinds"]
 
 #: Solver names accepted by `IPMCIdentifier`.
 SOLVERS = ("lm", "ipopt")
