@@ -55,8 +55,30 @@ LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
 SUFFIXES = (".csv", ".h5", ".hdf5", ".mat")
 
 
+class SampledRecord:
+    """Views every measured record has (an `Experiment`, a sensing record): ``t`` and ``channels``."""
+
+    t: np.ndarray
+    channels: dict
+
+    @property
+    def dt(self) -> float:
+        """Mean sampling interval [s]."""
+        return float((self.t[-1] - self.t[0]) / (self.t.size - 1))
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples."""
+        return int(self.t.size)
+
+    @property
+    def measured(self) -> tuple[str, ...]:
+        """Names of the measured channels, in stored (canonical) order."""
+        return tuple(self.channels)
+
+
 @dataclass
-class Experiment:
+class Experiment(SampledRecord):
     """One measured record of a strip, in SI units.
 
     Attributes
@@ -111,21 +133,6 @@ class Experiment:
             raise InputError(f"{where}no measured output; at least one of {', '.join(OUTPUT_CHANNELS)} is needed")
         self.channels = {k: chans[k] for k in OUTPUT_CHANNELS if k in chans}
         self.metadata = dict(self.metadata)
-
-    @property
-    def dt(self) -> float:
-        """Mean sampling interval [s]."""
-        return float((self.t[-1] - self.t[0]) / (self.t.size - 1))
-
-    @property
-    def n_samples(self) -> int:
-        """Number of samples."""
-        return int(self.t.size)
-
-    @property
-    def measured(self) -> tuple[str, ...]:
-        """Names of the measured channels, in canonical order."""
-        return tuple(self.channels)
 
     @property
     def name(self) -> str:

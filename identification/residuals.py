@@ -536,20 +536,24 @@ class ResidualProblem:
         drive = getattr(rec, "drive", None)
         t, u, dt = ipmc_opt.model.check_time_and_input(rec.t, np.zeros_like(rec.t) if drive is None else drive)
         d = np.asarray(rec.displacement, dtype=float).ravel()
-        N = t.size
+        y_data, w, sig = self._weighted_data(index, source, chans, rec.channels, t.size)
+        g = rec.geometry
+        substeps = _model(int(self.n_segments)).suggested_substeps(dt, self.params, g)
+        return _Block(source=source, channels=chans, laser_at_tip=False, n_samples=t.size,
+                      u=np.vstack([u, d, np.append(d[1:], d[-1])]), g=g.vector(), dt=dt, y_data=y_data, w=w,
+                      sigma=sig, substeps=substeps, kind="sensing", R_L=float(rec.load_ohm))
+
+    def _weighted_data(self, index: int, source: str, chans: tuple[str, ...], channels: Mapping, N: int):
+        """Stacked data (channel-major), weights 1 / sigma and the sigma of each channel of one record."""
         ys, ws, sig = [], [], {}
         for c in chans:
-            y = np.asarray(rec.channels[c], dtype=float).ravel()
+            y = np.asarray(channels[c], dtype=float).ravel()
             if y.size != N:
                 raise InputError(f"{source}: channel {c} has {y.size} samples but time has {N}")
             sig[c] = self._sigma_for(index, c, y)
             ys.append(y)
             ws.append(np.full(N, 1.0 / sig[c]))
-        g = rec.geometry
-        substeps = _model(int(self.n_segments)).suggested_substeps(dt, self.params, g)
-        return _Block(source=source, channels=chans, laser_at_tip=False, n_samples=N,
-                      u=np.vstack([u, d, np.append(d[1:], d[-1])]), g=g.vector(), dt=dt, y_data=np.concatenate(ys),
-                      w=np.concatenate(ws), sigma=sig, substeps=substeps, kind="sensing", R_L=float(rec.load_ohm))
+        return np.concatenate(ys), np.concatenate(ws), sig
 
     def _block(self, index: int, exp) -> _Block:
         if getattr(exp, "kind", "actuation") == "sensing":
@@ -563,21 +567,13 @@ class ResidualProblem:
             raise InputError(f"{source}: no measured output (current_A, displacement_m or force_N) to fit")
         t, u, dt = ipmc_opt.model.check_time_and_input(exp.t, exp.voltage)
         N = t.size
-        ys, ws, sig = [], [], {}
-        for c in chans:
-            y = np.asarray(exp.channels[c], dtype=float).ravel()
-            if y.size != N:
-                raise InputError(f"{source}: channel {c} has {y.size} samples but time has {N}")
-            s = self._sigma_for(index, c, y)
-            sig[c] = s
-            ys.append(y)
-            ws.append(np.full(N, 1.0 / s))
+        y_data, w, sig = self._weighted_data(index, source, chans, exp.channels, N)
         g = exp.geometry
         # Integration sub-steps per sample, chosen once from the start values: records
         # sampled coarsely against the strip's first mode would otherwise bias rho_m and zeta.
         substeps = _model(int(self.n_segments)).suggested_substeps(dt, self.params, g)
         return _Block(source=source, channels=chans, laser_at_tip=bool(g.laser_position == g.length), n_samples=N,
-                      u=u[None, :], g=exp.geometry.vector(), dt=dt, y_data=np.concatenate(ys), w=np.concatenate(ws), sigma=sig,
+                      u=u[None, :], g=exp.geometry.vector(), dt=dt, y_data=y_data, w=w, sigma=sig,
                       substeps=substeps)
 
     # ---- keys and graphs ------------------------------------------------------------

@@ -35,6 +35,7 @@ from ipmc_opt.parameters import PARAM_NAMES, Parameters
 from ipmc_opt.sensing import SENSING_OUTPUTS, parse_load, sensing_simulator
 from ipmc_opt.sensing_cli import read_sensing_table
 
+from .data import SampledRecord
 from .least_squares import covariance_from_jacobian, identifiability, levenberg_marquardt
 
 __all__ = ["SENSING_CHANNELS", "FIT_NAMES", "SENSING_ONLY_COLUMNS", "SensingRecord", "read_sensing_record",
@@ -49,7 +50,7 @@ SENSING_ONLY_COLUMNS = ("imposed_displacement", "imposed_force", "terminal_volta
 
 
 @dataclass
-class SensingRecord:
+class SensingRecord(SampledRecord):
     """One sensing record (SI).
 
     Attributes
@@ -93,20 +94,6 @@ class SensingRecord:
         """Drive voltage [V] (zeros in pure sensing), as an actuation record's ``voltage``."""
         return np.zeros_like(self.t) if self.drive is None else self.drive
 
-    @property
-    def dt(self) -> float:
-        """Mean sampling interval [s]."""
-        return float((self.t[-1] - self.t[0]) / (self.t.size - 1))
-
-    @property
-    def n_samples(self) -> int:
-        """Number of samples."""
-        return int(self.t.size)
-
-    @property
-    def measured(self) -> tuple[str, ...]:
-        """Names of the measured channels."""
-        return tuple(self.channels)
 
 
 def read_sensing_record(path: str | Path) -> SensingRecord:
