@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.parameters import ALL_PARAM_NAMES
 from ipmc_opt.fileio import OutputPlan
 
 __all__ = ["register", "report_main", "report_context", "render_report", "SECTIONS"]
@@ -167,7 +168,9 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
     if n_segments < 1:
         raise InputError(f"--n-segments {n_segments} must be at least 1")
     params = Parameters.from_dict(result)
-    free = [n for n in PARAM_NAMES if result["parameters"][n].get("free")]
+    # gamma_s (the sensing coupling) only in result files that have it
+    listed = [n for n in ALL_PARAM_NAMES if isinstance(result["parameters"].get(n), dict)]
+    free = [n for n in listed if result["parameters"][n].get("free")]
     from ipmc_opt.progress import report_step
 
     experiments = [read_experiment(p) for p in data_paths]
@@ -205,7 +208,7 @@ def report_context(result_path: str | Path, data_paths: Sequence[str | Path], va
         notes.append("no parameter was fitted: there is no covariance to show")
 
     rows = []
-    for n in PARAM_NAMES:
+    for n in listed:
         e = result["parameters"][n]
         value = float(e["value"])
         stderr = e.get("stderr")

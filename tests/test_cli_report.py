@@ -65,9 +65,9 @@ def _check_page(html: str, held_out: str | None) -> _Page:
     for section, src in page.images:
         assert src.startswith("data:image/png;base64,"), section
         assert base64.b64decode(src.split(",", 1)[1])[:8] == PNG, section
-    # parameter table: a header and the 13 parameters
-    assert page.rows.count("parameters") == 1 + len(ipmc_opt.PARAM_NAMES)
-    for name in ipmc_opt.PARAM_NAMES:
+    # parameter table: a header, the 13 parameters and the sensing coupling gamma_s (tied to alpha_0)
+    assert page.rows.count("parameters") == 1 + len(ipmc_opt.PARAM_NAMES) + 1
+    for name in ipmc_opt.PARAM_NAMES + ("gamma_s",):
         assert name in page.text("parameters")
     assert any(s == "correlation" for s, _ in page.images)
     assert "Condition number" in page.text("identifiability")

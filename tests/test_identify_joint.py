@@ -264,5 +264,8 @@ def test_validate_and_report_accept_sensing_records(joint, run_cli, tmp_path):
     assert set(table) == {f.name for f in sens}
     assert all(0 < d["nrmse"] < 0.05 for ch in table.values() for d in ch.values())
     fitted = sorted(EXAMPLE_DATA.glob("*.csv")) + sens
-    code, _, err = run_cli(["report", out, *fitted, "--out", tmp_path / "r.html", "--quiet"])
+    code, text, err = run_cli(["report", out, *fitted, "--out", tmp_path / "r.html"])
     assert code == 0 and (tmp_path / "r.html").stat().st_size > 10_000, err
+    html = (tmp_path / "r.html").read_text()
+    assert ">gamma_s<" in html and "14 parameters" in text  # the sensing coupling is a row of the table
+    assert "agree with the result file" in html  # its recomputed standard errors match the fit's
