@@ -95,7 +95,6 @@ class SensingRecord(SampledRecord):
         return np.zeros_like(self.t) if self.drive is None else self.drive
 
 
-
 def read_sensing_record(path: str | Path) -> SensingRecord:
     """Read a sensing record (``# mode: sensing``, ``# load_ohm:``, ``# load_position_m:``).
 

@@ -104,7 +104,7 @@ def test_actuation_does_not_depend_on_gamma_s():
 # The joint residual
 # ---------------------------------------------------------------------------------
 def _small_records(params: Parameters):
-    """One actuation, one short-circuit and one open-circuit record of a 6-segment strip (noise-free)."""
+    """Actuation, short-circuit, open-circuit and self-sensing (driven, finite load) records of a 6-segment strip."""
     geo = ipmc_opt.Geometry.reference()
     model = IPMCModel(geo, n_segments=6)
     t = np.arange(120) * 0.01
@@ -115,11 +115,15 @@ def _small_records(params: Parameters):
                                "displacement_m": act.displacement + 1e-7 * rng.standard_normal(t.size)}, source="act")
     d = 0.3e-3 * np.sin(2 * np.pi * 0.5 * t)
     out = [exp]
-    for load, chans in (("short", {"current_A": "current", "reaction_force_N": "force"}),
-                        ("open", {"terminal_voltage_V": "voltage"})):
-        res = model.simulate_sensing(t, displacement=d, load=load, params=params)
+    drive = np.where(t > 0.3, 0.5, 0.0)
+    for load, chans, v in (("short", {"current_A": "current", "reaction_force_N": "force"}, None),
+                           ("open", {"terminal_voltage_V": "voltage"}, None),
+                           # self-sensing: a drive behind a 1 kOhm sense resistor while the probe bends the strip
+                           (1e3, {"current_A": "current", "terminal_voltage_V": "voltage"}, drive)):
+        res = model.simulate_sensing(t, displacement=d, load=load, params=params, drive=v)
         ch = {c: getattr(res, a) * (1 + 1e-3 * rng.standard_normal(t.size)) for c, a in chans.items()}
-        out.append(SensingRecord(t=t, displacement=d, channels=ch, load_ohm=res.load_ohm, geometry=geo, source=load))
+        out.append(SensingRecord(t=t, displacement=d, channels=ch, load_ohm=res.load_ohm, geometry=geo,
+                                 source=str(load), drive=v))
     return out
 
 
