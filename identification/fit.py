@@ -40,7 +40,9 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from scipy import stats
+# scipy.special, not scipy.stats: the t quantile is special.stdtrit either way (stats.t.ppf calls
+# it), and scipy.stats takes 0.5-1 s to import in every fresh process (each Dask worker of a batch).
+from scipy import special
 
 import ipmc_opt
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
@@ -501,7 +503,7 @@ class IPMCIdentifier:
         cov = covariance_from_jacobian(best.jacobian, best.cost, m) if names and np.all(np.isfinite(best.jacobian)) else np.full((len(names),) * 2, np.inf)
         corr = correlation(cov)
         dof = max(m - len(names), 1)
-        q = float(stats.t.ppf(0.975, dof))
+        q = float(special.stdtrit(dof, 0.975))  # the t distribution's 97.5 % quantile
         fitted = problem.parameters_at(best.x) if names else problem.params
         estimates: dict[str, ParameterEstimate] = {}
         self.stderr_, self.ci95_ = {}, {}

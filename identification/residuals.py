@@ -10,7 +10,7 @@ For each experiment the residual of channel c is ``(y_model_c - y_data_c) /
 sigma_c``; the model output rows are those of ``ipmc_opt.OUTPUTS`` (current row
 0, displacement row 1, blocked force row 5: a force record is a blocked-force
 experiment). The residual and its Jacobian with respect to ``z`` are one CasADi
-Function of ``(z, p_fixed, u, g, dt, y_data, weights)`` built once per
+Function of ``(z, p_fixed, u, g, dt, y_data, weights, x0)`` built once per
 (record length, measured channels, free set, n_segments) and cached: the data
 are inputs, never constants in the graph.
 """
@@ -222,10 +222,14 @@ def _timed_graph(factory, key: tuple):
     return fn
 
 
-def _inputs(n_samples: int, n_free: int, n_channels: int) -> list:
+def _inputs(n_samples: int, n_free: int, n_channels: int, n_states: int) -> list:
+    # The initial state is an input (evaluated with zeros: a strip at rest), not a zero constant
+    # in the graph: CasADi propagates the sparsity of a constant-zero argument through the whole
+    # record when the graph is built, 0.33 s of CPU for 3000 samples in every fresh process
+    # (each Dask worker), against nothing for a symbolic input.
     return [ca.MX.sym("z", n_free), ca.MX.sym("p_fixed", len(PARAM_NAMES)), ca.MX.sym("u", 1, n_samples),
             ca.MX.sym("g", 5), ca.MX.sym("dt"), ca.MX.sym("y_data", n_channels * n_samples),
-            ca.MX.sym("w", n_channels * n_samples)]
+            ca.MX.sym("w", n_channels * n_samples), ca.MX.sym("x0", n_states)]
 
 
 def _full_parameters(z, p_fixed, free_idx, log_mask):
@@ -235,13 +239,13 @@ def _full_parameters(z, p_fixed, free_idx, log_mask):
     return ca.vertcat(*entries)
 
 
-_IN_NAMES = ["z", "p_fixed", "u", "g", "dt", "y_data", "w"]
+_IN_NAMES = ["z", "p_fixed", "u", "g", "dt", "y_data", "w", "x0"]
 
 
 @lru_cache(maxsize=None)
 def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
                       log_mask: tuple[bool, ...], laser_at_tip: bool = False, substeps: int = 1) -> ca.Function:
-    """Cached CasADi residual ``(z, p_fixed, u, g, dt, y_data, w) -> (r, y_model)``.
+    """Cached CasADi residual ``(z, p_fixed, u, g, dt, y_data, w, x0) -> (r, y_model)``.
 
     Parameters
     ----------
@@ -265,12 +269,14 @@ def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     -------
     casadi.Function
         ``r = w * (y_model - y_data)`` (channel-major, length
-        ``len(channels) N``) and the unweighted model outputs.
+        ``len(channels) N``) and the unweighted model outputs; ``x0`` is
+        the initial state (`ipmc_opt.IPMCModel.n_states` values, zeros for
+        a strip at rest).
     """
     model = _model(n_segments, substeps)
-    z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
+    z, p_fixed, u, g, dt, y_data, w, x0 = args = _inputs(n_samples, len(free_idx), len(channels), model.n_states)
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
-    y, _ = model.simulator(n_samples, laser_at_tip=laser_at_tip)(u, p, g, dt, ca.DM.zeros(model.n_states))
+    y, _ = model.simulator(n_samples, laser_at_tip=laser_at_tip)(u, p, g, dt, x0)
     # Channel-major stacking: all samples of the first channel, then the next.
     y_sel = ca.vertcat(*[y[CHANNEL_ROWS[c], :].T for c in channels])
     return ca.Function("ipmc_fit_residual", args, [w * (y_sel - y_data), y_sel], _IN_NAMES, ["r", "y_model"])
@@ -279,7 +285,7 @@ def residual_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
 @lru_cache(maxsize=None)
 def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...], free_idx: tuple[int, ...],
                       log_mask: tuple[bool, ...], laser_at_tip: bool = False, substeps: int = 1) -> ca.Function:
-    """Cached CasADi ``(z, p_fixed, u, g, dt, y_data, w) -> (r, dr/dz)``, exact.
+    """Cached CasADi ``(z, p_fixed, u, g, dt, y_data, w, x0) -> (r, dr/dz)``, exact.
 
     The parameter sensitivities come from the model's forward-sensitivity
     simulator (propagated with the state in one pass), then the chain rule to
@@ -288,13 +294,13 @@ def jacobian_function(n_segments: int, n_samples: int, channels: tuple[str, ...]
     """
     model = _model(n_segments, substeps)
     nw = len(PARAM_NAMES)
-    z, p_fixed, u, g, dt, y_data, w = args = _inputs(n_samples, len(free_idx), len(channels))
+    z, p_fixed, u, g, dt, y_data, w, x0 = args = _inputs(n_samples, len(free_idx), len(channels), model.n_states)
     p = _full_parameters(z, p_fixed, free_idx, log_mask)
     # Always the sensitivities of every fittable channel: one compiled step per (segments,
     # sub-steps, laser) serves all experiments, whatever they measured (the extra rows cost
     # little next to building and compiling one more graph).
     sens = model.sensitivity_function(n_samples, "p", _SENS_OUTPUTS, laser_at_tip=laser_at_tip)
-    y, dy = sens(u, p, g, dt, ca.DM.zeros(model.n_states))
+    y, dy = sens(u, p, g, dt, x0)
     rows = [_SENS_OUTPUTS.index(_OUTPUT_NAME[c]) for c in channels]
     chain = ca.vertcat(*[p[i] if log_mask[k] else 1 for k, i in enumerate(free_idx)]) if free_idx else ca.DM.zeros(0, 1)
     y_sel = ca.vertcat(*[y[i, :].T for i in rows])
@@ -452,7 +458,11 @@ class ResidualProblem:
         return (int(self.n_segments), b.n_samples, b.channels, self.free_idx, self.coordinates.log, b.laser_at_tip, b.substeps)
 
     def _args(self, b: _Block, z: np.ndarray, p_fixed: np.ndarray) -> list:
-        return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w]
+        return [z, p_fixed, b.u, b.g, b.dt, b.y_data, b.w, self._rest_state()]
+
+    def _rest_state(self) -> np.ndarray:
+        """Initial state of every record: the strip at rest (``x0`` input of the graphs)."""
+        return np.zeros(_model(int(self.n_segments)).n_states)
 
     def x0(self) -> np.ndarray:
         """Start in internal coordinates (from ``params``)."""
@@ -537,6 +547,6 @@ class ResidualProblem:
             syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(_IN_NAMES) if k >= 2]
             parts.append(f(z, p_fixed, *syms)[0])
             inputs += syms
-            values += [b.u, b.g, b.dt, b.y_data, b.w]
+            values += [b.u, b.g, b.dt, b.y_data, b.w, self._rest_state()]
         fun = ca.Function("ipmc_fit_stacked_residual", inputs, [ca.vertcat(*parts)])
         return fun, values[1:]

@@ -58,6 +58,22 @@ SCHEDULER_ENV = "IPMC_DASK_SCHEDULER"
 # Seconds a closing client / local cluster may take before its processes are killed.
 _CLOSE_TIMEOUT = 10.0
 
+#: Dask settings of the LocalCluster a `Runner` starts (its scheduler and worker processes).
+#:
+#: * ``MALLOC_TRIM_THRESHOLD_`` unset: Dask sets it to 64 KiB in every worker so that
+#:   freed memory goes back to the system at once; our tasks allocate and free the
+#:   same few megabytes of CasADi work and Jacobian arrays at every evaluation, and
+#:   with that setting each allocation faults its pages in again (measured on the
+#:   16-strip batch: 10x the page faults, 1.2 s more system CPU and 1.9 s more CPU in
+#:   all per 23 s of fits). Unset, glibc's own threshold applies, as in a serial run.
+#:   Dask's ``OMP_NUM_THREADS=1`` and the like stay: one thread per worker process.
+#: * ``worker-saturation`` 1.0: a worker is sent its next task when it finishes one.
+#:   Dask's default 1.1 gives a single-threaded worker two tasks at a time, so near the
+#:   end of a batch one worker can sit idle while a task waits behind another one's
+#:   fit of a second or more.
+_LOCAL_CLUSTER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                         "distributed.scheduler.worker-saturation": 1.0}
+
 # Objects cached in this (worker) process, see `worker_cache`.
 _CACHE: dict[Hashable, Any] = {}
 _CACHE_MAX = 32
@@ -293,6 +309,7 @@ class Runner:
         import logging
 
         try:
+            import dask
             from distributed import Client, LocalCluster
         except ImportError as exc:  # pragma: no cover - dask is a dependency
             raise InputError(f"Dask distributed is not installed ({exc}); pip install 'dask[distributed]' "
@@ -311,8 +328,9 @@ class Runner:
             if threading.current_thread() is threading.main_thread():
                 previous = signal.signal(signal.SIGINT, lambda signum, frame: pressed.append(signum))
             try:
-                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                            silence_logs=logging.CRITICAL, preload=["ipmc_opt.parallel"])
+                with dask.config.set(_LOCAL_CLUSTER_CONFIG):
+                    self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                                silence_logs=logging.CRITICAL, preload=["ipmc_opt.parallel"])
             except BaseException:
                 self.close()
                 raise
