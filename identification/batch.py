@@ -50,6 +50,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.api import deprecated_attribute, renamed_keywords
 from ipmc_opt.errors import one_line as _one_line
 
 __all__ = [
@@ -83,6 +84,10 @@ SUMMARY_CSV = "summary.csv"
 class BatchOptions:
     """Fit options shared by every sample of a batch (all small and picklable).
 
+    The old keyword names ``solver=`` and ``max_iterations=`` still work,
+    with a DeprecationWarning (`ipmc_opt.api.renamed_keywords`); result files
+    written under those names still resume (see `hash_dict`).
+
     Attributes
     ----------
     free : tuple of str or None
@@ -91,7 +96,7 @@ class BatchOptions:
         ``{name: value}`` held fixed [SI].
     start : dict
         Start values ``{name: value}`` of all 13 parameters [SI].
-    solver, n_segments, max_iterations, multistart, tol
+    method, n_segments, max_iter, multistart, tol
         As in `identification.IPMCIdentifier`.
     sigma : dict or None
         Noise sigma per channel [SI] (None: estimated per record).
@@ -102,19 +107,47 @@ class BatchOptions:
     free: tuple[str, ...] | None = None
     fixed: dict[str, float] = field(default_factory=dict)
     start: dict[str, float] = field(default_factory=lambda: {n: float(Parameters.reference()[n]) for n in PARAM_NAMES})
-    solver: str = "lm"
+    method: str = "lm"
     n_segments: int = 10
-    max_iterations: int = 60
+    max_iter: int = 60
     multistart: int = 1
     tol: float = 1e-8
     sigma: dict[str, float] | None = None
     seed: int = 0
+
+    @property
+    def solver(self) -> str:
+        """Deprecated name of `method`."""
+        deprecated_attribute("BatchOptions", "solver", "method")
+        return self.method
+
+    @property
+    def max_iterations(self) -> int:
+        """Deprecated name of `max_iter`."""
+        deprecated_attribute("BatchOptions", "max_iterations", "max_iter")
+        return self.max_iter
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (stored in every result file and in the summary)."""
         d = asdict(self)
         d["free"] = None if self.free is None else list(self.free)
         return d
+
+    def hash_dict(self) -> dict[str, Any]:
+        """`to_dict` under the key names of batch layout 1, the form the resume hash covers.
+
+        Layout 1 called ``method`` and ``max_iter`` ``solver`` and
+        ``max_iterations``; hashing the options under those names keeps the
+        hash of unchanged options unchanged, so a lot fitted before the rename
+        resumes instead of being refitted (or refused without ``--force``).
+        """
+        d = self.to_dict()
+        return {_LAYOUT1_NAMES.get(k, k): v for k, v in d.items()}
+
+
+#: Field name -> its name in batch layout 1 (before the project-wide vocabulary).
+_LAYOUT1_NAMES = {"method": "solver", "max_iter": "max_iterations"}
+BatchOptions.__init__ = renamed_keywords(solver="method", max_iterations="max_iter")(BatchOptions.__init__)
 
 
 @dataclass(frozen=True)
@@ -222,7 +255,7 @@ def _sample_seed(sample: str, base: int) -> int:
 
 def _hash(files: Sequence[str], options: BatchOptions, sample: str) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps({"layout": _LAYOUT, "sample": sample, "options": options.to_dict()}, sort_keys=True).encode())
+    h.update(json.dumps({"layout": _LAYOUT, "sample": sample, "options": options.hash_dict()}, sort_keys=True).encode())
     for f in files:
         h.update(b"\0file\0")
         with open(f, "rb") as fh:
@@ -279,34 +312,52 @@ def fit_sample(task: SampleTask, options: BatchOptions) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``{"status", "message", "seconds", "cpu_seconds", "result"}``
-        (wall and CPU time of the task [s]); ``result`` is the
-        result-file dict (None on error) with ``sample``, ``files`` and
-        ``batch`` (hash, seed, options) added.
+        ``{"status", "message", "seconds", "cpu_seconds", "phases", "result"}``:
+        wall and CPU time of the task [s] (the imports of a fresh worker
+        included), ``phases`` the wall time [s] of its parts (``import``,
+        ``read``, ``build`` of the graphs, ``jacobian`` and ``simulation``
+        evaluations, ``other``: solver, covariance, result; see
+        `identification.residuals.timings`); ``result`` is the result-file
+        dict (None on error) with ``sample``, ``files`` and ``batch`` (hash,
+        seed, options) added.
     """
+    t0, c0 = time.perf_counter(), time.process_time()
     from .data import read_experiment
     from .fit import IPMCIdentifier
+    from .residuals import reset_timings, timings
 
-    t0, c0 = time.perf_counter(), time.process_time()
+    t_import = time.perf_counter()
+    # One task at a time per worker process (single-threaded workers, or serial), so the
+    # process-wide evaluation timers belong to this task.
+    reset_timings()
+    phases = {"import": t_import - t0, "read": 0.0}
+
+    def finish(record: dict[str, Any]) -> dict[str, Any]:
+        seconds = time.perf_counter() - t0
+        split = timings()
+        phases.update(build=split["build_s"], jacobian=split["jacobian_s"], simulation=split["simulation_s"])
+        phases["other"] = max(0.0, seconds - sum(phases.values()))
+        record.update(seconds=seconds, cpu_seconds=time.process_time() - c0, phases=dict(phases))
+        return record
+
     try:
         experiments = [read_experiment(f) for f in task.files]
+        phases["read"] = time.perf_counter() - t_import
         est = IPMCIdentifier(free=options.free, fixed=dict(options.fixed), start=dict(options.start),
-                             method=options.solver, sigma=None if options.sigma is None else dict(options.sigma),
-                             multistart=int(options.multistart), max_iter=int(options.max_iterations),
+                             method=options.method, sigma=None if options.sigma is None else dict(options.sigma),
+                             multistart=int(options.multistart), max_iter=int(options.max_iter),
                              tol=float(options.tol), n_segments=int(options.n_segments), random_state=task.seed)
         est.fit(experiments)
         result = est.result_.to_dict()
     except (InputError, ValueError, OSError, ArithmeticError, RuntimeError, MemoryError) as exc:
         # A bad file or a solver failure ends this sample only; the others go on.
-        return {"status": "error", "message": _one_line(exc), "seconds": time.perf_counter() - t0,
-                "cpu_seconds": time.process_time() - c0, "result": None}
+        return finish({"status": "error", "message": _one_line(exc), "result": None})
     status = "converged" if result["solver"]["status"] == "converged" else "not_converged"
     message = "" if status == "converged" else f"solver {result['solver']['status']}: {result['solver'].get('message', '')}"
     result["sample"] = task.sample
     result["files"] = list(task.files)
     result["batch"] = {"hash": task.hash, "seed": task.seed, "options": options.to_dict()}
-    return {"status": status, "message": message.strip(), "seconds": time.perf_counter() - t0,
-            "cpu_seconds": time.process_time() - c0, "result": result}
+    return finish({"status": status, "message": message.strip(), "result": result})
 
 
 # ---------------------------------------------------------------------------------
@@ -497,7 +548,7 @@ class BatchResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The summary.json structure."""
-        return {"samples": [{k: v for k, v in s.items() if k != "resumed"} for s in self.samples],
+        return {"samples": [{k: v for k, v in s.items() if k not in ("resumed", "phases")} for s in self.samples],
                 "population": self.population, "options": self.options.to_dict(), "batch_hash": self.batch_hash}
 
     def csv_text(self) -> str:
@@ -532,6 +583,17 @@ def _sample_record(task: SampleTask, status: str, message: str, result: Mapping 
             "parameters": params, "nrmse": None if result is None else _finite_or_none(_worst_nrmse(result)),
             "files": list(task.files), "result": task.result_name if result is not None else None,
             "seconds": float(seconds), "resumed": False, "_result": result}
+
+
+def _data_bytes(task: SampleTask) -> int:
+    """Size of a sample's data files [bytes], the batch's estimate of its fit's cost."""
+    total = 0
+    for f in task.files:
+        try:
+            total += os.path.getsize(f)
+        except OSError:  # reported by the task itself
+            pass
+    return total
 
 
 def _finite_or_none(v: float) -> float | None:
@@ -709,6 +771,9 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
                     return f"error: {_one_line(o.error)}"
                 return o.value["status"] + (f" ({o.value['message']})" if o.value["message"] else "")
 
+            # Largest first (by bytes of data): the last task to finish is then a short one, so no
+            # worker idles long at the end of the batch while another finishes a long fit.
+            todo = sorted(todo, key=_data_bytes, reverse=True)
             for o in run.map(fit_sample, todo, options, names=[t.sample for t in todo], describe=describe):
                 t = todo[o.index]
                 if o.ok:
@@ -720,6 +785,7 @@ def run_batch(paths: Sequence[str | os.PathLike], out: str | os.PathLike, option
                     write_output(out / t.result_name, json.dumps(value["result"], indent=2, allow_nan=False) + "\n")
                 records[t.sample] = _sample_record(t, value["status"], value["message"], value["result"], value["seconds"])
                 records[t.sample]["cpu_seconds"] = float(value.get("cpu_seconds", 0.0))
+                records[t.sample]["phases"] = dict(value.get("phases", {}))
     samples = [records[t.sample] for t in tasks]
     flags = [{"status": s["status"], "result": s.pop("_result")} for s in samples]
     population = population_summary(flags)

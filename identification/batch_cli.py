@@ -71,8 +71,8 @@ def batch_main(args: argparse.Namespace) -> int:
     if free is not None and set(free) & set(fixed):
         raise InputError(f"parameter {sorted(set(free) & set(fixed))[0]} is both in --free and --fix; give it in one")
     options = BatchOptions(free=None if free is None else tuple(free), fixed=fixed,
-                           start={n: float(base[n]) for n in PARAM_NAMES}, solver=args.method,
-                           n_segments=args.n_segments, max_iterations=args.max_iter, multistart=args.multistart,
+                           start={n: float(base[n]) for n in PARAM_NAMES}, method=args.method,
+                           n_segments=args.n_segments, max_iter=args.max_iter, multistart=args.multistart,
                            sigma=sigma, seed=args.seed)
     runner = parallel.runner_from_args(args, "ipmc identify-batch")  # checks --scheduler / --workers first
     batch = run_batch(args.data, args.out, options, group_by=args.group_by, scheduler=runner.scheduler,

@@ -270,12 +270,58 @@ def test_hash_follows_data_and_options(tmp_path):
     f = _write(tmp_path / "a.csv", "s1")
     t1 = plan_batch([f], BatchOptions())[0]
     assert t1.result_name == "s1.json" and plan_batch([f], BatchOptions())[0].hash == t1.hash
-    assert plan_batch([f], BatchOptions(max_iterations=5))[0].hash != t1.hash
+    assert plan_batch([f], BatchOptions(max_iter=5))[0].hash != t1.hash
+    assert plan_batch([f], BatchOptions(method="ipopt"))[0].hash != t1.hash
     Path(f).write_text(Path(f).read_text().replace("0.018", "0.017"))
     assert plan_batch([f], BatchOptions())[0].hash != t1.hash
     # the seed depends on the sample name only (and the base seed), not on the order
     g = _write(tmp_path / "b.csv", "s2")
     assert {t.sample: t.seed for t in plan_batch([g, f], BatchOptions())}["s1"] == t1.seed
+
+
+def test_old_option_names_warn_and_mean_the_same():
+    with pytest.warns(DeprecationWarning, match=r"BatchOptions\(solver=\.\.\.\) is deprecated; use method="):
+        old = BatchOptions(solver="ipopt", max_iter=7)
+    with pytest.warns(DeprecationWarning, match=r"max_iterations=\.\.\.\) is deprecated; use max_iter="):
+        assert BatchOptions(max_iterations=7, method="ipopt") == old == BatchOptions(method="ipopt", max_iter=7)
+    with pytest.warns(DeprecationWarning, match=r"BatchOptions.solver is deprecated; use BatchOptions.method"):
+        assert old.solver == "ipopt"
+    with pytest.warns(DeprecationWarning, match=r"BatchOptions.max_iterations is deprecated"):
+        assert old.max_iterations == 7
+    with pytest.raises(TypeError, match="give only method="):
+        BatchOptions(solver="lm", method="lm")
+    d = old.to_dict()
+    assert d["method"] == "ipopt" and d["max_iter"] == 7 and "solver" not in d and "max_iterations" not in d
+
+
+def test_a_lot_fitted_under_the_old_option_names_resumes(tmp_path, monkeypatch):
+    # tests/data/batch_layout1: a result file written before the rename (options stored as
+    # solver / max_iterations). The same options under today's names must resume it.
+    src = ROOT / "tests" / "data" / "batch_layout1"
+    data, out = tmp_path / "data", tmp_path / "lot"
+    data.mkdir()
+    out.mkdir()
+    (data / "strip-01_step.csv").write_bytes((src / "strip-01_step.csv").read_bytes())
+    (out / "strip-01.json").write_bytes((src / "strip-01.json").read_bytes())
+    old = json.loads((src / "strip-01.json").read_text())
+    assert "max_iterations" in old["batch"]["options"] and "max_iter" not in old["batch"]["options"]
+    start = json.loads((src / "start.json").read_text())
+    options = BatchOptions(free=FREE, start=start, n_segments=6, max_iter=40)
+    (task,) = plan_batch([data / "strip-01_step.csv"], options)
+    assert task.hash == old["batch"]["hash"]
+    # different options (here max_iter) are not a match: the old file is then a conflict
+    assert plan_batch([data / "strip-01_step.csv"], BatchOptions(free=FREE, start=start, n_segments=6))[0].hash != task.hash
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("a sample with a matching result file was refitted")
+
+    monkeypatch.setattr("identification.batch.fit_sample", no_fit)
+    batch = run_batch([data / "strip-01_step.csv"], out, options, scheduler="none")
+    (s,) = batch.samples
+    assert s["resumed"] and s["status"] == "converged" and batch.exit_status == 0
+    assert s["parameters"]["c_A"]["value"] == old["parameters"]["c_A"]["value"]
+    assert (out / "strip-01.json").read_bytes() == (src / "strip-01.json").read_bytes()  # kept, not rewritten
+    assert json.loads((out / "summary.json").read_text())["options"]["max_iter"] == 40
 
 
 def test_conflicting_outputs_refused_without_force(tmp_path, capsys):
