@@ -15,7 +15,12 @@ the fit's discretisation. The same `identification.batch.run_batch` call runs
 The results must be identical (same per-sample seeds); the benchmark checks
 it. Per-task overhead: ``--tasks`` trivial tasks through `ipmc_opt.parallel.Runner`
 on the same cluster (time per task) and, for the batch, cluster wall time
-minus the fit time per worker.
+minus the fit time per worker. Where the time goes: the tasks' own phase
+timers (`identification.batch.fit_sample`: imports of a fresh worker, reading,
+graph building, Jacobian and simulation evaluations, the rest) and their CPU
+time, summed over the lot, serially and on the workers side by side. Equal
+work shows as equal CPU time; on a machine that other jobs load, the wall
+times (and the ratio) are not the code's, the CPU times much less so.
 
 Run from the repository root: ``python benchmarks/batch.py [--samples 16] [--workers N]``.
 Wall times depend on the machine's load; quote them with the load.
@@ -48,6 +53,24 @@ def _lot(folder: Path, n: int, seconds: float) -> list[str]:
     return sorted(str(p) for p in folder.glob("*.csv"))
 
 
+def _samples_per_record(path: str) -> int:
+    """Rows of numbers in a CSV record (what the fits really see)."""
+    with open(path, encoding="utf-8") as fh:
+        rows = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    return len(rows) - 1  # the column header
+
+
+#: Phases of `identification.batch.fit_sample`, in the order printed.
+PHASES = ("import", "read", "build", "jacobian", "simulation", "other")
+
+
+def _phase_totals(batch) -> dict:
+    totals = {k: sum(s.get("phases", {}).get(k, 0.0) for s in batch.samples) for k in PHASES}
+    totals["wall"] = sum(s["seconds"] for s in batch.samples)
+    totals["cpu"] = sum(s.get("cpu_seconds", 0.0) for s in batch.samples)
+    return totals
+
+
 def _values(batch) -> dict:
     return {s["sample"]: {n: e["value"] for n, e in s["parameters"].items()} for s in batch.samples}
 
@@ -62,13 +85,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="record length per strip [s] at 100 Hz (default 30: a fit of about a second, as in a lab "
                          "lot; 3 s fits take ~0.1 s and measure mostly the cluster's overhead)")
     args = ap.parse_args(argv)
+    if not (args.seconds > 0.1 and args.samples >= 1 and args.workers >= 1 and args.tasks >= 1):
+        ap.error("--seconds must exceed 0.1 and --samples, --workers, --tasks be at least 1")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         files = _lot(tmp / "lot", args.samples, args.seconds)
         start = json.loads((tmp / "lot" / "start.json").read_text())
         options = BatchOptions(free=FREE, start=start)
-        print(f"lot: {args.samples} strips, 1 record of {int(round(args.seconds * 100))} samples each, "
-              f"{len(FREE)} free parameters; "
+        # counted in the written file, so the line states what was fitted, whatever the options said
+        print(f"lot: {args.samples} strips, 1 record of {_samples_per_record(files[0])} samples each "
+              f"(--seconds {args.seconds:g} at 100 Hz), {len(FREE)} free parameters; "
               f"{os.cpu_count()} cores, {args.workers} workers")
 
         t0 = time.perf_counter()
@@ -108,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
           f"fits took {dask_fit:.2f} s on the workers vs {fit_seconds:.2f} s serially)")
     print(f"CPU time in the fits          : {cpu_serial:7.2f} s serial, {cpu_dask:.2f} s on the workers "
           f"(equal work: a wall-time ratio below the worker count is contention; load average {load:.1f})")
+    ser, par = _phase_totals(serial), _phase_totals(dask)
+    print("time per phase, summed over the lot [s]   serial   workers   workers - serial")
+    for k in PHASES + ("wall", "cpu"):
+        label = {"wall": "task wall time", "cpu": "task CPU time"}.get(k, k)
+        print(f"  {label:<38} {ser[k]:7.2f}   {par[k]:7.2f}   {par[k] - ser[k]:+7.2f}")
     print(f"results identical to serial   : {same}")
     return 0 if same else 1
 

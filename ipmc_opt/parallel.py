@@ -71,8 +71,15 @@ _CLOSE_TIMEOUT = 10.0
 #:   Dask's default 1.1 gives a single-threaded worker two tasks at a time, so near the
 #:   end of a batch one worker can sit idle while a task waits behind another one's
 #:   fit of a second or more.
+#: * the workers' statistical profiler off and the system monitors sampling every 2 s
+#:   instead of 0.5 s: with one worker per core, every cycle Dask's own threads use is
+#:   taken from a fit. Measured over 8.4 s of fits on one worker: the worker's other
+#:   threads used 0.53 s of CPU (0.21 s with these settings), the client process
+#:   (scheduler and nannies) 0.39 s (0.22 s). The dashboard's profile page stays empty.
 _LOCAL_CLUSTER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                         "distributed.scheduler.worker-saturation": 1.0}
+                         "distributed.scheduler.worker-saturation": 1.0,
+                         "distributed.worker.profile.enabled": False,
+                         "distributed.admin.system-monitor.interval": "2s"}
 
 # Objects cached in this (worker) process, see `worker_cache`.
 _CACHE: dict[Hashable, Any] = {}

@@ -35,7 +35,11 @@ def _alive(pids) -> list[int]:
 
 
 def _worker_environment() -> dict:
-    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    import dask
+
+    env = {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    env["profile"] = dask.config.get("distributed.worker.profile.enabled")
+    return env
 
 
 @pytest.mark.slow
@@ -47,12 +51,14 @@ def test_local_cluster_runs_tasks_shares_once_and_leaves_no_process(monkeypatch)
     with Runner(scheduler="local", workers=2, progress=False) as run:
         assert run.client is not None and len(run.client.scheduler_info()["workers"]) == 2
         # Worker processes: glibc's own malloc trimming (Dask's 64 KiB threshold costs page
-        # faults at every CasADi evaluation), one BLAS thread each; the scheduler sends a
-        # single-threaded worker one task at a time.
+        # faults at every CasADi evaluation), one BLAS thread each, no statistical profiler
+        # taking cycles from the fits; the scheduler sends a single-threaded worker one task
+        # at a time.
         envs = run.client.run(_worker_environment)
         assert len(envs) == 2
         for env in envs.values():
-            assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}, env
+            assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                           "profile": False}, env
         assert run.client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.WORKER_SATURATION) == 1.0
         shared = run.share(5)
         outs = sorted(run.map(max, [1, 7, 3], shared), key=lambda o: o.index)
