@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.yield_source is not None:
         from ipmc_opt import parallel
 
-        from .yield_study import nominal_parameters, population_draws
+        from .yield_study import draw_basis, nominal_parameters, population_draws
 
         if args.device not in ("manipulator", "pump"):
             raise InputError(f"--yield is available for the manipulator and the pump, not the {args.device}")
@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         # The design is made for the lot's median strip; the draws then say how many strips it serves.
         nominal = nominal_parameters(args.yield_source)
         print(f"ipmc design: designing for the median strip of {args.yield_source} "
-              f"({', '.join(f'{k} = {v:.4g}' for k, v in nominal.items())}; others: reference strip)")
+              f"({', '.join(f'{k} = {v:.4g}' for k, v in nominal.items())}; others: reference strip); "
+              f"--yield draws from {draw_basis(args.yield_source)}")
     if args.no_derivative_free:
         print("ipmc design: --no-derivative-free is the default now and will be removed; "
               "use --compare-derivative-free to run the comparison", file=sys.stderr)
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             from .yield_study import design_yield
 
             study = design_yield(device, result.x, draws, scheduler=runner.scheduler, workers=runner.workers,
-                                 progress=True, source=str(args.yield_source))
+                                 progress=True, source=f"{args.yield_source}: {draw_basis(args.yield_source)}")
             record["yield"] = study.to_dict()
             text += "\n" + str(study)
             if args.yield_plot:

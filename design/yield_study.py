@@ -4,8 +4,9 @@
 parameter sets from the lot's population (``ipmc identify-batch``: median,
 intrinsic robust spread and correlation of the free parameters, in the fit's
 internal coordinates, i.e. log values for log-scaled parameters), or from one
-``ipmc identify`` result (its standard errors, independent: the result file
-carries no covariance), evaluates the optimised design with each draw (the
+``ipmc identify`` result (its full covariance, correlations included; a result
+file written before the covariance was stored gives its standard errors only,
+drawn independently, and the study's ``source`` says so), evaluates the optimised design with each draw (the
 device's design-problem function, on Dask through `ipmc_opt.parallel.Runner`)
 and reports the fraction meeting every constraint with a 95 % Wilson
 interval, the constraints that fail most often with their margins, and a
@@ -26,7 +27,7 @@ import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 
-__all__ = ["population_draws", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
+__all__ = ["population_draws", "draw_basis", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
 
 #: Relative constraint tolerance counted as met (the optimiser's own tolerance is ~1e-8).
 _TOL = 1e-6
@@ -76,6 +77,30 @@ def nominal_parameters(source: Mapping[str, Any] | str | os.PathLike) -> dict[st
     raise InputError("--yield: give the summary.json of ipmc identify-batch or a result file of ipmc identify")
 
 
+def draw_basis(source: Mapping[str, Any] | str | os.PathLike) -> str:
+    """What `population_draws` draws from ``source``, in words (for the report).
+
+    Parameters
+    ----------
+    source : mapping or path
+        As for `population_draws`.
+
+    Returns
+    -------
+    str
+        E.g. ``"one result's estimates and full covariance (correlations
+        included)"``.
+    """
+    data = _load(source)
+    if isinstance(data.get("population"), Mapping):
+        n = data["population"].get("n_converged")
+        return f"the lot's population ({n} converged samples: median, intrinsic spread, correlation)"
+    if isinstance(data.get("covariance"), Mapping):
+        return "one result's estimates and full covariance (correlations included)"
+    return ("one result's standard errors, drawn independently (the file stores no covariance: "
+            "refit with this version to include the correlations)")
+
+
 def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed: int = 0) -> list[dict[str, float]]:
     """Strip parameter sets drawn from a lot's population or one result's uncertainty.
 
@@ -106,6 +131,7 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
     names: list[str] = []
     mean, sd = [], []
     corr = None
+    cov_full = None  # a result's own covariance (internal coordinates), when it has one
     if isinstance(source.get("population"), Mapping):
         pop = source["population"].get("parameters") or {}
         for name, p in pop.items():
@@ -121,19 +147,25 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
         if c and c.get("matrix") is not None:
             corr = (list(c["names"]), np.array([[0.0 if v is None else v for v in row] for row in c["matrix"]], float))
     elif isinstance(source.get("parameters"), Mapping):
-        for name, e in source["parameters"].items():
-            if name in PARAM_NAMES and isinstance(e, Mapping) and e.get("free") and e.get("stderr") is not None:
-                v, s = float(e["value"]), float(e["stderr"])
-                names.append(name)
-                mean.append(math.log(v) if _is_log(name) else v)
-                sd.append(s / v if _is_log(name) else s)
+        full = _result_covariance(source)
+        if full is not None:
+            names, mean, cov_full = full
+        else:
+            for name, e in source["parameters"].items():
+                if name in PARAM_NAMES and isinstance(e, Mapping) and e.get("free") and e.get("stderr") is not None:
+                    v, s = float(e["value"]), float(e["stderr"])
+                    names.append(name)
+                    mean.append(math.log(v) if _is_log(name) else v)
+                    sd.append(s / v if _is_log(name) else s)
     else:
         raise InputError("--yield: give the summary.json of ipmc identify-batch or a result file of ipmc identify")
     if not names:
         raise InputError("--yield: the file has no free parameter with a spread or standard error to draw from")
     k = len(names)
     C = np.eye(k)
-    if corr is not None:
+    if cov_full is not None:
+        cov = cov_full
+    elif corr is not None:
         idx = {nm: i for i, nm in enumerate(corr[0])}
         for i, a in enumerate(names):
             for j, b in enumerate(names):
@@ -144,7 +176,8 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
         C = (V * np.clip(w, 1e-9, None)) @ V.T
         d = np.sqrt(np.diag(C))
         C = C / np.outer(d, d)
-    cov = np.outer(sd, sd) * C
+    if cov_full is None:
+        cov = np.outer(sd, sd) * C
     rng = np.random.default_rng(seed)
     Z = rng.multivariate_normal(np.array(mean), cov, size=int(n), method="eigh")
     ref = Parameters.reference()
@@ -159,6 +192,42 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
             d[name] = float(min(max(x, lo), hi))
         draws.append(d)
     return draws
+
+
+def _result_covariance(result: Mapping[str, Any]) -> tuple[list[str], list[float], np.ndarray] | None:
+    """Names, internal estimates and covariance stored in an ``ipmc identify`` result (None: none stored).
+
+    The ``covariance`` entry is that of the fit's internal coordinates (log
+    values for log-scaled parameters); its ``scale`` must agree with the
+    parameters' (a file edited by hand or from another version is refused
+    rather than drawn from wrongly).
+    """
+    c = result.get("covariance")
+    if not isinstance(c, Mapping):
+        return None
+    try:
+        names = [str(n) for n in c["names"]]
+        scale = [str(v) for v in c["scale"]]
+        cov = np.array(c["matrix"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        raise InputError("--yield: the result's covariance is damaged (needs names, scale and matrix); "
+                         "refit it or delete the covariance entry to draw from the standard errors") from None
+    params = result["parameters"]
+    k = len(names)
+    bad = [n for n in names if n not in PARAM_NAMES or not isinstance(params.get(n), Mapping)]
+    if bad or len(scale) != k or cov.shape != (k, k) or not np.all(np.isfinite(cov)):
+        raise InputError(f"--yield: the result's covariance does not match its parameters "
+                         f"({', '.join(bad) or 'names, scale and matrix differ in size'})")
+    wrong = [n for n, sc in zip(names, scale) if sc != ("log" if _is_log(n) else "linear")]
+    if wrong:
+        raise InputError(f"--yield: the result's covariance has the wrong scale for {', '.join(wrong)}; "
+                         f"refit with this version")
+    cov = (cov + cov.T) / 2
+    w, V = np.linalg.eigh(cov)
+    if w.min() < -1e-9 * max(w.max(), 0.0):
+        raise InputError("--yield: the result's covariance is not positive semi-definite; refit it")
+    mean = [math.log(float(params[n]["value"])) if _is_log(n) else float(params[n]["value"]) for n in names]
+    return names, mean, (V * np.clip(w, 0.0, None)) @ V.T
 
 
 def _evaluate_chunk(draws: list[dict[str, float]], shared: tuple) -> list[tuple[float, list[float]]]:
@@ -215,8 +284,8 @@ class YieldResult:
         return {"samples": self.n, "meeting_all": self.n_ok, "fraction": self.fraction, "ci95": list(self.ci95),
                 "constraints": self.constraints, "objective": self.objective, "source": self.source,
                 "method": "draws in the fit's internal coordinates (log values for log-scaled parameters) from the "
-                          "population's median, intrinsic robust spread and correlation (or a result's standard "
-                          "errors); a draw meets a constraint when its margin relative to the bound is >= "
+                          "population's median, intrinsic robust spread and correlation (or a result's estimates "
+                          "and covariance); a draw meets a constraint when its margin relative to the bound is >= "
                           f"-{_TOL:g}; 95 % Wilson interval"}
 
     def __str__(self) -> str:

@@ -144,7 +144,8 @@ class IdentificationResult(JSONResultMixin):
         Names of the estimated parameters (order of `covariance`).
     covariance : ndarray
         Covariance of the internal coordinates (log values for log-scaled
-        parameters).
+        parameters); in the result file as ``covariance`` (``names``,
+        ``scale`` per name: ``"log"`` or ``"linear"``, ``matrix``) when finite.
     correlation : ndarray
         Correlation matrix of the internal coordinates.
     noise_sigma : dict
@@ -184,6 +185,14 @@ class IdentificationResult(JSONResultMixin):
         if self.identifiability is not None:
             # Singular values of the column-scaled Jacobian (thin factorisation, any record length).
             out["identifiability"] = self.identifiability.to_dict()
+        k = len(self.free_names)
+        if k and self.covariance.shape == (k, k) and np.all(np.isfinite(self.covariance)):
+            # The full covariance, so that draws from this result (ipmc design --yield) keep the
+            # correlations the standard errors alone lose.
+            ref = Parameters.reference()
+            out["covariance"] = {"names": list(self.free_names),
+                                 "scale": [ref.entries[n].transform for n in self.free_names],
+                                 "matrix": [[float(v) for v in row] for row in self.covariance]}
         return out
 
     def __str__(self) -> str:

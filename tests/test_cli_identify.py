@@ -49,7 +49,7 @@ def test_identify_writes_result_and_validate_reports_nrmse(data_files, tmp_path,
     assert status == 0, err
     assert "c_A" in stdout and "converged" in stdout
     d = json.loads(out.read_text())
-    assert set(d) == {"parameters", "fit", "solver", "warnings", "identifiability"}
+    assert set(d) == {"parameters", "fit", "solver", "warnings", "identifiability", "covariance"}
     assert d["parameters"]["c_A"]["free"] is True and d["parameters"]["r_c"]["free"] is False
     assert d["parameters"]["c_A"]["value"] == pytest.approx(30.0, rel=0.01)
     lo, hi = d["parameters"]["c_A"]["ci95"]

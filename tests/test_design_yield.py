@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import ipmc_cli
-from design.yield_study import design_yield, nominal_parameters, population_draws
+from design.yield_study import design_yield, draw_basis, nominal_parameters, population_draws
 from ipmc_opt import InputError, Parameters
 
 REF = Parameters.reference()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _summary(c_a=30.0, alpha=0.11, spread=(0.06, 0.04), rho=0.5):
@@ -38,6 +40,62 @@ def test_draws_from_one_result_use_its_standard_errors():
     draws = population_draws(result, 2000, seed=0)
     assert set(draws[0]) == {"c_A"}
     assert np.std(np.log([d["c_A"] for d in draws])) == pytest.approx(0.01, rel=0.08)
+
+
+@pytest.fixture(scope="module")
+def fitted_result():
+    """A real ``ipmc identify`` result of one synthetic strip: four free parameters, strongly correlated."""
+    from identification.data import read_experiment
+    from identification.fit import IPMCIdentifier
+
+    src = ROOT / "tests" / "data" / "batch_layout1"
+    est = IPMCIdentifier(free=("c_A", "r_c", "alpha_0", "tau"), start=json.loads((src / "start.json").read_text()),
+                         n_segments=6)
+    est.fit([read_experiment(src / "strip-01_step.csv")])
+    return json.loads(json.dumps(est.result_.to_dict()))  # as read back from the result file
+
+
+def test_draws_from_one_result_keep_its_full_covariance(fitted_result, tmp_path):
+    d = fitted_result
+    cov = d["covariance"]
+    names, S = cov["names"], np.array(cov["matrix"])
+    assert names == ["c_A", "r_c", "alpha_0", "tau"] and cov["scale"] == ["log"] * 4
+    # the stored covariance is the one the standard errors come from (log scale: stderr / value)
+    for i, n in enumerate(names):
+        assert math.sqrt(S[i, i]) == pytest.approx(d["parameters"][n]["stderr"] / d["parameters"][n]["value"], rel=1e-12)
+    sd = np.sqrt(np.diag(S))
+    assert (S / np.outer(sd, sd))[0, 2] < -0.9  # c_A and alpha_0: what independent draws would lose
+    path = tmp_path / "result.json"
+    path.write_text(json.dumps(d))
+    n = 20000
+    draws = population_draws(path, n, seed=3)
+    Z = np.log(np.array([[x[k] for k in names] for x in draws]))
+    z_hat = np.log([d["parameters"][k]["value"] for k in names])
+    # mean and every covariance entry within 5 standard errors of the sampling (Wishart) scatter
+    assert np.all(np.abs(Z.mean(axis=0) - z_hat) < 5 * sd / math.sqrt(n))
+    tol = 5 * np.sqrt((S ** 2 + np.outer(np.diag(S), np.diag(S))) / n)
+    assert np.all(np.abs(np.cov(Z.T) - S) < tol), (np.cov(Z.T) - S) / tol
+    assert "full covariance" in draw_basis(path)
+    # A result written before the covariance was stored: standard errors only, drawn independently.
+    old = {k: v for k, v in d.items() if k != "covariance"}
+    Zi = np.log(np.array([[x[k] for k in names] for x in population_draws(old, n, seed=3)]))
+    assert abs(np.corrcoef(Zi.T)[0, 2]) < 0.05 and np.std(Zi, axis=0) == pytest.approx(sd, rel=0.05)
+    assert "independently" in draw_basis(old)
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"parameters": {"c_A": {"value": 30.0, "stderr": 0.3, "free": True}},
+      "covariance": {"names": ["c_A"], "scale": ["linear"], "matrix": [[1e-4]]}}, "wrong scale for c_A"),
+    ({"parameters": {"c_A": {"value": 30.0, "stderr": 0.3, "free": True}},
+      "covariance": {"names": ["c_A", "r_c"], "scale": ["log"], "matrix": [[1e-4]]}}, "does not match"),
+    ({"parameters": {"c_A": {"value": 30.0, "stderr": 0.3, "free": True}, "r_c": {"value": 25.0, "free": True}},
+      "covariance": {"names": ["c_A", "r_c"], "scale": ["log", "log"], "matrix": [[1e-4, 1e-3], [1e-3, 1e-4]]}},
+     "not positive semi-definite"),
+    ({"parameters": {"c_A": {"value": 30.0, "stderr": 0.3, "free": True}}, "covariance": {"names": ["c_A"]}}, "damaged"),
+])
+def test_a_bad_result_covariance_is_refused(bad, message):
+    with pytest.raises(InputError, match=message):
+        population_draws(bad, 10)
 
 
 @pytest.mark.parametrize("bad, message", [

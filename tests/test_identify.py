@@ -113,8 +113,9 @@ def test_fit_recovers_parameters_with_intervals_and_result_structure():
         assert est.stderr_[n] > 0
     assert est.covariance_.shape == (3, 3) and np.allclose(np.diag(est.correlation_), 1.0)
     d = res.to_dict()
-    assert set(d) == {"parameters", "fit", "solver", "warnings", "identifiability"}
+    assert set(d) == {"parameters", "fit", "solver", "warnings", "identifiability", "covariance"}
     assert d["identifiability"]["names"] == list(est.free_names_) and d["identifiability"]["combinations"] == []
+    assert d["covariance"]["names"] == list(est.free_names_) and np.array_equal(d["covariance"]["matrix"], est.covariance_)
     assert list(d["parameters"]) == list(ipmc_opt.PARAM_NAMES)
     for n, entry in d["parameters"].items():
         assert set(entry) == {"value", "unit", "stderr", "ci95", "free"}
