@@ -120,7 +120,7 @@ def test_multistart_ctrl_c_shuts_workers_down(tmp_path):
 def test_stability_study_on_a_local_cluster_equals_serial():
     from tuning.cases.position import stability_study
 
-    kw = dict(n_runs=4, seconds=2.5, iterations=2, seed=3)
+    kw = dict(n_runs=4, seconds=2.5, max_iter=2, random_state=3)
     serial = stability_study(scheduler="none", **kw)
     dask = stability_study(scheduler="local", workers=2, **kw)
     serial.pop("seconds"), dask.pop("seconds")
