@@ -60,6 +60,21 @@ def _samples_per_record(path: str) -> int:
     return len(rows) - 1  # the column header
 
 
+def _cpu_of_processes() -> dict:
+    """CPU time [s] (user + system) of this process and of each of its live child processes."""
+    import psutil
+
+    me = psutil.Process()
+    out = {"this process": sum(me.cpu_times()[:2])}
+    for p in me.children(recursive=True):
+        try:
+            out[str(p.pid)] = sum(p.cpu_times()[:2])
+        except psutil.Error:  # ended in between
+            pass
+    out["total"] = sum(out.values())
+    return out
+
+
 #: Phases of `identification.batch.fit_sample`, in the order printed.
 PHASES = ("import", "read", "build", "jacobian", "simulation", "other")
 
@@ -97,18 +112,20 @@ def main(argv: list[str] | None = None) -> int:
               f"(--seconds {args.seconds:g} at 100 Hz), {len(FREE)} free parameters; "
               f"{os.cpu_count()} cores, {args.workers} workers")
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_of_processes()
         serial = run_batch(files, tmp / "serial", options, scheduler="none")
         t_serial = time.perf_counter() - t0
+        cpu_serial_all = _cpu_of_processes()["total"] - c0["total"]
         fit_seconds = sum(s["seconds"] for s in serial.samples)
 
         t0 = time.perf_counter()
         with Runner(scheduler="local", workers=args.workers, progress=False) as run:
             t_start = time.perf_counter() - t0
             address = run.cluster.scheduler_address
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), _cpu_of_processes()
             dask = run_batch(files, tmp / "dask", options, scheduler=address)
             t_dask = time.perf_counter() - t1
+            c2 = _cpu_of_processes()
             # Per-task overhead: trivial tasks, submit to result, on the same (warm) cluster.
             t2 = time.perf_counter()
             outs = list(run.map(abs, list(range(-args.tasks, 0))))
@@ -139,6 +156,17 @@ def main(argv: list[str] | None = None) -> int:
     for k in PHASES + ("wall", "cpu"):
         label = {"wall": "task wall time", "cpu": "task CPU time"}.get(k, k)
         print(f"  {label:<38} {ser[k]:7.2f}   {par[k]:7.2f}   {par[k] - ser[k]:+7.2f}")
+    # Every process of the run: this one (client, scheduler, nannies) and the workers. On an
+    # idle machine the batch cannot be faster than its CPU time over the cores, so the CPU-bound
+    # ratio is the wall-time ratio the code allows there (balance and latency aside).
+    per = {k: c2[k] - c1.get(k, 0.0) for k in c2 if k != "total"}
+    workers_cpu = sorted((v for k, v in per.items() if k != "this process"), reverse=True)
+    cluster_all = sum(per.values())
+    print(f"CPU of all processes in the batch: serial {cpu_serial_all:.2f} s; cluster {cluster_all:.2f} s "
+          f"(this process: client, scheduler, nannies {per.get('this process', 0.0):.2f} s; workers "
+          f"{', '.join(f'{v:.2f}' for v in workers_cpu[:args.workers])} s)")
+    print(f"CPU-bound ratio               : {cpu_serial_all / (cluster_all / args.workers):5.2f}x "
+          f"(serial CPU / (cluster CPU / {args.workers} cores): the wall-time ratio an idle machine allows)")
     print(f"results identical to serial   : {same}")
     return 0 if same else 1
 
