@@ -24,6 +24,7 @@ that did not converge, 2 for bad input (unknown key or unit in the spec file).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from ipmc_opt.api import renamed_keywords
@@ -55,6 +56,10 @@ def register(subparsers) -> None:
                         "or from one identification result; adds \"yield\" to the result (manipulator, pump)")
     p.add_argument("--samples", type=int, default=200, metavar="N", help="strips drawn for --yield (default 200)")
     p.add_argument("--yield-plot", metavar="FIG.png", help="histograms of the --yield study")
+    p.add_argument("--margin-sigma", type=float, default=None, metavar="K",
+                   help="with --yield (pump): also optimise with every constraint tightened by K standard deviations "
+                        "over the drawn strips (exact parameter sensitivities), then verify that design with the "
+                        "same draws; adds \"margin_design\" to the result")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     from ipmc_opt import parallel
@@ -82,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--plot is available for the manipulator and the pump, not the {args.device}")
     spec = load_spec(args.device, args.spec)
     draws = runner = nominal = None
+    if args.margin_sigma is not None and args.yield_source is None:
+        raise InputError("--margin-sigma needs --yield LOT.json: the strips whose spread the margins cover")
     if args.yield_source is not None:
         from ipmc_opt import parallel
 
@@ -89,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
 
         if args.device not in ("manipulator", "pump"):
             raise InputError(f"--yield is available for the manipulator and the pump, not the {args.device}")
+        if args.margin_sigma is not None and args.device != "pump":
+            raise InputError(f"--margin-sigma is available for the pump, not the {args.device}")
+        if args.margin_sigma is not None and not (math.isfinite(args.margin_sigma) and 0 < args.margin_sigma <= 10):
+            raise InputError(f"--margin-sigma {args.margin_sigma:g}: give a number of standard deviations in (0, 10]")
         draws = population_draws(args.yield_source, args.samples, seed=args.seed)  # checked before any work
         runner = parallel.runner_from_args(args, "ipmc design --yield")
         # The design is made for the lot's median strip; the draws then say how many strips it serves.
@@ -121,9 +132,13 @@ def run(args: argparse.Namespace) -> int:
             from .yield_study import design_yield
 
             study = design_yield(device, result.x, draws, scheduler=runner.scheduler, workers=runner.workers,
-                                 progress=True, source=f"{args.yield_source}: {draw_basis(args.yield_source)}")
+                                 progress=not getattr(args, "quiet", False),
+                                 source=f"{args.yield_source}: {draw_basis(args.yield_source)}")
             record["yield"] = study.to_dict()
             text += "\n" + str(study)
+            if args.margin_sigma is not None:
+                record["margin_design"], margin_text = _margin_design(args, device, result, draws, runner)
+                text += "\n" + margin_text
             if args.yield_plot:
                 from .yield_study import plot_yield
 
@@ -157,6 +172,41 @@ def run(args: argparse.Namespace) -> int:
     if status:
         print(message, file=sys.stderr)
     return status
+
+
+def _margin_design(args, device, result, draws, runner) -> tuple[dict, str]:
+    """The yield-aware pump design of ``--margin-sigma`` and its Monte Carlo check (record section, text)."""
+    import copy
+
+    from .yield_study import design_yield, draw_basis, margin_design
+
+    k = float(args.margin_sigma)
+    m_result, margined, table = margin_design(device, result.x, args.yield_source, k, random_state=args.seed)
+    rounds = table.pop("_rounds")
+    section: dict = {"margin_sigma": k, "rounds": rounds, "feasible": bool(m_result.feasible),
+                     "constraints": table, "method": "constraints tightened by margin_sigma standard deviations "
+                     "of each constraint over the drawn strips (first order: exact parameter sensitivities and the "
+                     f"draws' covariance, {draw_basis(args.yield_source)}), re-solved until they settle; "
+                     "then verified by the same draws against the specification's own bounds"}
+    if not m_result.feasible:
+        return section, f"margin design (+{k:g} sigma): infeasible ({', '.join(m_result.conflicting)})"
+    plain = copy.copy(margined)
+    plain.constraint_margins = {}  # the yield counts against the specification's bounds
+    study = design_yield(plain, m_result.x, draws, scheduler=runner.scheduler, workers=runner.workers,
+                         progress=not getattr(args, "quiet", False),
+                         source=f"{args.yield_source}: {draw_basis(args.yield_source)}")
+    section.update(objective=m_result.objective,
+                   variables={k_: v for k_, v in m_result.to_dict()["variables"].items()},
+                   converged=bool(m_result.converged), **{"yield": study.to_dict()})
+    cost = m_result.objective["value"] / result.objective["value"] - 1 if result.objective.get("value") else float("nan")
+    lines = [f"margin design (+{k:g} sigma, {rounds} solve{'s' * (rounds != 1)}): flow "
+             f"{m_result.objective['value'] * 6e10:.4g} uL/min ({100 * cost:+.1f} % against the nominal design)"]
+    for n, row in table.items():
+        if row["margin"] > 0:
+            lines.append(f"  {n:<18} bound {row['bound']:.4g} tightened to {row['tightened_bound']:.4g} "
+                         f"(sigma {row['sigma']:.3g})")
+    lines.append(str(study))
+    return section, "\n".join(lines)
 
 
 @renamed_keywords(seed="random_state")

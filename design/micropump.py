@@ -334,6 +334,9 @@ class Micropump:
             raise InputError(f"n_segments = {self.n} is out of range; it must be >= 1")
         #: Correction of the describing-function force amplitude (1 = none); `optimize` calibrates it.
         self.force_correction = 1.0
+        #: ``{constraint name: margin}`` by which `design_problem` tightens each bound (constraint
+        #: units; a yield-aware design, `design.yield_study.margin_design`); empty: the spec's bounds.
+        self.constraint_margins: dict[str, float] = {}
 
     @property
     def p_vector(self) -> np.ndarray:
@@ -470,6 +473,9 @@ class Micropump:
             ConstraintSpec("bandwidth_ratio", "1", "max", req["bandwidth_ratio"]),
             ConstraintSpec("envelope_diameter", "m", "max", req["envelope_diameter"]),
         ]
+        for c in constraints:  # a margin tightens the bound: up for a minimum, down for a maximum
+            m = float(self.constraint_margins.get(c.name, 0.0))
+            c.bound = c.bound + m if c.kind == "min" else c.bound - m
         x = ca.MX.sym("x", len(VARIABLES))
         perf = dict(zip(PERFORMANCE, performance_function(self.n)(x, self.p_vector, self.constants())))
         fun = ca.Function("pump_design", [x], [perf["flow"], ca.vertcat(*(perf[c.name] for c in constraints))],
@@ -477,6 +483,29 @@ class Micropump:
         return DesignProblem(name="micropump", variables=variables, objective_name="flow", objective_unit="m^3/s",
                              sense="max", constraints=constraints, function=fun, verify=self.verify,
                              describe=lambda xv: self.performance(xv).to_dict(), expand=False)
+
+    def constraint_sensitivities(self, design: PumpDesign | np.ndarray) -> np.ndarray:
+        """Exact derivatives of the `design_problem` constraints with respect to the 13 strip parameters.
+
+        Parameters
+        ----------
+        design : PumpDesign or array
+            The design (variables in `VARIABLES` order, SI).
+
+        Returns
+        -------
+        ndarray
+            ``[m x 13]``: row i is d(constraint i) / d(parameter j) in SI
+            units, constraints in `design_problem` order, parameters in
+            ``PARAM_NAMES`` order (CasADi, through the same performance graph).
+        """
+        names = [c.name for c in self.design_problem().constraints]
+        x = ca.MX.sym("x", len(VARIABLES))
+        p = ca.MX.sym("p", len(PARAM_NAMES))
+        perf = dict(zip(PERFORMANCE, performance_function(self.n)(x, p, self.constants())))
+        g = ca.vertcat(*(perf[n] for n in names))
+        jac = ca.Function("pump_constraints_dp", [x, p], [ca.jacobian(g, p)])
+        return np.asarray(jac(_as_design(design).vector(), self.p_vector), dtype=float)
 
     # ---- simulation ------------------------------------------------------------------
     def simulate_drive(self, design: PumpDesign | np.ndarray, voltage_amplitude: float | None = None,

@@ -11,6 +11,13 @@ device's design-problem function, on Dask through `ipmc_opt.parallel.Runner`)
 and reports the fraction meeting every constraint with a 95 % Wilson
 interval, the constraints that fail most often with their margins, and a
 histogram figure.
+
+``--margin-sigma K`` (the pump) designs for yield: every constraint is
+tightened by K of its standard deviations over the drawn strips, to first
+order (`constraint_sigmas`: the exact derivatives of the constraints with
+respect to the strip parameters and the draws' covariance), the problem is
+solved again until those settle (`margin_design`), and the same Monte Carlo
+draws verify the margined design against the specification's own bounds.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 
-__all__ = ["population_draws", "draw_basis", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
+__all__ = ["population_draws", "draw_distribution", "draw_basis", "constraint_sigmas", "margin_design", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
 
 #: Relative constraint tolerance counted as met (the optimiser's own tolerance is ~1e-8).
 _TOL = 1e-6
@@ -128,6 +135,48 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
     source = _load(source)
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise InputError(f"--samples {n!r} must be an integer >= 1")
+    names, mean, cov = draw_distribution(source)
+    rng = np.random.default_rng(seed)
+    Z = rng.multivariate_normal(mean, cov, size=int(n), method="eigh")
+    ref = Parameters.reference()
+    draws = []
+    for z in Z:
+        d = {}
+        for name, v in zip(names, z):
+            x = math.exp(v) if _is_log(name) else float(v)
+            e = ref.entries[name]
+            lo = e.lower if not e.lower_open else e.lower + 1e-12 * max(1.0, abs(e.lower))
+            hi = e.upper if not e.upper_open else e.upper - 1e-12 * max(1.0, abs(e.upper))
+            d[name] = float(min(max(x, lo), hi))
+        draws.append(d)
+    return draws
+
+
+def draw_distribution(source: Mapping[str, Any] | str | os.PathLike) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The normal distribution `population_draws` samples: names, mean and covariance.
+
+    Parameters
+    ----------
+    source : mapping or path
+        As for `population_draws`.
+
+    Returns
+    -------
+    names : list of str
+        The drawn parameters.
+    mean : ndarray
+        Their centre in the fit's internal coordinates (log values for
+        log-scaled parameters).
+    cov : ndarray
+        Covariance of those coordinates.
+
+    Raises
+    ------
+    ipmc_opt.InputError
+        A file that is neither a lot summary nor a result, or one without any
+        free parameter.
+    """
+    source = _load(source)
     names: list[str] = []
     mean, sd = [], []
     corr = None
@@ -178,20 +227,7 @@ def population_draws(source: Mapping[str, Any] | str | os.PathLike, n: int, seed
         C = C / np.outer(d, d)
     if cov_full is None:
         cov = np.outer(sd, sd) * C
-    rng = np.random.default_rng(seed)
-    Z = rng.multivariate_normal(np.array(mean), cov, size=int(n), method="eigh")
-    ref = Parameters.reference()
-    draws = []
-    for z in Z:
-        d = {}
-        for name, v in zip(names, z):
-            x = math.exp(v) if _is_log(name) else float(v)
-            e = ref.entries[name]
-            lo = e.lower if not e.lower_open else e.lower + 1e-12 * max(1.0, abs(e.lower))
-            hi = e.upper if not e.upper_open else e.upper - 1e-12 * max(1.0, abs(e.upper))
-            d[name] = float(min(max(x, lo), hi))
-        draws.append(d)
-    return draws
+    return names, np.array(mean, dtype=float), np.asarray(cov, dtype=float)
 
 
 def _result_covariance(result: Mapping[str, Any]) -> tuple[list[str], list[float], np.ndarray] | None:
@@ -228,6 +264,109 @@ def _result_covariance(result: Mapping[str, Any]) -> tuple[list[str], list[float
         raise InputError("--yield: the result's covariance is not positive semi-definite; refit it")
     mean = [math.log(float(params[n]["value"])) if _is_log(n) else float(params[n]["value"]) for n in names]
     return names, mean, (V * np.clip(w, 0.0, None)) @ V.T
+
+
+def constraint_sigmas(device: Any, x: Sequence[float], source: Mapping[str, Any] | str | os.PathLike) -> dict[str, float]:
+    """Standard deviation of each constraint over the strips of ``source``, to first order.
+
+    ``sigma_i = sqrt(J_i C J_i^T)``: ``J`` the exact derivatives of the
+    constraints with respect to the drawn parameters' internal coordinates
+    (``device.constraint_sensitivities``, chained by ``p`` for log-scaled
+    parameters), ``C`` the covariance of `draw_distribution`.
+
+    Parameters
+    ----------
+    device : object
+        A device with ``constraint_sensitivities(x)`` (the pump) and
+        ``p_vector`` (the strip it is designed for).
+    x : sequence of float
+        The design.
+    source : mapping or path
+        As for `population_draws`.
+
+    Returns
+    -------
+    dict
+        ``{constraint name: sigma}`` in the constraint's unit.
+    """
+    if not hasattr(device, "constraint_sensitivities"):
+        raise InputError(f"--margin-sigma needs the constraints' parameter sensitivities, which the "
+                         f"{type(device).__name__} does not provide; it is available for the pump")
+    names, _, cov = draw_distribution(source)
+    J = np.asarray(device.constraint_sensitivities(np.asarray(x, dtype=float)), dtype=float)
+    p = np.asarray(device.p_vector, dtype=float)
+    cols = [PARAM_NAMES.index(n) for n in names]
+    chain = np.array([p[j] if _is_log(n) else 1.0 for n, j in zip(names, cols)])  # d p / d z
+    Jz = J[:, cols] * chain
+    var = np.einsum("ij,jk,ik->i", Jz, cov, Jz)
+    constraints = device.design_problem().constraints
+    return {c.name: float(math.sqrt(max(v, 0.0))) for c, v in zip(constraints, var)}
+
+
+def margin_design(device: Any, x: Sequence[float], source: Mapping[str, Any] | str | os.PathLike, k: float, *,
+                  random_state: int = 0, rounds: int = 3, rtol: float = 0.02) -> tuple[Any, Any, dict[str, dict[str, float]]]:
+    """Optimise ``device`` with every constraint tightened by ``k`` of its standard deviations over the lot.
+
+    The standard deviations come from `constraint_sigmas` at the design; as
+    they change with the design, the tightened problem is solved again at
+    the new optimum until they move by less than ``rtol`` (at most ``rounds``
+    solves). Verify the result with `design_yield` on a copy whose margins
+    are empty (the specification's own bounds).
+
+    Parameters
+    ----------
+    device : object
+        The designed device (the pump), designed for the lot's median strip;
+        not modified.
+    x : sequence of float
+        Its nominal optimum (where the first standard deviations are taken).
+    source : mapping or path
+        As for `population_draws`.
+    k : float
+        Margin in standard deviations (> 0).
+    random_state : int, optional
+        Seed of the optimiser's restarts.
+    rounds : int, optional
+        Largest number of tightened solves.
+    rtol : float, optional
+        Relative change of the standard deviations that ends the rounds.
+
+    Returns
+    -------
+    result : design.optimize.DesignResult
+        The tightened problem's optimum.
+    margined : object
+        A copy of ``device`` carrying the margins (``constraint_margins``).
+    table : dict
+        ``{constraint: {"sigma", "margin", "bound", "tightened_bound"}}``:
+        ``sigma`` at the result, ``margin`` the one it was solved with
+        (``k`` sigma at the previous design, within ``rtol`` of ``k`` times
+        the final sigma when the rounds settled), plus the number of solves
+        under the key ``"_rounds"``.
+    """
+    if not (isinstance(k, (int, float)) and math.isfinite(k) and k > 0):
+        raise InputError(f"--margin-sigma {k!r} must be a number > 0 (standard deviations)")
+    margined = copy.copy(device)
+    margined.constraint_margins = {}
+    bounds = {c.name: (c.kind, float(c.bound)) for c in margined.design_problem().constraints}
+    sig = constraint_sigmas(margined, x, source)
+    result, used = None, 0
+    for used in range(1, int(rounds) + 1):
+        margined.constraint_margins = {n: float(k) * v for n, v in sig.items()}
+        result = margined.optimize(random_state=random_state)
+        if not result.feasible:
+            break
+        new = constraint_sigmas(margined, result.x, source)
+        change = max((abs(new[n] - sig[n]) / sig[n] for n in sig if sig[n] > 0), default=0.0)
+        sig = new
+        if change < rtol:
+            break
+    table: dict[str, Any] = {}
+    for n, (kind, b) in bounds.items():
+        m = float(margined.constraint_margins.get(n, 0.0))
+        table[n] = {"sigma": sig[n], "margin": m, "bound": b, "tightened_bound": b + m if kind == "min" else b - m}
+    table["_rounds"] = used
+    return result, margined, table
 
 
 def _evaluate_chunk(draws: list[dict[str, float]], shared: tuple) -> list[tuple[float, list[float]]]:

@@ -150,3 +150,63 @@ def test_yield_on_a_local_cluster_equals_serial(manipulator):
     assert 0.2 < serial.fraction < 0.9  # the optimum is on the range bound: about half the strips miss it
     lo, hi = serial.ci95
     assert lo < serial.fraction < hi and math.isclose(serial.fraction, serial.n_ok / 40)
+
+
+# ---------------------------------------------------------------------------------
+# Yield-aware margin (issue 13 item 4): ipmc design pump --yield LOT --margin-sigma K
+# ---------------------------------------------------------------------------------
+def test_margin_sigma_is_refused_without_yield_or_for_another_device(tmp_path, capsys):
+    lot = tmp_path / "lot.json"
+    lot.write_text(json.dumps(_summary()))
+    out = tmp_path / "d.json"
+    assert ipmc_cli.main(["design", "pump", "--out", str(out), "--margin-sigma", "2", "--scheduler", "none"]) == 2
+    assert "needs --yield" in capsys.readouterr().err
+    assert ipmc_cli.main(["design", "manipulator", "--out", str(out), "--yield", str(lot), "--margin-sigma", "2",
+                          "--scheduler", "none"]) == 2
+    assert "available for the pump" in capsys.readouterr().err
+    assert ipmc_cli.main(["design", "pump", "--out", str(out), "--yield", str(lot), "--margin-sigma", "-1",
+                          "--scheduler", "none"]) == 2
+    assert "(0, 10]" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_margin_design_meets_the_yield_the_sigmas_promise():
+    import copy
+
+    from design.pipeline import design_device
+    from design.specs import load_spec
+    from design.yield_study import constraint_sigmas, margin_design
+
+    lot = _summary()  # c_A and alpha_0 spread 6 % and 4 %, correlated 0.5
+    _, (nominal, pump) = design_device("pump", load_spec("pump"), params=nominal_parameters(lot))
+    assert nominal.feasible
+    # First-order standard deviations from the exact sensitivities against the scatter of 1000 strips.
+    sig = constraint_sigmas(pump, nominal.x, lot)
+    draws = population_draws(lot, 1000, seed=11)
+    G = []
+    for d in draws:
+        dev = copy.copy(pump)
+        dev.params = pump.params.replace(**d)
+        G.append(dev.design_problem().evaluate(nominal.x)[1])
+    mc = dict(zip(sig, np.std(np.array(G), axis=0)))
+    for name in ("efficiency", "deflection_ratio"):  # the strip-dependent constraints
+        assert sig[name] == pytest.approx(mc[name], rel=0.08), (name, sig[name], mc[name])
+    assert sig["envelope_diameter"] == 0.0 and sig["bandwidth_ratio"] < 1e-12  # geometry only
+    # The nominal optimum sits on the deflection bound, so about half the strips miss it ...
+    y0 = design_yield(pump, nominal.x, draws[:400], scheduler="none")
+    assert 0.35 < y0.fraction < 0.65
+    # ... and 2 sigma of margin on it should leave about 2.3 % failing (one-sided normal tail).
+    result, margined, table = margin_design(pump, nominal.x, lot, 2.0)
+    assert result.feasible and result.converged and pump.constraint_margins == {}
+    row = table["deflection_ratio"]
+    # the margin is 2 sigma of the previous solve's design; the rounds stop when sigma moves < 2 %
+    assert row["tightened_bound"] == 1.0 - row["margin"] and row["margin"] == pytest.approx(2 * row["sigma"], rel=0.02)
+    g = dict(zip(table, margined.design_problem().evaluate(result.x)[1]))
+    assert g["deflection_ratio"] == pytest.approx(row["tightened_bound"], rel=1e-6)  # active at the tightened bound
+    plain = copy.copy(margined)
+    plain.constraint_margins = {}
+    y2 = design_yield(plain, result.x, draws[:400], scheduler="none")
+    assert y2.fraction > 0.93 and y2.ci95[0] > y0.ci95[1], (y0.fraction, y2.fraction)
+    # the price: a few per cent of flow
+    assert 0.0 < 1 - result.objective["value"] / nominal.objective["value"] < 0.10
