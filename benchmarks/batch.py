@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(this process: client, scheduler, nannies {per.get('this process', 0.0):.2f} s; workers "
           f"{', '.join(f'{v:.2f}' for v in workers_cpu[:args.workers])} s)")
     print(f"CPU-bound ratio               : {cpu_serial_all / (cluster_all / args.workers):5.2f}x "
-          f"(serial CPU / (cluster CPU / {args.workers} cores): the wall-time ratio an idle machine allows)")
+          f"(serial CPU / (cluster CPU / {args.workers} cores): the wall-time ratio an idle machine allows); "
+          f"{cpu_serial_all / max(workers_cpu[0], 1e-9):.2f}x against the busiest worker's CPU")
     print(f"results identical to serial   : {same}")
     return 0 if same else 1
 
