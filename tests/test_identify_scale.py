@@ -72,6 +72,9 @@ def test_eighty_thousand_residuals_identify_with_the_full_result(tmp_path):
         if name == "E":
             assert entry["free"] is False and entry["ci95"] is None
             continue
+        if name == "gamma_s":  # the sensing coupling: actuation records do not see it; tied to alpha_0
+            assert entry["free"] is False and entry["tied_to"] == "alpha_0"
+            continue
         if not entry["free"]:  # held because the data could not determine it: must be said
             assert any(name in w for w in res["warnings"]), (name, res["warnings"])
             continue
