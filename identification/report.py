@@ -218,7 +218,8 @@ class IdentificationResult(JSONResultMixin):
                 ci = f"[{e.ci95[0]:.5g}, {e.ci95[1]:.5g}]" if e.ci95 else ""
                 lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {e.stderr:>10.3g} {rel:>7.2f}  {ci:<27} {e.start:>11.5g}")
             else:
-                lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {'(fixed)':>10} {'':>7}  {'':<27} {e.start:>11.5g}")
+                held = f"(={e.tied_to})" if e.tied_to else "(fixed)"  # a tie follows its parameter, it is not held
+                lines.append(f"    {n:<8} {e.value:>12.6g} {e.unit:<8} {held:>10} {'':>7}  {'':<27} {e.start:>11.5g}")
         lines.append("    fit:")
         lines += [f"      {line}" for line in fit_lines(self.fit)]
         if self.free_names and self.correlation.size:
