@@ -162,6 +162,28 @@ def test_fallback_to_leastsq_when_the_minpack_extension_is_missing(monkeypatch):
     assert min_lre(wrapped, p.certified) >= 9
 
 
+@pytest.mark.skipif(cf._MINPACK_LMDER is None, reason="this scipy has no private lmder extension")
+def test_direct_minpack_call_is_the_public_leastsq_step_for_step(monkeypatch):
+    # The direct call passes positional arguments to scipy's private extension; a scipy that
+    # reorders them without raising TypeError would otherwise go unnoticed. Same path, same answer.
+    x = np.linspace(0.0, 4.0, 40)
+    y = 2.5 * np.exp(-1.3 * x) + 0.4 + 1e-3 * np.sin(7 * x)
+
+    def fun(b):
+        return b[0] * np.exp(-b[1] * x) + b[2] - y
+
+    def jac(b):
+        e = np.exp(-b[1] * x)
+        return np.column_stack([e, -b[0] * x * e, np.ones_like(x)])
+
+    x_direct, info_direct, ier_direct = cf._lmder(fun, jac, np.array([1.0, 0.5, 0.0]), 200)
+    monkeypatch.setattr(cf, "_MINPACK_LMDER", None)
+    x_public, info_public, ier_public = cf._lmder(fun, jac, np.array([1.0, 0.5, 0.0]), 200)
+    assert ier_direct == ier_public and ier_direct in (1, 2, 3, 4)
+    assert info_direct["nfev"] == info_public["nfev"] and info_direct["njev"] == info_public["njev"]
+    np.testing.assert_array_equal(x_direct, x_public)
+
+
 def test_covariance_from_scaled_svd_matches_covariance_from_jacobian():
     rng = np.random.default_rng(5)
     J = rng.standard_normal((40, 4)) * np.array([1e-3, 1.0, 1e4, 2.0])
