@@ -27,7 +27,6 @@ records for the shipped specifications.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from ipmc_opt.errors import InputError
+from ipmc_opt.fileio import read_json_object
 from ipmc_opt.api import renamed_keywords
 from ipmc_opt.geometry import Geometry
 from ipmc_opt.units import human
@@ -335,12 +335,8 @@ def read_design(path: str | Path) -> dict:
     -------
     dict
     """
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not a JSON design file ({exc})") from None
-    if not isinstance(data, dict) or "device" not in data or "sampled_device" not in data:
+    data = read_json_object(path, "design file of `ipmc design`")
+    if "device" not in data or "sampled_device" not in data:
         raise InputError(f"{path}: not a design file of `ipmc design` (it needs 'device' and 'sampled_device'); "
                          "write one with `ipmc design DEVICE --out FILE`")
     if not data.get("feasible", False):

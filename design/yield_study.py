@@ -23,16 +23,15 @@ draws verify the margined design against the specification's own bounds.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
+from ipmc_opt.fileio import read_json_object
 
 __all__ = ["population_draws", "draw_distribution", "draw_basis", "constraint_sigmas", "margin_design", "nominal_parameters", "YieldResult", "design_yield", "plot_yield"]
 
@@ -49,16 +48,7 @@ def _is_log(name: str) -> bool:
 def _load(source: Mapping[str, Any] | str | os.PathLike) -> Mapping[str, Any]:
     if isinstance(source, Mapping):
         return source
-    path = Path(source)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"--yield {path}: file does not exist") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"--yield {path}: not a readable JSON file ({exc})") from None
-    if not isinstance(data, Mapping):
-        raise InputError(f"--yield {path}: the top level must be an object (summary.json or a result file)")
-    return data
+    return read_json_object(source, "lot summary.json or identify result file", label=f"--yield {source}")
 
 
 def nominal_parameters(source: Mapping[str, Any] | str | os.PathLike) -> dict[str, float]:

@@ -52,6 +52,7 @@ import numpy as np
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 from ipmc_opt.api import deprecated_attribute, renamed_keywords
 from ipmc_opt.errors import one_line as _one_line
+from ipmc_opt.fileio import read_json_object
 
 __all__ = [
     "BatchOptions",
@@ -602,10 +603,9 @@ def _finite_or_none(v: float) -> float | None:
 
 def _read_previous(path: Path) -> dict | None:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        return read_json_object(path, "result file")
+    except InputError:  # damaged or foreign: the sample is fitted again
         return None
-    return data if isinstance(data, dict) else None
 
 
 def _status_of(result: Mapping) -> tuple[str, str]:

@@ -13,16 +13,14 @@ identified parameters and reports the NRMSE per file and channel.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
-from pathlib import Path
 
 from ipmc_opt import InputError, Parameters
 from ipmc_opt.parameters import ALL_PARAM_NAMES, PARAM_NAMES
 from ipmc_opt.errors import MAX_SEGMENTS, check_finite_result, check_integer, parse_number
 from ipmc_opt.clihelp import renamed_option
-from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan
+from ipmc_opt.fileio import FIGURE, JSON_SUFFIXES, OutputPlan, read_json_object
 
 __all__ = ["register", "identify_main", "validate_main", "add_fit_arguments", "fit_settings"]
 
@@ -302,10 +300,10 @@ def validate_main(args: argparse.Namespace) -> int:
 def _segments_of(path: str) -> int:
     """``solver.n_segments`` of a result file (10 when absent), checked: the file is input like any other."""
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):
+        data = read_json_object(path, "result file")
+    except InputError:
         return 10  # Parameters.from_json has already read (or refused) the same file
-    solver = data.get("solver") if isinstance(data, dict) else None
+    solver = data.get("solver")
     if not isinstance(solver, dict) or solver.get("n_segments") is None:
         return 10
     return check_integer("solver.n_segments", solver["n_segments"], 1, MAX_SEGMENTS, where=str(path))

@@ -21,7 +21,6 @@ import argparse
 import base64
 import datetime as _dt
 import io
-import json
 import math
 import tempfile
 from pathlib import Path
@@ -31,7 +30,7 @@ import numpy as np
 
 from ipmc_opt import PARAM_NAMES, InputError, Parameters
 from ipmc_opt.parameters import ALL_PARAM_NAMES
-from ipmc_opt.fileio import OutputPlan
+from ipmc_opt.fileio import OutputPlan, read_json_object
 
 __all__ = ["register", "report_main", "report_context", "render_report", "SECTIONS"]
 
@@ -68,16 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _read_result(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: result file does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot be read ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("parameters"), dict):
+    data = read_json_object(path, "result file of ipmc identify")
+    if not isinstance(data.get("parameters"), dict):
         raise InputError(f"{path}: not an ipmc identify result file (no 'parameters' table)")
     missing = [n for n in PARAM_NAMES if n not in data["parameters"] or not isinstance(data["parameters"][n], dict)]
     if missing:

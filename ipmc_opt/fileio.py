@@ -140,6 +140,81 @@ def read_waveform_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return np.array(t), np.array(v)
 
 
+def read_json(path: str | os.PathLike, what: str = "file", label: str | None = None) -> Any:
+    """Parse a JSON file, turning every way it can fail into one `InputError` that names the file.
+
+    Parameters
+    ----------
+    path : path-like
+        The file.
+    what : str, optional
+        What the file should be, for the messages ("parameter file", "result file", ...).
+    label : str, optional
+        How to name the file in messages (default: the path; e.g. ``"--yield FILE"``).
+
+    Returns
+    -------
+    object
+        The parsed value.
+
+    Raises
+    ------
+    InputError
+        Missing, a folder, unreadable, not UTF-8, not valid JSON (with its line) or nested
+        too deeply to be one of the project's files.
+    """
+    name = str(path) if label is None else label
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{name}: {what} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"{name}: is a folder, not a {what}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{name}: not UTF-8 text; a {what} is JSON") from None
+    except OSError as exc:
+        raise InputError(f"{name}: cannot be read ({exc.strerror or exc})") from None
+    return parse_json_text(text, name, what)
+
+
+def parse_json_text(text: str, name: str, what: str = "file") -> Any:
+    """`json.loads` with the errors of `read_json` (``name`` says where the text came from)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{name}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise InputError(f"{name}: nested too deeply to be a {what}") from None
+
+
+def read_json_object(path: str | os.PathLike, what: str = "file", label: str | None = None) -> dict:
+    """`read_json` for files whose top level must be a JSON object (all of the project's files).
+
+    Parameters
+    ----------
+    path : path-like
+        The file.
+    what : str, optional
+        What the file should be, for the messages.
+    label : str, optional
+        How to name the file in messages (default: the path).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    InputError
+        As `read_json`, and when the top level is not an object.
+    """
+    data = read_json(path, what, label)
+    if not isinstance(data, dict):
+        raise InputError(f"{str(path) if label is None else label}: the top level must be an object "
+                         f"({{...}}), not {type(data).__name__}; give a {what}")
+    return data
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: str = "") -> None:
     """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it over ``path``.
 

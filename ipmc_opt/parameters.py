@@ -397,24 +397,12 @@ class Parameters(Mapping):
     def from_json(cls, source: str | Path) -> "Parameters":
         """Read a JSON file (path) or JSON text written by `to_json` or by ``ipmc identify``."""
         text = str(source)
-        name = "JSON text"
-        if not text.lstrip().startswith("{"):
-            path = Path(source)
-            name = str(path)
-            try:
-                text = path.read_text(encoding="utf-8")
-            except FileNotFoundError:
-                raise InputError(f"{path}: parameter file does not exist") from None
-            except IsADirectoryError:
-                raise InputError(f"{path}: is a folder, not a parameter file") from None
-            except UnicodeDecodeError:
-                raise InputError(f"{path}: not UTF-8 text; a parameter file is JSON") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{name}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
-        except RecursionError:
-            raise InputError(f"{name}: nested too deeply to be a parameter file") from None
+        from .fileio import parse_json_text, read_json
+
+        if text.lstrip().startswith("{"):
+            name, data = "JSON text", parse_json_text(text, "JSON text", "parameter file")
+        else:
+            name, data = str(Path(source)), read_json(source, "parameter file")
         return cls.from_dict(data, source=name)
 
     # ---- display ----------------------------------------------------------------

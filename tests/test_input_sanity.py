@@ -7,6 +7,7 @@ message that names the value and where it came from, and no output file.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -283,3 +284,41 @@ def test_steady_state_and_linearize_refuse_non_real_voltages(voltage):
         model.steady_state(voltage)
     with pytest.raises(InputError, match="voltage"):
         model.linearize(voltage=voltage)
+
+
+# ---------------------------------------------------------------- JSON inputs of every command
+# One reader (ipmc_opt.fileio.read_json_object) for design files, lot summaries, result and
+# parameter files: each way a JSON input can be wrong gives the same one-line exit 2 everywhere.
+EXAMPLE_FILE = Path(__file__).resolve().parents[1] / "examples" / "data" / "A_step_1V.csv"
+HOSTILE_JSON = [
+    ("missing", None, "does not exist"),
+    ("folder", "DIR", "is a folder"),
+    ("binary", b"\xff\xfe\x00\x01", "not UTF-8 text"),
+    ("broken", b'{"a": 1,\n "b": }', "line 2: not valid JSON"),
+    ("list", b"[1, 2]", "top level must be an object"),
+    ("deep", b"[" * 100000 + b"]" * 100000, "nested too deeply"),
+]
+JSON_OPTIONS = [
+    (["tune", "pump", "--design", "{f}", "--out", "{d}/r.json"], "design file"),
+    (["design", "pump", "--yield", "{f}", "--out", "{d}/r.json"], "--yield"),
+    (["report", "{f}", str(EXAMPLE_FILE), "--out", "{d}/r.html"], "result file"),
+    (["identify", str(EXAMPLE_FILE), "--start", "{f}", "--out", "{d}/r.json"], "parameter file"),
+]
+
+
+@pytest.mark.parametrize("kind, content, needle", HOSTILE_JSON, ids=[h[0] for h in HOSTILE_JSON])
+@pytest.mark.parametrize("argv, what", JSON_OPTIONS, ids=["tune-design", "design-yield", "report", "identify-start"])
+def test_every_json_input_refuses_a_bad_file_the_same_way(kind, content, needle, argv, what, tmp_path, capsys):
+    f = tmp_path / "in.json"
+    if content == "DIR":
+        f.mkdir()
+    elif content is not None:
+        f.write_bytes(content)
+    status, _, err = run([a.format(f=f, d=tmp_path) for a in argv], capsys)
+    needles = [str(f), needle]
+    # the object check and --yield's messages say what was expected (a parameter file's own
+    # check says what its object holds instead)
+    if (kind == "list" and what != "parameter file") or what == "--yield":
+        needles.append(what)
+    assert_refused(status, err, needles, tmp_path)
+    assert not (tmp_path / "r.html").exists()
