@@ -127,7 +127,10 @@ def solve(problem: ResidualProblem, method: str, z0: np.ndarray, bounds, max_ite
                                    ftol=tol, xtol=tol, gtol=tol, callback=progress)
     if method == "ipopt":
         fun, values = problem.casadi_residual()
-        return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iter=max_iter, tol=tol)
+        # IPOPT's gradient and Gauss-Newton matrix from the records' compiled sensitivity graphs:
+        # its own derivative of the stacked residual would run every sample's in the VM.
+        jac, _ = problem.casadi_residual(jacobian=True)
+        return solve_ipopt_gauss_newton(fun, z0, bounds=bounds, args=values, max_iter=max_iter, tol=tol, jacobian=jac)
     raise InputError(f"method = {method!r}; choose one of {', '.join(SOLVERS)}")
 
 

@@ -731,18 +731,28 @@ def _trust_region_damping(s: np.ndarray, utr: np.ndarray, delta: float, lam0: fl
 _IPOPT_CACHE: dict[tuple, tuple[ca.Function, ca.Function, ca.Function]] = {}
 
 
-def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, options: dict) -> tuple[ca.Function, ca.Function]:
-    key = (id(residual), residual.name(), arg_shapes, options_key)
+def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, options: dict,
+                  jacobian: ca.Function | None = None) -> tuple[ca.Function, ca.Function]:
+    key = (id(residual), residual.name(), arg_shapes, options_key, id(jacobian))
     hit = _IPOPT_CACHE.get(key)
-    if hit is not None and hit[2] is residual:
+    if hit is not None and hit[2] is residual and hit[3] is jacobian:
         return hit[0], hit[1]
     n = residual.size1_in(0)
     x = ca.MX.sym("x", n, 1)
     data = [ca.MX.sym(f"d{i}", *shape) for i, shape in enumerate(arg_shapes)]
     r = ca.vec(residual(x, *data))
     p = ca.vertcat(*[ca.vec(d) for d in data]) if data else ca.MX.sym("p", 0, 1)
-    Jr = ca.jacobian(r, x)
     f = 0.5 * ca.dot(r, r)
+    extra = {}
+    if jacobian is None:
+        Jr = ca.jacobian(r, x)
+    else:
+        r_j, Jr = jacobian(x, *data)
+        r = ca.vec(r_j)
+        # The gradient from the given Jacobian too, or IPOPT's gradient of f is CasADi's own
+        # reverse sweep through the residual graph.
+        extra["grad_f"] = ca.Function("grad_f", [x, p], [0.5 * ca.dot(r, r), ca.mtimes(Jr.T, r)], ["x", "p"],
+                                      ["f", "grad_f"])
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", 0, 1)
     # Only one triangle of the symmetric Gauss-Newton matrix is passed: CasADi's
@@ -750,13 +760,13 @@ def _ipopt_solver(residual: ca.Function, arg_shapes: tuple, options_key: tuple, 
     hess = ca.Function("hess_lag_gn", [x, p, lam_f, lam_g], [ca.triu(lam_f * ca.mtimes(Jr.T, Jr))],
                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
     # Trial points where the residual overflows are normal in a line search: keep them quiet.
-    opts = {"hess_lag": hess, "print_time": False, "show_eval_warnings": False}
+    opts = {"hess_lag": hess, "print_time": False, "show_eval_warnings": False, **extra}
     opts.update(options)
     solver = ca.nlpsol("ls_ipopt_gn", "ipopt", {"x": x, "p": p, "f": f}, opts)
     rj = ca.Function("ls_rj", [x, p], [r, Jr])
     if len(_IPOPT_CACHE) >= 32:  # bounded: drop the oldest solver
         _IPOPT_CACHE.pop(next(iter(_IPOPT_CACHE)))
-    _IPOPT_CACHE[key] = (solver, rj, residual)
+    _IPOPT_CACHE[key] = (solver, rj, residual, jacobian)
     return solver, rj
 
 
@@ -770,6 +780,7 @@ def solve_ipopt_gauss_newton(
     tol: float = 1e-10,
     print_level: int = 0,
     options: dict | None = None,
+    jacobian: ca.Function | None = None,
 ) -> LeastSquaresResult:
     """Minimise ``0.5 * ||r(x, *args)||^2`` with IPOPT and a Gauss-Newton Hessian.
 
@@ -793,6 +804,11 @@ def solve_ipopt_gauss_newton(
         IPOPT's ``print_level`` (0 silent).
     options : dict, optional
         Extra ``ipopt.*`` (or CasADi nlpsol) options.
+    jacobian : casadi.Function, optional
+        ``jacobian(x, *args) -> (r, dr/dx)`` with the inputs of `residual`:
+        IPOPT's gradient and Gauss-Newton matrix then come from it (e.g. a
+        compiled sensitivity graph) instead of CasADi differentiating
+        `residual`.
 
     Returns
     -------
@@ -819,7 +835,10 @@ def solve_ipopt_gauss_newton(
             "ipopt.hessian_constant": "no"}
     opts.update(options or {})
     okey = tuple(sorted((k, repr(v)) for k, v in opts.items()))
-    solver, rj = _ipopt_solver(residual, shapes, okey, opts)
+    if jacobian is not None and (not isinstance(jacobian, ca.Function) or jacobian.n_in() != residual.n_in()
+                                 or jacobian.n_out() < 2):
+        raise InputError("jacobian must be a casadi.Function (x, *args) -> (r, dr/dx) with the residual's inputs")
+    solver, rj = _ipopt_solver(residual, shapes, okey, opts, jacobian)
     pval = np.concatenate([a.reshape(s, order="F").ravel(order="F") for a, s in zip(arg_vals, shapes)]) if arg_vals else np.zeros(0)
     sol = solver(x0=x, p=pval, lbx=lo, ubx=hi)
     stats = solver.stats()

@@ -688,21 +688,38 @@ class ResidualProblem:
             out.append({c: y[i * N:(i + 1) * N] for i, c in enumerate(b.channels)})
         return out
 
-    def casadi_residual(self) -> tuple[ca.Function, list]:
+    def casadi_residual(self, jacobian: bool = False) -> tuple[ca.Function, list]:
         """The stacked residual as one CasADi Function ``(z, *data) -> r`` and the data values.
 
         For solvers that build their own derivatives (IPOPT with a
         Gauss-Newton Hessian); the data stay inputs of the graph.
+
+        Parameters
+        ----------
+        jacobian : bool, optional
+            Return ``(z, *data) -> (r, dr/dz)`` instead, from the records'
+            exact sensitivity graphs (compiled like the LM's), with the same
+            inputs and data values.
+
+        Returns
+        -------
+        casadi.Function, list
+            The function and the values of its data inputs (after ``z``).
         """
         z = ca.MX.sym("z", len(self.coordinates.names))
         p_fixed = ca.MX.sym("p_fixed", len(ALL_PARAM_NAMES))
-        inputs, values, parts = [z, p_fixed], [None, self._fixed_vector()], []
+        inputs, values, parts, jacs = [z, p_fixed], [None, self._fixed_vector()], [], []
         for i, b in enumerate(self.blocks):
-            f = self._graph(b, False)
+            f = self._graph(b, jacobian)
             names = _SENSE_IN_NAMES if b.kind == "sensing" else _IN_NAMES
             syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(names) if k >= 2]
-            parts.append(f(z, p_fixed if b.kind == "sensing" else p_fixed[:len(PARAM_NAMES)], *syms)[0])
+            out = f(z, p_fixed if b.kind == "sensing" else p_fixed[:len(PARAM_NAMES)], *syms)
+            parts.append(out[0])
+            jacs.append(out[1])
             inputs += syms
             values += self._args(b, None, self._fixed_vector())[2:]
-        fun = ca.Function("ipmc_fit_stacked_residual", inputs, [ca.vertcat(*parts)])
+        if jacobian:
+            fun = ca.Function("ipmc_fit_stacked_jacobian", inputs, [ca.vertcat(*parts), ca.vertcat(*jacs)])
+        else:
+            fun = ca.Function("ipmc_fit_stacked_residual", inputs, [ca.vertcat(*parts)])
         return fun, values[1:]

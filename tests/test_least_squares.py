@@ -205,6 +205,28 @@ def test_ipopt_gauss_newton_matches_lm():
         solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t])
 
 
+def test_ipopt_takes_its_gradient_and_gauss_newton_matrix_from_a_given_jacobian():
+    t, y = _exp_data()
+    r = _casadi_exp_residual()
+    p, ts, ys = (ca.MX.sym(n, k) for n, k in (("p", 3), ("t", 40), ("y", 40)))
+    res = r(p, ts, ys)
+    exact = ca.Function("rj", [p, ts, ys], [res, ca.jacobian(res, p)])
+    a = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y])
+    b = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y], jacobian=exact)
+    assert b.success
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-8)
+    # A "Jacobian" whose residual is shifted moves IPOPT's stationary point to the shifted
+    # problem's optimum: the given function, not CasADi's derivative of `residual`, is used.
+    shifted = ca.Function("rj_shift", [p, ts, ys], [res + 0.05, ca.jacobian(res, p)])
+    c = solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y], jacobian=shifted,
+                                 options={"ipopt.max_iter": 200, "ipopt.tol": 1e-12})
+    d = levenberg_marquardt(lambda q: (exp_residual(q)[0] + 0.05, exp_residual(q)[1]), [1.0, 1.0, 0.0])
+    assert abs(c.x[2] - a.x[2]) > 0.01
+    np.testing.assert_allclose(c.x, d.x, rtol=1e-5)
+    with pytest.raises(ipmc_opt.InputError, match="jacobian must be"):
+        solve_ipopt_gauss_newton(r, [1.0, 1.0, 0.0], args=[t, y], jacobian=r)
+
+
 def test_covariance_cannot_be_estimated():
     J = np.column_stack([np.ones(10), 2 * np.ones(10)])
     assert np.all(np.isinf(covariance_from_jacobian(J, 1.0)))
