@@ -715,7 +715,8 @@ class ResidualProblem:
             syms = [ca.MX.sym(f"{nm}_{i}", f.size1_in(k), f.size2_in(k)) for k, nm in enumerate(names) if k >= 2]
             out = f(z, p_fixed if b.kind == "sensing" else p_fixed[:len(PARAM_NAMES)], *syms)
             parts.append(out[0])
-            jacs.append(out[1])
+            if jacobian:  # the residual graphs' second output is the model output, not wanted here
+                jacs.append(out[1])
             inputs += syms
             values += self._args(b, None, self._fixed_vector())[2:]
         if jacobian:
